@@ -1,0 +1,49 @@
+cmake_minimum_required(VERSION 3.20)
+project(diffcalib VERSION 0.1.0 LANGUAGES C CXX)
+
+if(NOT CMAKE_BUILD_TYPE AND NOT CMAKE_CONFIGURATION_TYPES)
+  set(CMAKE_BUILD_TYPE Release CACHE STRING "Build type" FORCE)
+endif()
+
+option(DIFFCALIB_BUILD_TESTS "Build the GoogleTest suites" ON)
+option(DIFFCALIB_BUILD_BENCH "Build the Google Benchmark programs" ON)
+option(DIFFCALIB_SANITIZE "Build with AddressSanitizer and UndefinedBehaviorSanitizer" OFF)
+
+set(CMAKE_CXX_STANDARD 20)
+set(CMAKE_CXX_STANDARD_REQUIRED ON)
+set(CMAKE_CXX_EXTENSIONS OFF)
+set(CMAKE_EXPORT_COMPILE_COMMANDS ON)
+
+add_compile_options(-Wall -Wextra -Wpedantic -Wshadow -Wno-missing-field-initializers)
+if(DIFFCALIB_SANITIZE)
+  add_compile_options(-fsanitize=address,undefined -fno-omit-frame-pointer -fno-sanitize-recover=undefined)
+  add_link_options(-fsanitize=address,undefined)
+endif()
+
+find_package(Vulkan REQUIRED)
+find_package(Threads REQUIRED)
+find_program(GLSLANG_VALIDATOR glslangValidator REQUIRED)
+
+include(cmake/shaders.cmake)
+diffcalib_embed_shaders(diffcalib_shaders ${CMAKE_CURRENT_SOURCE_DIR}/shaders)
+
+file(GLOB ENGINE_SOURCES CONFIGURE_DEPENDS
+  engine/*.cpp engine/vk/*.cpp engine/graph/*.cpp engine/ops/*.cpp
+  engine/io/*.cpp engine/models/*.cpp engine/diffusion/*.cpp)
+add_library(diffcalib_engine STATIC ${ENGINE_SOURCES})
+target_include_directories(diffcalib_engine PUBLIC ${CMAKE_CURRENT_SOURCE_DIR})
+target_link_libraries(diffcalib_engine PUBLIC Vulkan::Vulkan Threads::Threads PRIVATE diffcalib_shaders)
+
+find_package(BLAS)
+add_executable(diffcalib apps/diffcalib.cpp apps/bench.cpp apps/info.cpp)
+target_link_libraries(diffcalib PRIVATE diffcalib_engine)
+if(BLAS_FOUND)
+  target_link_libraries(diffcalib PRIVATE ${BLAS_LIBRARIES})
+  target_compile_definitions(diffcalib PRIVATE DIFFCALIB_HAVE_BLAS=1)
+endif()
+install(TARGETS diffcalib RUNTIME DESTINATION bin)
+
+if(DIFFCALIB_BUILD_TESTS)
+  enable_testing()
+  add_subdirectory(tests)
+endif()

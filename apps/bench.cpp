@@ -1,0 +1,203 @@
+// `diffcalib bench --op gemm|conv|attention|groupnorm [--shape ...]`: one kernel
+// on the device, timed with GPU timestamps, beside OpenBLAS sgemm on the same
+// GEMM shape (conv as its implicit GEMM) in the same run. Defaults are SD-2.1
+// shapes at 768x768 (96x96 latent).
+#include <algorithm>
+#include <chrono>
+#include <cstdio>
+#include <random>
+#include <sstream>
+
+#include "apps/commands.h"
+#include "engine/error.h"
+#include "engine/graph/executor.h"
+#include "engine/ops/ops.h"
+
+#ifdef DIFFCALIB_HAVE_BLAS
+extern "C" void sgemm_(const char* ta, const char* tb, const int* m, const int* n, const int* k, const float* alpha,
+                       const float* a, const int* lda, const float* b, const int* ldb, const float* beta, float* c,
+                       const int* ldc);
+#endif
+
+namespace diffcalib::app {
+
+namespace {
+
+struct BenchOptions {
+  std::string op;
+  std::string shape;
+  std::string precision = "fp32";
+  std::string device;
+  int reps = 3;
+  bool json = false;
+};
+
+std::vector<int64_t> parse_shape(const std::string& s) {
+  std::vector<int64_t> out;
+  std::stringstream ss(s);
+  std::string item;
+  while (std::getline(ss, item, ',')) {
+    try {
+      size_t used = 0;
+      long long v = std::stoll(item, &used);
+      check(used == item.size() && v > 0, "");
+      out.push_back(v);
+    } catch (...) {
+      fail("--shape: '", s, "' is not a comma-separated list of positive integers");
+    }
+  }
+  return out;
+}
+
+struct Case {
+  std::string op;
+  std::vector<int64_t> shape;  // gemm: M,N,K  conv: B,Ci,H,W,Co,k  attention: B,Nq,Nk,heads,D  groupnorm: B,C,H,W
+};
+
+std::vector<Case> default_cases(const std::string& op) {
+  std::vector<Case> all = {
+      {"gemm", {9216, 320, 320}},   {"gemm", {9216, 2560, 320}}, {"gemm", {9216, 320, 1280}},
+      {"gemm", {2304, 640, 640}},   {"gemm", {576, 1280, 1280}}, {"conv", {1, 320, 96, 96, 320, 3}},
+      {"conv", {1, 640, 48, 48, 640, 3}}, {"conv", {1, 1280, 24, 24, 1280, 3}},
+      {"attention", {1, 9216, 9216, 5, 64}}, {"attention", {1, 9216, 2, 5, 64}}, {"attention", {1, 2304, 2304, 10, 64}},
+      {"groupnorm", {1, 320, 96, 96}},
+  };
+  std::vector<Case> out;
+  for (auto& c : all)
+    if (op.empty() || c.op == op) out.push_back(c);
+  return out;
+}
+
+struct Result {
+  double ms = 0, gflop = 0, bytes = 0, blas_ms = 0;
+};
+
+double blas_gemm_ms(int64_t M, int64_t N, int64_t K, int reps) {
+#ifdef DIFFCALIB_HAVE_BLAS
+  std::vector<float> a(static_cast<size_t>(M * K), 0.5f), b(static_cast<size_t>(K * N), 0.25f), c(static_cast<size_t>(M * N));
+  int m = static_cast<int>(N), n = static_cast<int>(M), k = static_cast<int>(K);  // column-major view of row-major C
+  float one = 1, zero = 0;
+  std::vector<double> times;
+  for (int r = 0; r < reps + 1; ++r) {
+    auto t0 = std::chrono::steady_clock::now();
+    sgemm_("N", "N", &m, &n, &k, &one, b.data(), &m, a.data(), &k, &zero, c.data(), &m);
+    auto t1 = std::chrono::steady_clock::now();
+    if (r) times.push_back(std::chrono::duration<double, std::milli>(t1 - t0).count());
+  }
+  std::sort(times.begin(), times.end());
+  return times[times.size() / 2];
+#else
+  (void)M, (void)N, (void)K, (void)reps;
+  return 0;
+#endif
+}
+
+Result run_case(Runtime& rt, const Case& c, DType dt, int reps) {
+  Graph g(dt);
+  std::mt19937 rng(1);
+  std::uniform_real_distribution<float> u(-1, 1);
+  auto rnd = [&](const Shape& s) {
+    std::vector<float> v(static_cast<size_t>(numel(s)));
+    for (auto& x : v) x = u(rng);
+    return v;
+  };
+  std::map<std::string, std::vector<float>> feed;
+  auto input = [&](const std::string& n, const Shape& s) {
+    feed[n] = rnd(s);
+    return g.input(n, s, dt);
+  };
+  const auto& s = c.shape;
+  Value out;
+  Result r;
+  int64_t gm = 0, gn = 0, gk = 0;
+  if (c.op == "gemm") {
+    check(s.size() == 3, "gemm --shape is M,N,K");
+    out = ops::linear(input("x", {s[0], s[2]}), g.param("w", {s[1], s[2]}, rnd({s[1], s[2]}), dt));
+    gm = s[0], gn = s[1], gk = s[2];
+  } else if (c.op == "conv") {
+    check(s.size() == 6, "conv --shape is B,Ci,H,W,Co,k");
+    out = ops::conv2d(input("x", {s[0], s[1], s[2], s[3]}),
+                      g.param("w", {s[4], s[1], s[5], s[5]}, rnd({s[4], s[1], s[5], s[5]}), dt),
+                      g.param("b", {s[4]}, rnd({s[4]}), dt), ops::Conv2dParams::same(static_cast<int>(s[5])));
+    gm = s[4], gn = s[0] * s[2] * s[3], gk = s[1] * s[5] * s[5];
+  } else if (c.op == "attention") {
+    check(s.size() == 5, "attention --shape is B,Nq,Nk,heads,D");
+    out = ops::attention(input("q", {s[0], s[1], s[3] * s[4]}), input("k", {s[0], s[2], s[3] * s[4]}),
+                         input("v", {s[0], s[2], s[3] * s[4]}), static_cast<int>(s[3]));
+  } else if (c.op == "groupnorm") {
+    check(s.size() == 4, "groupnorm --shape is B,C,H,W");
+    out = ops::group_norm(input("x", {s[0], s[1], s[2], s[3]}), 32, g.param("g", {s[1]}, rnd({s[1]}), DType::f32),
+                          g.param("b", {s[1]}, rnd({s[1]}), DType::f32), 1e-5f, true);
+    r.bytes = 2.0 * static_cast<double>(numel({s[0], s[1], s[2], s[3]}) * dtype_size(dt));
+  } else {
+    fail("--op must be gemm, conv, attention or groupnorm, not '", c.op, "'");
+  }
+  g.mark_output(out, "out");
+  ExecutorOptions eo;
+  eo.timing = true;
+  Executor ex(rt, g, eo);
+  for (auto& [n, v] : feed) ex.set_input(n, v);
+  std::vector<double> times;
+  for (int i = 0; i < reps + 1; ++i) {
+    auto t0 = std::chrono::steady_clock::now();
+    ex.run();
+    auto t1 = std::chrono::steady_clock::now();
+    double gpu = 0;
+    for (auto& [label, ms] : ex.timings()) gpu += ms;
+    if (i) times.push_back(gpu > 0 ? gpu : std::chrono::duration<double, std::milli>(t1 - t0).count());
+  }
+  std::sort(times.begin(), times.end());
+  r.ms = times[times.size() / 2];
+  r.gflop = ex.flops() * 1e-9;
+  if (gm) r.blas_ms = blas_gemm_ms(gm, gn, gk, reps);
+  return r;
+}
+
+void run_bench(const BenchOptions& o) {
+  check(o.precision == "fp32" || o.precision == "fp16", "--precision must be fp16 or fp32");
+  check(o.reps >= 1, "--reps must be at least 1");
+  check(!o.op.empty() || o.shape.empty(), "--shape needs --op");
+  std::vector<Case> cases = o.shape.empty() ? default_cases(o.op) : std::vector<Case>{{o.op, parse_shape(o.shape)}};
+  check(!cases.empty(), "--op must be gemm, conv, attention or groupnorm, not '", o.op, "'");
+  RuntimeOptions ro;
+  ro.context.device = o.device;
+  Runtime rt(ro);
+  DType dt = o.precision == "fp16" ? DType::f16 : DType::f32;
+  if (!o.json)
+    std::printf("device: %s, %s, median of %d\n%-10s %-26s %10s %10s %12s %12s\n", rt.context().info().name.c_str(),
+                o.precision.c_str(), o.reps, "op", "shape", "ms", "GFLOP/s", "sgemm ms", "sgemm GF/s");
+  for (const Case& c : cases) {
+    Result r = run_case(rt, c, dt, o.reps);
+    std::string shape;
+    for (size_t i = 0; i < c.shape.size(); ++i) shape += (i ? "," : "") + std::to_string(c.shape[i]);
+    double rate = r.gflop > 0 ? r.gflop / (r.ms * 1e-3) : 0;
+    double blas_rate = r.blas_ms > 0 ? r.gflop / (r.blas_ms * 1e-3) : 0;
+    if (o.json) {
+      std::printf("{\"device\": \"%s\", \"precision\": \"%s\", \"op\": \"%s\", \"shape\": [%s], \"ms\": %.3f, "
+                  "\"gflop\": %.3f, \"gflops_per_s\": %.2f, \"gb_per_s\": %.2f, \"sgemm_ms\": %.3f, \"sgemm_gflops_per_s\": %.2f}\n",
+                  rt.context().info().name.c_str(), o.precision.c_str(), c.op.c_str(), shape.c_str(), r.ms, r.gflop,
+                  rate, r.bytes > 0 ? r.bytes / (r.ms * 1e6) : 0.0, r.blas_ms, blas_rate);
+    } else {
+      std::printf("%-10s %-26s %10.2f %10.2f %12.2f %12.2f%s\n", c.op.c_str(), shape.c_str(), r.ms, rate, r.blas_ms,
+                  blas_rate, r.bytes > 0 ? ("  (" + std::to_string(r.bytes / (r.ms * 1e6)) + " GB/s)").c_str() : "");
+    }
+    std::fflush(stdout);
+  }
+}
+
+}  // namespace
+
+void add_bench_command(CLI::App& app) {
+  auto o = std::make_shared<BenchOptions>();
+  CLI::App* cmd = app.add_subcommand("bench", "time kernels (GPU timestamps) beside OpenBLAS sgemm");
+  cmd->add_option("--op", o->op, "gemm | conv | attention | groupnorm (default: all SD-2.1 768x768 shapes)");
+  cmd->add_option("--shape", o->shape,
+                  "gemm M,N,K | conv B,Ci,H,W,Co,k | attention B,Nq,Nk,heads,D | groupnorm B,C,H,W");
+  cmd->add_option("--precision", o->precision, "fp32 | fp16");
+  cmd->add_option("--device", o->device, "device index or name substring");
+  cmd->add_option("--reps", o->reps, "timed repetitions (median reported)");
+  cmd->add_flag("--json", o->json, "one JSON object per line");
+  cmd->callback([o] { run_bench(*o); });
+}
+
+}  // namespace diffcalib::app

@@ -1,0 +1,35 @@
+// The one exception type of the engine. Messages carry their context (op, tensor
+// key, file, shapes) so the command line can print them as one line and exit.
+#pragma once
+#include <stdexcept>
+#include <string>
+#include <sstream>
+#include <utility>
+#include <cstdint>
+#include <ostream>
+#include <vector>
+
+namespace diffcalib {
+
+class Error : public std::runtime_error {
+ public:
+  explicit Error(const std::string& what) : std::runtime_error(what) {}
+};
+
+// Shapes print as [1, 2, 3] in messages (defined in engine/graph/tensor.cpp).
+std::ostream& operator<<(std::ostream& o, const std::vector<int64_t>& shape);
+
+// Builds a message from streamable parts: fail("conv2d: weight ", shape, " ...").
+template <typename... Parts>
+[[noreturn]] void fail(Parts&&... parts) {
+  std::ostringstream s;
+  (s << ... << std::forward<Parts>(parts));
+  throw Error(s.str());
+}
+
+template <typename... Parts>
+void check(bool ok, Parts&&... parts) {
+  if (!ok) fail(std::forward<Parts>(parts)...);
+}
+
+}  // namespace diffcalib

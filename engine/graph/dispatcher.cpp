@@ -1,0 +1,54 @@
+#include "engine/graph/dispatcher.h"
+
+#include "engine/error.h"
+#include "engine/vk/pipeline.h"
+
+namespace diffcalib {
+
+Window Dispatcher::window(const TensorRef& t, uint64_t first, uint64_t count) const {
+  const uint64_t esize = dtype_size(t.dtype);
+  const uint64_t align_elems = limits().min_texel_offset_alignment / esize;
+  check(first + count <= static_cast<uint64_t>(t.numel()), "window [", first, ", ", first + count,
+        ") outside a tensor of ", t.numel(), " elements");
+  uint64_t start = first / align_elems * align_elems;
+  Window w;
+  w.shift = static_cast<uint32_t>(first - start);
+  w.binding.buffer = t.buffer;
+  w.binding.offset = t.offset + start * esize;
+  w.binding.elements = w.shift + count;
+  w.binding.f16 = t.dtype == DType::f16;
+  check(w.binding.elements <= max_binding_elements(), "a window of ", w.binding.elements,
+        " elements exceeds the device's per-binding limit (", max_binding_elements(), ")");
+  return w;
+}
+
+uint64_t Dispatcher::slices_per_binding(uint64_t elements_per_slice, const std::string& op) const {
+  const uint64_t slack = limits().min_texel_offset_alignment;  // worst-case shift, in elements
+  uint64_t limit = max_binding_elements();
+  check(elements_per_slice + slack <= limit, op, ": one slice of ", elements_per_slice,
+        " elements does not fit the device's per-binding limit of ", limit, " elements");
+  return (limit - slack) / elements_per_slice;
+}
+
+void Dispatcher::dispatch(const std::string& shader, std::initializer_list<uint32_t> spec,
+                          std::span<const Window> inputs, const Window& output, const void* push,
+                          uint32_t push_bytes, std::array<uint32_t, 3> groups, const std::string& label) {
+  bool f16_out = output.binding.f16;
+  check(!f16_out || limits().r16f_texel_write, shader, ": device cannot write fp16 texel buffers; use --precision fp32");
+  const vk::Pipeline& p = pipelines_.get(shader, f16_out, static_cast<int>(inputs.size()),
+                                         std::span<const uint32_t>(spec.begin(), spec.size()));
+  std::vector<vk::TensorBinding> bindings;
+  for (const Window& w : inputs) bindings.push_back(w.binding);
+  program_.dispatch(p, bindings, output.binding, push, push_bytes, groups, label);
+}
+
+std::array<uint32_t, 3> Dispatcher::groups_1d(uint64_t total, uint32_t per_group) const {
+  // 1-D kernels use grid-stride loops, so capping the count only lengthens the loop.
+  // On CPU devices every workgroup costs tens of microseconds of scheduling, so a
+  // few large loops beat many small groups (measured on lavapipe: 2.6 vs 500+ M elements/s).
+  uint64_t groups = std::max<uint64_t>(1, (total + per_group - 1) / per_group);
+  uint64_t cap = cpu_device() ? kCpuMaxGroups : limits().max_workgroup_count[0];
+  return {static_cast<uint32_t>(std::min(groups, cap)), 1, 1};
+}
+
+}  // namespace diffcalib

@@ -1,0 +1,165 @@
+#include "engine/graph/executor.h"
+
+#include <cstring>
+
+#include "engine/error.h"
+#include "engine/graph/dispatcher.h"
+
+namespace diffcalib {
+
+namespace {
+
+void encode(std::span<const float> src, DType dtype, uint8_t* dst) {
+  if (dtype == DType::f32) {
+    std::memcpy(dst, src.data(), src.size() * sizeof(float));
+    return;
+  }
+  auto* h = reinterpret_cast<uint16_t*>(dst);
+  for (size_t i = 0; i < src.size(); ++i) h[i] = float_to_half(src[i]);
+}
+
+void decode(const uint8_t* src, DType dtype, std::span<float> dst) {
+  if (dtype == DType::f32) {
+    std::memcpy(dst.data(), src, dst.size() * sizeof(float));
+    return;
+  }
+  auto* h = reinterpret_cast<const uint16_t*>(src);
+  for (size_t i = 0; i < dst.size(); ++i) dst[i] = half_to_float(h[i]);
+}
+
+uint64_t value_bytes(const ValueInfo& v) { return static_cast<uint64_t>(numel(v.shape)) * dtype_size(v.dtype); }
+
+}  // namespace
+
+Executor::Executor(Runtime& rt, const Graph& g, const ExecutorOptions& options)
+    : rt_(rt), g_(g), options_(options) {
+  plan_ = plan_memory(g, rt.context().limits().max_allocation_size, vk::Allocator::kAlignment);
+  const auto& values = g.values();
+  own_.resize(values.size());
+  for (size_t i = 0; i < values.size(); ++i) {
+    const ValueInfo& v = values[i];
+    bool own = v.kind == ValueKind::input || v.kind == ValueKind::param || v.output;
+    if (!own) continue;
+    own_[i] = vk::Buffer(rt.allocator(), value_bytes(v), v.name);
+    if (v.kind == ValueKind::param) parameter_bytes_ += value_bytes(v);
+    if (v.kind != ValueKind::param) {
+      HostLink link;
+      if (!own_[i].mapped()) link.staging = vk::Buffer(rt.allocator(), value_bytes(v), v.name + " (staging)", true);
+      links_.emplace(static_cast<int>(i), std::move(link));
+    }
+  }
+  for (size_t a = 0; a < plan_.arena_bytes.size(); ++a)
+    arenas_.emplace_back(rt.allocator(), plan_.arena_bytes[a], "activations (arena " + std::to_string(a) + ")");
+  upload_parameters();
+  record();
+}
+
+Executor::~Executor() = default;
+
+TensorRef Executor::ref(int value) const {
+  int s = g_.storage_of(value);
+  const ValueInfo& v = g_.value(value);
+  TensorRef r;
+  r.shape = v.shape;
+  r.dtype = v.dtype;
+  if (own_[s]) {
+    r.buffer = own_[s].buffer();
+    r.offset = own_[s].offset();
+  } else {
+    const auto& arena = arenas_.at(static_cast<size_t>(plan_.arena[s]));
+    r.buffer = arena.buffer();
+    r.offset = arena.offset() + plan_.offset[s];
+  }
+  return r;
+}
+
+void Executor::upload_parameters() {
+  const auto& values = g_.values();
+  // Devices without mappable memory: stage in batches of up to 64 MiB.
+  const uint64_t batch = 64ull << 20;
+  std::vector<size_t> pending;
+  uint64_t pending_bytes = 0;
+  auto flush = [&]() {
+    if (pending.empty()) return;
+    vk::Buffer staging(rt_.allocator(), pending_bytes, "parameter upload", true);
+    vk::Program p(rt_.context());
+    p.begin();
+    uint64_t at = 0;
+    for (size_t i : pending) {
+      uint64_t b = value_bytes(values[i]);
+      encode(values[i].data, values[i].dtype, staging.mapped() + at);
+      p.copy(staging.buffer(), staging.offset() + at, own_[i].buffer(), own_[i].offset(), b);
+      at += (b + 255) / 256 * 256;
+    }
+    p.end();
+    p.run();
+    pending.clear();
+    pending_bytes = 0;
+  };
+  for (size_t i = 0; i < values.size(); ++i) {
+    if (values[i].kind != ValueKind::param) continue;
+    if (own_[i].mapped()) {
+      encode(values[i].data, values[i].dtype, own_[i].mapped());
+      continue;
+    }
+    uint64_t b = (value_bytes(values[i]) + 255) / 256 * 256;
+    if (pending_bytes + b > batch) flush();
+    pending.push_back(i);
+    pending_bytes += b;
+  }
+  flush();
+}
+
+void Executor::record() {
+  program_ = std::make_unique<vk::Program>(rt_.context());
+  program_->begin(options_.timing);
+  for (auto& [id, link] : links_)
+    if (link.staging && g_.value(id).kind == ValueKind::input)
+      program_->copy(link.staging.buffer(), link.staging.offset(), own_[id].buffer(), own_[id].offset(),
+                     value_bytes(g_.value(id)));
+  Dispatcher d(rt_.context(), rt_.pipelines(), *program_);
+  for (const Node& n : g_.nodes()) {
+    std::vector<TensorRef> inputs;
+    for (int in : n.inputs) inputs.push_back(ref(in));
+    TensorRef out = ref(n.output);
+    n.op->record(d, inputs, out);
+    flops_ += n.op->flops(inputs, out);
+  }
+  for (auto& [id, link] : links_)
+    if (link.staging && g_.value(id).output)
+      program_->copy(own_[id].buffer(), own_[id].offset(), link.staging.buffer(), link.staging.offset(),
+                     value_bytes(g_.value(id)));
+  program_->end();
+  rt_.pipelines().save();
+}
+
+void Executor::set_input(const std::string& name, std::span<const float> data) {
+  int id = g_.find(name);
+  check(id >= 0 && g_.value(id).kind == ValueKind::input, "set_input: the graph has no input named '", name, "'");
+  const ValueInfo& v = g_.value(id);
+  check(static_cast<int64_t>(data.size()) == numel(v.shape), "set_input '", name, "': ", data.size(),
+        " values for shape ", v.shape);
+  const HostLink& link = links_.at(id);
+  encode(data, v.dtype, link.staging ? link.staging.mapped() : own_[id].mapped());
+}
+
+void Executor::run() { program_->run(); }
+
+HostTensor Executor::read(const std::string& name) const {
+  int id = g_.find(name);
+  check(id >= 0 && links_.count(id), "read: the graph has no input or output named '", name, "'");
+  const ValueInfo& v = g_.value(id);
+  const HostLink& link = links_.at(id);
+  HostTensor t(v.shape);
+  decode(link.staging ? link.staging.mapped() : own_[id].mapped(), v.dtype, t.data);
+  return t;
+}
+
+uint64_t Executor::device_bytes() const {
+  uint64_t s = 0;
+  for (const auto& b : own_) s += b ? b.size() : 0;
+  for (const auto& b : arenas_) s += b.size();
+  return s;
+}
+
+}  // namespace diffcalib

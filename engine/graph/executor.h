@@ -1,0 +1,64 @@
+// Runs a finished graph: plans memory, uploads parameters once, records one
+// command buffer (with the input uploads and output downloads it needs) and
+// replays it. Changing an input (the timestep, the latents) needs no re-recording.
+#pragma once
+#include <map>
+#include <memory>
+#include <span>
+#include <string>
+#include <vector>
+
+#include "engine/graph/graph.h"
+#include "engine/graph/planner.h"
+#include "engine/runtime.h"
+#include "engine/vk/memory.h"
+#include "engine/vk/program.h"
+
+namespace diffcalib {
+
+struct ExecutorOptions {
+  bool timing = false;  // GPU timestamps around every dispatch (see Executor::timings)
+};
+
+class Executor {
+ public:
+  Executor(Runtime& rt, const Graph& g, const ExecutorOptions& options = {});
+  ~Executor();
+  Executor(const Executor&) = delete;
+  Executor& operator=(const Executor&) = delete;
+
+  // Converts to the input's dtype; the count must equal the input's element count.
+  void set_input(const std::string& name, std::span<const float> data);
+  void run();
+  HostTensor read(const std::string& name) const;
+
+  const MemoryPlan& plan() const { return plan_; }
+  const vk::Program& program() const { return *program_; }
+  uint64_t parameter_bytes() const { return parameter_bytes_; }
+  // Bytes this executor holds on the device: parameters, inputs, outputs and arenas.
+  uint64_t device_bytes() const;
+  // Per node: (op label, milliseconds) of the last run, when timing was enabled.
+  std::vector<std::pair<std::string, double>> timings() const { return program_->timings(); }
+  double flops() const { return flops_; }
+
+ private:
+  struct HostLink {  // where the host reads or writes a value
+    vk::Buffer staging;  // empty when the device memory is mapped
+  };
+  TensorRef ref(int value) const;
+  void upload_parameters();
+  void record();
+
+  Runtime& rt_;
+  const Graph& g_;
+  ExecutorOptions options_;
+  MemoryPlan plan_;
+  std::vector<vk::Buffer> own_;     // per value: its own allocation (inputs, params, outputs)
+  std::vector<vk::Buffer> arenas_;
+  std::map<int, HostLink> links_;   // inputs and outputs
+  std::unique_ptr<vk::Program> program_;
+  uint64_t parameter_bytes_ = 0;
+  double flops_ = 0;
+};
+
+}  // namespace diffcalib

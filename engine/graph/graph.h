@@ -1,0 +1,97 @@
+// The graph builder: tensor values and the ops that produce them. Models are
+// written against this API (see engine/ops/ops.h for the op functions); the
+// planner and executor turn a finished graph into one recorded command buffer.
+#pragma once
+#include <memory>
+#include <span>
+#include <string>
+#include <vector>
+
+#include "engine/graph/tensor.h"
+
+namespace diffcalib {
+
+class Graph;
+class Dispatcher;
+struct TensorRef;
+
+// One node's work: validates nothing (the op functions in engine/ops do that at
+// build time) and records its dispatches against resolved tensor locations.
+class Op {
+ public:
+  virtual ~Op() = default;
+  virtual std::string name() const = 0;
+  virtual void record(Dispatcher& d, std::span<const TensorRef> inputs, const TensorRef& output) const = 0;
+  // Floating-point operations of one execution (for benchmarks); 0 when not meaningful.
+  virtual double flops(std::span<const TensorRef> inputs, const TensorRef& output) const {
+    (void)inputs, (void)output;
+    return 0;
+  }
+};
+
+enum class ValueKind { input, param, intermediate, alias };
+
+struct ValueInfo {
+  std::string name;
+  Shape shape;
+  DType dtype = DType::f32;
+  ValueKind kind = ValueKind::intermediate;
+  int producer = -1;        // node index for intermediates
+  int alias_of = -1;        // for aliases (reshape): the value whose memory this is
+  bool output = false;      // kept after execution, readable by the host
+  std::vector<float> data;  // parameters: host values, converted to dtype on upload
+};
+
+struct Node {
+  std::unique_ptr<Op> op;
+  std::vector<int> inputs;
+  int output = -1;
+};
+
+// A handle to a value of a graph.
+class Value {
+ public:
+  Value() = default;
+  Value(Graph* g, int id) : g_(g), id_(id) {}
+  int id() const { return id_; }
+  Graph* graph() const { return g_; }
+  const Shape& shape() const;
+  DType dtype() const;
+  int64_t dim(int i) const;  // negative counts from the end
+  int rank() const { return static_cast<int>(shape().size()); }
+  explicit operator bool() const { return g_ != nullptr; }
+
+ private:
+  Graph* g_ = nullptr;
+  int id_ = -1;
+};
+
+class Graph {
+ public:
+  // The storage dtype of activations made by ops (f32, or f16 for the fast path).
+  explicit Graph(DType activations = DType::f32) : activation_dtype_(activations) {}
+
+  Value input(const std::string& name, const Shape& shape, DType dtype = DType::f32);
+  Value param(const std::string& name, const Shape& shape, std::vector<float> data, DType dtype);
+  Value param(const std::string& name, const HostTensor& t, DType dtype) { return param(name, t.shape, t.data, dtype); }
+  // Shares the memory of `v` with another shape of the same element count (no copy).
+  Value reshape(Value v, const Shape& shape);
+  Value add(std::unique_ptr<Op> op, std::vector<Value> inputs, const Shape& shape, DType dtype);
+  void mark_output(Value v, const std::string& name);
+
+  DType activation_dtype() const { return activation_dtype_; }
+  const std::vector<ValueInfo>& values() const { return values_; }
+  const std::vector<Node>& nodes() const { return nodes_; }
+  const ValueInfo& value(int id) const { return values_.at(id); }
+  ValueInfo& value(int id) { return values_.at(id); }
+  int find(const std::string& name) const;  // -1 when absent
+  // The value that owns the memory of `id` (follows aliases).
+  int storage_of(int id) const;
+
+ private:
+  DType activation_dtype_;
+  std::vector<ValueInfo> values_;
+  std::vector<Node> nodes_;
+};
+
+}  // namespace diffcalib

@@ -1,0 +1,137 @@
+// 2-D convolution: implicit GEMM in shaders/conv2d.comp (kernel size as
+// specialization constants: the 3x3 loops unroll), 1x1 stride-1 through the GEMM.
+#include <algorithm>
+
+#include "engine/ops/op_util.h"
+#include "engine/ops/ops.h"
+
+namespace diffcalib::ops {
+
+using namespace detail;
+
+namespace {
+
+int64_t out_size(int64_t in, int64_t k, int stride, int pad) { return (in + 2 * pad - k) / stride + 1; }
+
+class Conv2dNode : public Op {
+ public:
+  Conv2dNode(Conv2dParams p, bool bias, bool residual, float output_scale)
+      : p_(p), bias_(bias), residual_(residual), output_scale_(output_scale) {}
+  std::string name() const override { return "conv2d"; }
+  double flops(std::span<const TensorRef> in, const TensorRef& out) const override {
+    return 2.0 * static_cast<double>(out.numel()) * static_cast<double>(in[1].numel() / in[1].shape[0]);
+  }
+
+  void record(Dispatcher& d, std::span<const TensorRef> in, const TensorRef& out) const override {
+    const TensorRef &x = in[0], &w = in[1];
+    const TensorRef& bias = bias_ ? in[2] : in[0];
+    const TensorRef& res = residual_ ? in[bias_ ? 3 : 2] : in[0];
+    const int64_t B = x.shape[0], Ci = x.shape[1], H = x.shape[2], W = x.shape[3];
+    const int64_t Co = w.shape[0], KH = w.shape[2], KW = w.shape[3];
+    const int64_t OH = out.shape[2], OW = out.shape[3], npix = OH * OW;
+    const int64_t ksize = Ci * KH * KW;
+    const uint32_t wg_x = 8, wg_y = 8, tm = d.cpu_device() ? 8 : 4, tn = d.cpu_device() ? 8 : 4;
+
+    // Chunks: several samples per dispatch when they fit, else one sample split by output channels.
+    const uint64_t limit = d.max_binding_elements() - 64;
+    const uint64_t x_per = static_cast<uint64_t>(Ci * H * W), y_per = static_cast<uint64_t>(Co * npix);
+    check(x_per <= limit, "conv2d: one sample of the input ", x.shape, " exceeds the device's binding limit");
+    int64_t batch_chunk = static_cast<int64_t>(std::max<uint64_t>(1, limit / std::max(x_per, y_per)));
+    batch_chunk = std::min(batch_chunk, B);
+    int64_t co_chunk = Co;
+    if (y_per > limit || static_cast<uint64_t>(w.numel()) > limit) {
+      batch_chunk = 1;
+      co_chunk = static_cast<int64_t>(std::min(limit / static_cast<uint64_t>(npix), limit / static_cast<uint64_t>(ksize)));
+      check(co_chunk >= 1, "conv2d: one output channel exceeds the device's binding limit");
+    }
+    for (int64_t b0 = 0; b0 < B; b0 += batch_chunk) {
+      int64_t nb = std::min(batch_chunk, B - b0);
+      for (int64_t c0 = 0; c0 < Co; c0 += co_chunk) {
+        int64_t nc = std::min(co_chunk, Co - c0);
+        Window wx = d.window(x, static_cast<uint64_t>(b0) * x_per, static_cast<uint64_t>(nb) * x_per);
+        Window ww = d.window(w, static_cast<uint64_t>(c0 * ksize), static_cast<uint64_t>(nc * ksize));
+        Window wbias = bias_ ? d.window(bias, static_cast<uint64_t>(c0), static_cast<uint64_t>(nc)) : d.window(bias, 0, 1);
+        uint64_t yfirst = static_cast<uint64_t>(b0) * y_per + static_cast<uint64_t>(c0 * npix);
+        uint64_t ycount = static_cast<uint64_t>((nb - 1)) * y_per + static_cast<uint64_t>(nc * npix);
+        Window wy = d.window(out, yfirst, ycount);
+        Window wr = residual_ ? d.window(res, yfirst, ycount) : d.window(res, 0, 1);
+        struct {
+          int32_t Ci, H, Wd, Co, OH, OW;
+          int32_t sy, sx, py, px;
+          int32_t x_off, x_sb, w_off, bias_off, r_off, y_off, y_sb;
+          float div;
+        } push{i32(Ci), i32(H), i32(W), i32(nc), i32(OH), i32(OW), p_.stride_h, p_.stride_w, p_.pad_h, p_.pad_w,
+               i32(wx.shift), i32(x_per), i32(ww.shift), i32(wbias.shift), i32(wr.shift), i32(wy.shift),
+               i32(y_per), output_scale_};
+        std::array<uint32_t, 3> groups{ceil_div(npix, wg_x * tn), ceil_div(nc, wg_y * tm), static_cast<uint32_t>(nb)};
+        d.dispatch("conv2d",
+                   {wg_x, wg_y, tm, tn, static_cast<uint32_t>(KH), static_cast<uint32_t>(KW), bias_ ? 1u : 0u,
+                    residual_ ? 1u : 0u},
+                   {wx, ww, wbias, wr}, wy, push, groups, "conv2d");
+      }
+    }
+  }
+
+ private:
+  Conv2dParams p_;
+  bool bias_, residual_;
+  float output_scale_;
+};
+
+}  // namespace
+
+Value conv2d(Value x, Value weight, Value bias, const Conv2dParams& p, Value residual, float output_scale) {
+  Graph& g = graph_of("conv2d", {x, weight, bias, residual});
+  check(x.rank() == 4, "conv2d: input must be [B, C, H, W], got ", x.shape());
+  check(weight.rank() == 4, "conv2d: weight must be [Co, Ci, KH, KW], got ", weight.shape());
+  check(weight.dim(1) == x.dim(1), "conv2d: input ", x.shape(), " has ", x.dim(1), " channels, weight ",
+        weight.shape(), " expects ", weight.dim(1));
+  check(p.stride_h >= 1 && p.stride_w >= 1 && p.pad_h >= 0 && p.pad_w >= 0, "conv2d: invalid stride or padding");
+  if (bias) check(bias.rank() == 1 && bias.dim(0) == weight.dim(0), "conv2d: bias ", bias.shape(), " for weight ",
+                  weight.shape());
+  const int64_t OH = out_size(x.dim(2), weight.dim(2), p.stride_h, p.pad_h);
+  const int64_t OW = out_size(x.dim(3), weight.dim(3), p.stride_w, p.pad_w);
+  check(OH >= 1 && OW >= 1, "conv2d: kernel ", weight.shape(), " is larger than the padded input ", x.shape());
+  check(weight.dim(2) <= 7 && weight.dim(3) <= 7, "conv2d: kernels larger than 7x7 are not supported");
+  Shape out{x.dim(0), weight.dim(0), OH, OW};
+  if (residual) check(residual.shape() == out, "conv2d: residual ", residual.shape(), " does not match the output ", out);
+  if (weight.dim(2) == 1 && weight.dim(3) == 1 && p.stride_h == 1 && p.stride_w == 1 && p.pad_h == 0 && p.pad_w == 0)
+    return conv1x1_as_gemm(x, weight, bias, residual, output_scale);
+  std::vector<Value> inputs{x, weight};
+  if (bias) inputs.push_back(bias);
+  if (residual) inputs.push_back(residual);
+  return add_node<Conv2dNode>(g, inputs, out, p, static_cast<bool>(bias), static_cast<bool>(residual), output_scale);
+}
+
+namespace ref {
+
+HostTensor conv2d(const HostTensor& x, const HostTensor& w, const HostTensor* bias, const Conv2dParams& p,
+                  const HostTensor* residual, float output_scale) {
+  const int64_t B = x.shape[0], Ci = x.shape[1], H = x.shape[2], W = x.shape[3];
+  const int64_t Co = w.shape[0], KH = w.shape[2], KW = w.shape[3];
+  const int64_t OH = out_size(H, KH, p.stride_h, p.pad_h), OW = out_size(W, KW, p.stride_w, p.pad_w);
+  HostTensor y({B, Co, OH, OW});
+  for (int64_t b = 0; b < B; ++b)
+    for (int64_t co = 0; co < Co; ++co)
+      for (int64_t oy = 0; oy < OH; ++oy)
+        for (int64_t ox = 0; ox < OW; ++ox) {
+          double acc = bias ? bias->data[co] : 0.0;
+          for (int64_t ci = 0; ci < Ci; ++ci)
+            for (int64_t ky = 0; ky < KH; ++ky) {
+              int64_t iy = oy * p.stride_h - p.pad_h + ky;
+              if (iy < 0 || iy >= H) continue;
+              for (int64_t kx = 0; kx < KW; ++kx) {
+                int64_t ix = ox * p.stride_w - p.pad_w + kx;
+                if (ix < 0 || ix >= W) continue;
+                acc += double(w.data[((co * Ci + ci) * KH + ky) * KW + kx]) * x.data[((b * Ci + ci) * H + iy) * W + ix];
+              }
+            }
+          size_t o = static_cast<size_t>(((b * Co + co) * OH + oy) * OW + ox);
+          if (residual) acc += residual->data[o];
+          y.data[o] = static_cast<float>(acc / output_scale);
+        }
+  return y;
+}
+
+}  // namespace ref
+}  // namespace diffcalib::ops

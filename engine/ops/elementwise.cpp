@@ -1,0 +1,217 @@
+// Elementwise ops: binary with broadcasting (shaders/binary.comp), unary
+// (shaders/unary.comp) and GEGLU (shaders/geglu.comp).
+#include <algorithm>
+#include <cmath>
+
+#include "engine/ops/op_util.h"
+#include "engine/ops/ops.h"
+
+namespace diffcalib::ops {
+
+using namespace detail;
+
+namespace {
+
+const char* binary_name(BinaryOp op) { return op == BinaryOp::add ? "add" : op == BinaryOp::mul ? "mul" : "sub"; }
+const char* unary_name(UnaryOp op) { return op == UnaryOp::silu ? "silu" : op == UnaryOp::gelu ? "gelu" : "scale"; }
+
+Shape broadcast_shape(const char* op, const Shape& a, const Shape& b) {
+  size_t r = std::max(a.size(), b.size());
+  Shape out(r);
+  for (size_t i = 0; i < r; ++i) {
+    int64_t da = i < r - a.size() ? 1 : a[i - (r - a.size())];
+    int64_t db = i < r - b.size() ? 1 : b[i - (r - b.size())];
+    check(da == db || da == 1 || db == 1, op, ": shapes ", a, " and ", b, " do not broadcast");
+    out[i] = std::max(da, db);
+  }
+  return out;
+}
+
+// Element strides of `s` broadcast to `out` (0 where broadcast).
+std::vector<int64_t> broadcast_strides(const Shape& s, const Shape& out) {
+  size_t r = out.size(), off = r - s.size();
+  std::vector<int64_t> st(r, 0);
+  int64_t acc = 1;
+  for (size_t i = r; i-- > off;) {
+    int64_t d = s[i - off];
+    st[i] = d == 1 ? 0 : acc;
+    acc *= d;
+  }
+  return st;
+}
+
+// The output's dims merged where neither operand's broadcasting changes, padded to 4.
+struct Collapsed {
+  int64_t dims[4];
+  int64_t sa[4], sb[4];
+};
+
+Collapsed collapse(const Shape& out, std::vector<int64_t> sa, std::vector<int64_t> sb) {
+  std::vector<int64_t> d(out.begin(), out.end());
+  for (size_t i = d.size(); i-- > 1;) {
+    bool merge_inner = d[i - 1] == 1 || (sa[i - 1] == sa[i] * d[i] && sb[i - 1] == sb[i] * d[i]);
+    if (d[i] != 1 && !merge_inner) continue;
+    if (d[i] != 1) {  // the merged dimension steps like the inner one
+      d[i - 1] *= d[i];
+      sa[i - 1] = sa[i];
+      sb[i - 1] = sb[i];
+    }
+    d.erase(d.begin() + static_cast<long>(i));
+    sa.erase(sa.begin() + static_cast<long>(i));
+    sb.erase(sb.begin() + static_cast<long>(i));
+  }
+  check(d.size() <= 4, "binary op: broadcast pattern needs more than 4 dimensions");
+  Collapsed c{};
+  size_t pad = 4 - d.size();
+  for (size_t i = 0; i < 4; ++i) {
+    c.dims[i] = i < pad ? 1 : d[i - pad];
+    c.sa[i] = i < pad ? 0 : sa[i - pad];
+    c.sb[i] = i < pad ? 0 : sb[i - pad];
+  }
+  return c;
+}
+
+class BinaryNode : public Op {
+ public:
+  BinaryNode(BinaryOp op, float scale) : op_(op), scale_(scale) {}
+  std::string name() const override { return binary_name(op_); }
+  void record(Dispatcher& d, std::span<const TensorRef> in, const TensorRef& out) const override {
+    Collapsed c = collapse(out.shape, broadcast_strides(in[0].shape, out.shape),
+                           broadcast_strides(in[1].shape, out.shape));
+    // Split along the outermost dimension that is not 1 when a binding would be too large.
+    int k = 0;
+    while (k < 3 && c.dims[k] == 1) ++k;
+    uint64_t inner = 1;
+    for (int i = k + 1; i < 4; ++i) inner *= static_cast<uint64_t>(c.dims[i]);
+    uint64_t per = d.slices_per_binding(inner, name());
+    for_chunks(static_cast<uint64_t>(c.dims[k]), per, [&](uint64_t first, uint64_t count) {
+      auto span_of = [&](const TensorRef& t, const int64_t* st) {
+        uint64_t lo = first * st[k], hi = lo + (count - 1) * st[k] + 1;
+        for (int i = k + 1; i < 4; ++i) hi += static_cast<uint64_t>((c.dims[i] - 1) * st[i]);
+        return d.window(t, lo, hi - lo);
+      };
+      Window wa = span_of(in[0], c.sa), wb = span_of(in[1], c.sb);
+      Window wy = d.window(out, first * inner, count * inner);
+      int64_t dims[4] = {c.dims[0], c.dims[1], c.dims[2], c.dims[3]};
+      dims[k] = static_cast<int64_t>(count);
+      struct {
+        uint32_t n, d1, d2, d3, as0, as1, as2, as3, bs0, bs1, bs2, bs3, a_off, b_off, y_off;
+        float scale;
+      } push{u32(count * inner), u32(dims[1]), u32(dims[2]), u32(dims[3]), u32(c.sa[0]), u32(c.sa[1]),
+             u32(c.sa[2]), u32(c.sa[3]), u32(c.sb[0]), u32(c.sb[1]), u32(c.sb[2]), u32(c.sb[3]), wa.shift,
+             wb.shift, wy.shift, scale_};
+      d.dispatch("binary", {static_cast<uint32_t>(op_)}, {wa, wb}, wy, push, d.groups_1d(count * inner, 64), name());
+    });
+  }
+
+ private:
+  BinaryOp op_;
+  float scale_;
+};
+
+class UnaryNode : public Op {
+ public:
+  UnaryNode(UnaryOp op, float scale) : op_(op), scale_(scale) {}
+  std::string name() const override { return unary_name(op_); }
+  void record(Dispatcher& d, std::span<const TensorRef> in, const TensorRef& out) const override {
+    uint64_t per = d.slices_per_binding(1, name());
+    for_chunks(static_cast<uint64_t>(out.numel()), per, [&](uint64_t first, uint64_t count) {
+      Window wx = d.window(in[0], first, count), wy = d.window(out, first, count);
+      struct {
+        uint32_t n, x_off, y_off;
+        float scale;
+      } push{u32(count), wx.shift, wy.shift, scale_};
+      d.dispatch("unary", {static_cast<uint32_t>(op_)}, {wx}, wy, push, d.groups_1d(count, 64), name());
+    });
+  }
+
+ private:
+  UnaryOp op_;
+  float scale_;
+};
+
+class GegluNode : public Op {
+ public:
+  std::string name() const override { return "geglu"; }
+  void record(Dispatcher& d, std::span<const TensorRef> in, const TensorRef& out) const override {
+    const uint64_t dim = static_cast<uint64_t>(out.shape.back());
+    uint64_t rows = static_cast<uint64_t>(out.numel()) / dim;
+    uint64_t per = d.slices_per_binding(2 * dim, name());
+    for_chunks(rows, per, [&](uint64_t first, uint64_t count) {
+      Window wx = d.window(in[0], first * 2 * dim, count * 2 * dim), wy = d.window(out, first * dim, count * dim);
+      struct {
+        uint32_t n, d, x_off, y_off;
+      } push{u32(count * dim), u32(dim), wx.shift, wy.shift};
+      d.dispatch("geglu", {}, {wx}, wy, push, d.groups_1d(count * dim, 64), name());
+    });
+  }
+};
+
+}  // namespace
+
+Value binary(BinaryOp op, Value a, Value b, float scale) {
+  Graph& g = graph_of(binary_name(op), {a, b});
+  Shape out = broadcast_shape(binary_name(op), a.shape(), b.shape());
+  return add_node<BinaryNode>(g, {a, b}, out, op, scale);
+}
+
+Value unary(UnaryOp op, Value x, float scale) {
+  Graph& g = graph_of(unary_name(op), {x});
+  return add_node<UnaryNode>(g, {x}, x.shape(), op, scale);
+}
+
+Value geglu(Value x) {
+  Graph& g = graph_of("geglu", {x});
+  check(x.dim(-1) % 2 == 0, "geglu: last dimension of ", x.shape(), " is odd");
+  Shape out = x.shape();
+  out.back() /= 2;
+  return add_node<GegluNode>(g, {x}, out);
+}
+
+namespace ref {
+
+HostTensor binary(BinaryOp op, const HostTensor& a, const HostTensor& b, float scale) {
+  Shape out = broadcast_shape("ref::binary", a.shape, b.shape);
+  auto sa = broadcast_strides(a.shape, out), sb = broadcast_strides(b.shape, out);
+  HostTensor y(out);
+  for (int64_t i = 0; i < y.numel(); ++i) {
+    int64_t r = i, ia = 0, ib = 0;
+    for (size_t k = out.size(); k-- > 0;) {
+      int64_t idx = r % out[k];
+      r /= out[k];
+      ia += idx * sa[k];
+      ib += idx * sb[k];
+    }
+    double x = a.data[ia], z = b.data[ib];
+    double v = op == BinaryOp::add ? x + z : op == BinaryOp::mul ? x * z : x - z;
+    y.data[i] = static_cast<float>(v * scale);
+  }
+  return y;
+}
+
+static double gelu_exact(double x) { return 0.5 * x * (1.0 + std::erf(x / std::sqrt(2.0))); }
+
+HostTensor unary(UnaryOp op, const HostTensor& x, float scale) {
+  HostTensor y(x.shape);
+  for (int64_t i = 0; i < x.numel(); ++i) {
+    double v = x.data[i];
+    y.data[i] = static_cast<float>(op == UnaryOp::silu   ? v / (1.0 + std::exp(-v))
+                                   : op == UnaryOp::gelu ? gelu_exact(v)
+                                                         : v * scale);
+  }
+  return y;
+}
+
+HostTensor geglu(const HostTensor& x) {
+  Shape s = x.shape;
+  int64_t d = s.back() / 2;
+  s.back() = d;
+  HostTensor y(s);
+  for (int64_t r = 0; r < y.numel() / d; ++r)
+    for (int64_t c = 0; c < d; ++c)
+      y.data[r * d + c] = static_cast<float>(double(x.data[r * 2 * d + c]) * gelu_exact(x.data[r * 2 * d + d + c]));
+  return y;
+}
+
+}  // namespace ref
+}  // namespace diffcalib::ops

@@ -1,0 +1,257 @@
+// Matrix products through shaders/gemm.comp: linear layers (also over the channels
+// of NCHW tensors), batched matmul. Fused epilogue: bias, residual, scale.
+#include <algorithm>
+
+#include "engine/ops/op_util.h"
+#include "engine/ops/ops.h"
+
+namespace diffcalib::ops {
+
+using namespace detail;
+
+namespace {
+
+// Strides in elements of one operand: batch, then its two matrix axes.
+struct Strides {
+  int64_t b = 0, r = 0, c = 0;
+};
+
+struct GemmSpec {
+  int64_t batch = 1, M = 0, N = 0, K = 0;
+  Strides a, bm, c;  // a(m, k), bm(k, n), c(m, n)
+  int bias = 0;      // 0 none, 1 per n, 2 per m
+  bool residual = false;
+  float alpha = 1.0f;
+  float div = 1.0f;  // the result is divided by this (diffusers' output_scale_factor)
+};
+
+struct Tiles {
+  uint32_t wg_x, wg_y, tm, tn;
+};
+
+Tiles gemm_tiles(const Dispatcher& d) {
+  // CPU devices: 8x8 register blocks (see PERF-NOTES.md); GPUs: smaller blocks, more threads.
+  return d.cpu_device() ? Tiles{8, 8, 8, 8} : Tiles{16, 16, 4, 4};
+}
+
+// Elements spanned by rows [r0, r0 + rows) of a strided operand within one batch.
+uint64_t extent(const Strides& s, int64_t rows, int64_t cols) {
+  return static_cast<uint64_t>((rows - 1) * s.r + (cols - 1) * s.c + 1);
+}
+
+class GemmNode : public Op {
+ public:
+  GemmNode(std::string name, GemmSpec s) : name_(std::move(name)), s_(s) {}
+  std::string name() const override { return name_; }
+  double flops(std::span<const TensorRef>, const TensorRef&) const override {
+    return 2.0 * static_cast<double>(s_.batch * s_.M * s_.N * s_.K);
+  }
+
+  void record(Dispatcher& d, std::span<const TensorRef> in, const TensorRef& out) const override {
+    const GemmSpec& s = s_;
+    const TensorRef& A = in[0];
+    const TensorRef& B = in[1];
+    const TensorRef& bias = s.bias ? in[2] : in[0];
+    const TensorRef& res = s.residual ? in[s.bias ? 3 : 2] : in[0];
+    Tiles t = gemm_tiles(d);
+
+    // Work in chunks of (batches, rows of M) whose bindings fit the device. Rows can
+    // be split only when A's and C's rows are their outer axis.
+    const uint64_t limit = d.max_binding_elements() - 64;
+    auto batch_extent = [&](const Strides& st, int64_t rows, int64_t cols, int64_t nb) {
+      return static_cast<uint64_t>((nb - 1) * st.b) + extent(st, rows, cols);
+    };
+    int64_t batch_chunk = s.batch, row_chunk = s.M;
+    auto fits = [&](int64_t nb, int64_t rows) {
+      return batch_extent(s.a, rows, s.K, nb) <= limit && batch_extent(s.c, rows, s.N, nb) <= limit &&
+             (s.bm.b == 0 ? extent(s.bm, s.K, s.N) : batch_extent(s.bm, s.K, s.N, nb)) <= limit;
+    };
+    while (batch_chunk > 1 && !fits(batch_chunk, s.M)) batch_chunk = (batch_chunk + 1) / 2;
+    if (!fits(batch_chunk, s.M)) {
+      check(s.a.r >= s.a.c * s.K && s.c.r >= s.c.c * s.N, name_, ": operands of ", s.M, "x", s.K, " by ", s.K,
+            "x", s.N, " exceed the device's binding limit and cannot be split");
+      while (row_chunk > 1 && !fits(1, row_chunk)) row_chunk = (row_chunk + 1) / 2;
+      check(fits(1, row_chunk), name_, ": one row exceeds the device's binding limit");
+    }
+
+    for (int64_t b0 = 0; b0 < s.batch; b0 += batch_chunk) {
+      int64_t nb = std::min(batch_chunk, s.batch - b0);
+      for (int64_t m0 = 0; m0 < s.M; m0 += row_chunk) {
+        int64_t rows = std::min(row_chunk, s.M - m0);
+        Window wa = d.window(A, b0 * s.a.b + m0 * s.a.r, batch_extent(s.a, rows, s.K, nb));
+        Window wb = s.bm.b == 0 ? d.window(B, 0, extent(s.bm, s.K, s.N))
+                                : d.window(B, b0 * s.bm.b, batch_extent(s.bm, s.K, s.N, nb));
+        Window wc = d.window(out, b0 * s.c.b + m0 * s.c.r, batch_extent(s.c, rows, s.N, nb));
+        Window wbias = s.bias == 2 ? d.window(bias, m0, rows) : s.bias == 1 ? d.whole(bias) : d.window(bias, 0, 1);
+        Window wr = s.residual ? d.window(res, b0 * s.c.b + m0 * s.c.r, batch_extent(s.c, rows, s.N, nb))
+                               : d.window(res, 0, 1);
+        struct {
+          int32_t M, N, K;
+          int32_t a_off, a_sb, a_sm, a_sk;
+          int32_t b_off, b_sb, b_sk, b_sn;
+          int32_t c_off, c_sb, c_sm, c_sn;
+          int32_t bias_off, r_off;
+          float alpha, div;
+        } push{i32(rows), i32(s.N), i32(s.K), i32(wa.shift), i32(s.a.b), i32(s.a.r), i32(s.a.c),
+               i32(wb.shift), i32(s.bm.b), i32(s.bm.r), i32(s.bm.c), i32(wc.shift), i32(s.c.b), i32(s.c.r),
+               i32(s.c.c), i32(wbias.shift), i32(wr.shift), s.alpha, s.div};
+        std::array<uint32_t, 3> groups{ceil_div(s.N, t.wg_x * t.tn), ceil_div(rows, t.wg_y * t.tm),
+                                       static_cast<uint32_t>(nb)};
+        d.dispatch("gemm", {t.wg_x, t.wg_y, t.tm, t.tn, static_cast<uint32_t>(s.bias), s.residual ? 1u : 0u},
+                   {wa, wb, wbias, wr}, wc, push, groups, name_);
+      }
+    }
+  }
+
+ private:
+  std::string name_;
+  GemmSpec s_;
+};
+
+Value make_gemm(const char* name, const GemmSpec& s, Value a, Value b, Value bias, Value residual, const Shape& out) {
+  Graph& g = graph_of(name, {a, b, bias, residual});
+  std::vector<Value> inputs{a, b};
+  if (bias) inputs.push_back(bias);
+  if (residual) {
+    check(residual.shape() == out, name, ": residual ", residual.shape(), " does not match the output ", out);
+    inputs.push_back(residual);
+  }
+  return add_node<GemmNode>(g, inputs, out, name, s);
+}
+
+void check_weight(const char* name, Value w, Value bias, int64_t K) {
+  check(w.rank() == 2, name, ": weight must be [N, K], got ", w.shape());
+  check(w.dim(1) == K, name, ": input has ", K, " features but weight is ", w.shape());
+  if (bias) check(bias.rank() == 1 && bias.dim(0) == w.dim(0), name, ": bias ", bias.shape(), " for weight ", w.shape());
+}
+
+}  // namespace
+
+namespace detail {
+// A 1x1, stride-1, unpadded convolution is a GEMM per sample: W [Co, Ci] x X [Ci, HW].
+Value conv1x1_as_gemm(Value x, Value weight, Value bias, Value residual, float output_scale) {
+  const int64_t B = x.dim(0), Ci = x.dim(1), HW = x.dim(2) * x.dim(3), Co = weight.dim(0);
+  GemmSpec s;
+  s.batch = B, s.M = Co, s.N = HW, s.K = Ci;
+  s.a = {0, Ci, 1};
+  s.bm = {Ci * HW, HW, 1};
+  s.c = {Co * HW, HW, 1};
+  s.bias = bias ? 2 : 0;
+  s.residual = static_cast<bool>(residual);
+  s.div = output_scale;
+  Value w2 = weight.graph()->reshape(weight, {Co, Ci});
+  return make_gemm("conv2d_1x1", s, w2, x, bias, residual, {B, Co, x.dim(2), x.dim(3)});
+}
+}  // namespace detail
+
+Value linear(Value x, Value weight, Value bias, Value residual) {
+  check(x.rank() >= 1, "linear: input has no dimensions");
+  const int64_t K = x.dim(-1);
+  check_weight("linear", weight, bias, K);
+  const int64_t N = weight.dim(0), M = numel(x.shape()) / K;
+  GemmSpec s;
+  s.M = M, s.N = N, s.K = K;
+  s.a = {0, K, 1};
+  s.bm = {0, 1, K};  // W[n][k] read as (k, n)
+  s.c = {0, N, 1};
+  s.bias = bias ? 1 : 0;
+  s.residual = static_cast<bool>(residual);
+  Shape out = x.shape();
+  out.back() = N;
+  return make_gemm("linear", s, x, weight, bias, residual, out);
+}
+
+Value linear_from_channels(Value x, Value weight, Value bias) {
+  check(x.rank() == 4, "linear_from_channels: input must be [B, C, H, W], got ", x.shape());
+  const int64_t B = x.dim(0), K = x.dim(1), HW = x.dim(2) * x.dim(3);
+  check_weight("linear_from_channels", weight, bias, K);
+  const int64_t N = weight.dim(0);
+  GemmSpec s;
+  s.batch = B, s.M = HW, s.N = N, s.K = K;
+  s.a = {K * HW, 1, HW};  // token m, channel k of NCHW
+  s.bm = {0, 1, K};
+  s.c = {HW * N, N, 1};
+  s.bias = bias ? 1 : 0;
+  return make_gemm("linear_from_channels", s, x, weight, bias, {}, {B, HW, N});
+}
+
+Value linear_to_channels(Value x, Value weight, Value bias, Value residual, int64_t height, int64_t width) {
+  check(x.rank() == 3 && x.dim(1) == height * width, "linear_to_channels: input ", x.shape(), " is not [B, ",
+        height, "*", width, ", K]");
+  const int64_t B = x.dim(0), HW = x.dim(1), K = x.dim(2);
+  check_weight("linear_to_channels", weight, bias, K);
+  const int64_t N = weight.dim(0);
+  GemmSpec s;
+  s.batch = B, s.M = HW, s.N = N, s.K = K;
+  s.a = {HW * K, K, 1};
+  s.bm = {0, 1, K};
+  s.c = {N * HW, 1, HW};  // token m, channel n of NCHW
+  s.bias = bias ? 1 : 0;
+  s.residual = static_cast<bool>(residual);
+  return make_gemm("linear_to_channels", s, x, weight, bias, residual, {B, N, height, width});
+}
+
+Value matmul(Value a, Value b, float alpha) {
+  check(a.rank() == 3 && b.rank() == 3 && a.dim(0) == b.dim(0) && a.dim(2) == b.dim(1),
+        "matmul: shapes ", a.shape(), " and ", b.shape(), " are not [B, M, K] and [B, K, N]");
+  const int64_t B = a.dim(0), M = a.dim(1), K = a.dim(2), N = b.dim(2);
+  GemmSpec s;
+  s.batch = B, s.M = M, s.N = N, s.K = K;
+  s.a = {M * K, K, 1};
+  s.bm = {K * N, N, 1};
+  s.c = {M * N, N, 1};
+  s.alpha = alpha;
+  return make_gemm("matmul", s, a, b, {}, {}, {B, M, N});
+}
+
+namespace ref {
+
+HostTensor linear(const HostTensor& x, const HostTensor& w, const HostTensor* bias, const HostTensor* residual) {
+  const int64_t K = x.shape.back(), N = w.shape[0], M = x.numel() / K;
+  Shape s = x.shape;
+  s.back() = N;
+  HostTensor y(s);
+  for (int64_t m = 0; m < M; ++m)
+    for (int64_t n = 0; n < N; ++n) {
+      double acc = 0;
+      for (int64_t k = 0; k < K; ++k) acc += double(x.data[m * K + k]) * w.data[n * K + k];
+      if (bias) acc += bias->data[n];
+      if (residual) acc += residual->data[m * N + n];
+      y.data[m * N + n] = static_cast<float>(acc);
+    }
+  return y;
+}
+
+HostTensor matmul(const HostTensor& a, const HostTensor& b, float alpha) {
+  const int64_t B = a.shape[0], M = a.shape[1], K = a.shape[2], N = b.shape[2];
+  HostTensor y({B, M, N});
+  for (int64_t bi = 0; bi < B; ++bi)
+    for (int64_t m = 0; m < M; ++m)
+      for (int64_t n = 0; n < N; ++n) {
+        double acc = 0;
+        for (int64_t k = 0; k < K; ++k) acc += double(a.data[(bi * M + m) * K + k]) * b.data[(bi * K + k) * N + n];
+        y.data[(bi * M + m) * N + n] = static_cast<float>(acc * alpha);
+      }
+  return y;
+}
+
+HostTensor channels_to_tokens(const HostTensor& x) {
+  const int64_t B = x.shape[0], C = x.shape[1], HW = x.shape[2] * x.shape[3];
+  HostTensor y({B, HW, C});
+  for (int64_t b = 0; b < B; ++b)
+    for (int64_t c = 0; c < C; ++c)
+      for (int64_t p = 0; p < HW; ++p) y.data[(b * HW + p) * C + c] = x.data[(b * C + c) * HW + p];
+  return y;
+}
+
+HostTensor tokens_to_channels(const HostTensor& x, int64_t h, int64_t w) {
+  const int64_t B = x.shape[0], HW = x.shape[1], C = x.shape[2];
+  HostTensor y({B, C, h, w});
+  for (int64_t b = 0; b < B; ++b)
+    for (int64_t c = 0; c < C; ++c)
+      for (int64_t p = 0; p < HW; ++p) y.data[(b * C + c) * HW + p] = x.data[(b * HW + p) * C + c];
+  return y;
+}
+
+}  // namespace ref
+}  // namespace diffcalib::ops

@@ -1,0 +1,127 @@
+// Normalisations: GroupNorm (+ fused SiLU) in shaders/group_norm.comp and
+// LayerNorm in shaders/layer_norm.comp. Statistics are fp32 in both.
+#include <cmath>
+
+#include "engine/ops/op_util.h"
+#include "engine/ops/ops.h"
+
+namespace diffcalib::ops {
+
+using namespace detail;
+
+namespace {
+
+class GroupNormNode : public Op {
+ public:
+  GroupNormNode(int groups, float eps, bool silu) : groups_(groups), eps_(eps), silu_(silu) {}
+  std::string name() const override { return silu_ ? "group_norm_silu" : "group_norm"; }
+  void record(Dispatcher& d, std::span<const TensorRef> in, const TensorRef& out) const override {
+    const int64_t B = out.shape[0], C = out.shape[1], HW = out.numel() / (B * C);
+    // (sample, group) slices are contiguous; split between slices when a binding would be too large.
+    const uint64_t slice = static_cast<uint64_t>(C / groups_ * HW), slices = static_cast<uint64_t>(B * groups_);
+    for_chunks(slices, d.slices_per_binding(slice, name()), [&](uint64_t first, uint64_t n) {
+      Window wx = d.window(in[0], first * slice, n * slice);
+      Window wy = d.window(out, first * slice, n * slice);
+      Window wg = d.whole(in[1]), wb = d.whole(in[2]);
+      struct {
+        uint32_t C, HW, G, x_off, y_off, g_off, b_off, slice0, slices;
+        float eps;
+      } push{u32(C), u32(HW), u32(groups_), wx.shift, wy.shift, wg.shift, wb.shift, u32(first), u32(n), eps_};
+      check(n <= d.limits().max_workgroup_count[0], name(), ": too many (sample, group) slices");
+      d.dispatch("group_norm", {silu_ ? 1u : 0u}, {wx, wg, wb}, wy, push, {u32(n), 1, 1}, name());
+    });
+  }
+
+ private:
+  int groups_;
+  float eps_;
+  bool silu_;
+};
+
+class LayerNormNode : public Op {
+ public:
+  explicit LayerNormNode(float eps) : eps_(eps) {}
+  std::string name() const override { return "layer_norm"; }
+  void record(Dispatcher& d, std::span<const TensorRef> in, const TensorRef& out) const override {
+    const uint64_t C = static_cast<uint64_t>(out.shape.back()), rows = static_cast<uint64_t>(out.numel()) / C;
+    for_chunks(rows, d.slices_per_binding(C, name()), [&](uint64_t first, uint64_t n) {
+      Window wx = d.window(in[0], first * C, n * C), wy = d.window(out, first * C, n * C);
+      Window wg = d.whole(in[1]), wb = d.whole(in[2]);
+      struct {
+        uint32_t rows, C, x_off, y_off, g_off, b_off;
+        float eps;
+      } push{u32(n), u32(C), wx.shift, wy.shift, wg.shift, wb.shift, eps_};
+      d.dispatch("layer_norm", {}, {wx, wg, wb}, wy, push, d.groups_1d(n, 64), name());
+    });
+  }
+
+ private:
+  float eps_;
+};
+
+void check_affine(const char* op, Value p, int64_t C, const char* what) {
+  check(p.rank() == 1 && p.dim(0) == C, op, ": ", what, " ", p.shape(), " does not match ", C, " channels");
+}
+
+}  // namespace
+
+Value group_norm(Value x, int groups, Value gamma, Value beta, float eps, bool then_silu) {
+  Graph& g = graph_of("group_norm", {x, gamma, beta});
+  check(x.rank() >= 2, "group_norm: input ", x.shape(), " has no channel dimension");
+  check(groups >= 1 && x.dim(1) % groups == 0, "group_norm: ", x.dim(1), " channels of ", x.shape(),
+        " do not split into ", groups, " groups");
+  check_affine("group_norm", gamma, x.dim(1), "weight");
+  check_affine("group_norm", beta, x.dim(1), "bias");
+  return add_node<GroupNormNode>(g, {x, gamma, beta}, x.shape(), groups, eps, then_silu);
+}
+
+Value layer_norm(Value x, Value gamma, Value beta, float eps) {
+  Graph& g = graph_of("layer_norm", {x, gamma, beta});
+  check_affine("layer_norm", gamma, x.dim(-1), "weight");
+  check_affine("layer_norm", beta, x.dim(-1), "bias");
+  return add_node<LayerNormNode>(g, {x, gamma, beta}, x.shape(), eps);
+}
+
+namespace ref {
+
+HostTensor group_norm(const HostTensor& x, int groups, const HostTensor& gamma, const HostTensor& beta, float eps,
+                      bool then_silu) {
+  const int64_t B = x.shape[0], C = x.shape[1], HW = x.numel() / (B * C), cpg = C / groups;
+  HostTensor y(x.shape);
+  for (int64_t b = 0; b < B; ++b)
+    for (int64_t g = 0; g < groups; ++g) {
+      const int64_t base = (b * C + g * cpg) * HW, n = cpg * HW;
+      double mean = 0, var = 0;
+      for (int64_t i = 0; i < n; ++i) mean += x.data[base + i];
+      mean /= static_cast<double>(n);
+      for (int64_t i = 0; i < n; ++i) var += (x.data[base + i] - mean) * (x.data[base + i] - mean);
+      var /= static_cast<double>(n);
+      double rstd = 1.0 / std::sqrt(var + eps);
+      for (int64_t i = 0; i < n; ++i) {
+        int64_t c = g * cpg + i / HW;
+        double v = (x.data[base + i] - mean) * rstd * gamma.data[c] + beta.data[c];
+        if (then_silu) v = v / (1.0 + std::exp(-v));
+        y.data[base + i] = static_cast<float>(v);
+      }
+    }
+  return y;
+}
+
+HostTensor layer_norm(const HostTensor& x, const HostTensor& gamma, const HostTensor& beta, float eps) {
+  const int64_t C = x.shape.back(), rows = x.numel() / C;
+  HostTensor y(x.shape);
+  for (int64_t r = 0; r < rows; ++r) {
+    double mean = 0, var = 0;
+    for (int64_t c = 0; c < C; ++c) mean += x.data[r * C + c];
+    mean /= static_cast<double>(C);
+    for (int64_t c = 0; c < C; ++c) var += (x.data[r * C + c] - mean) * (x.data[r * C + c] - mean);
+    var /= static_cast<double>(C);
+    double rstd = 1.0 / std::sqrt(var + eps);
+    for (int64_t c = 0; c < C; ++c)
+      y.data[r * C + c] = static_cast<float>((x.data[r * C + c] - mean) * rstd * gamma.data[c] + beta.data[c]);
+  }
+  return y;
+}
+
+}  // namespace ref
+}  // namespace diffcalib::ops

@@ -1,0 +1,41 @@
+// Helpers shared by the op files (not part of the public op API).
+#pragma once
+#include <memory>
+#include <span>
+#include <string>
+#include <utility>
+
+#include "engine/error.h"
+#include "engine/graph/dispatcher.h"
+#include "engine/graph/graph.h"
+
+namespace diffcalib::ops::detail {
+
+inline Graph& graph_of(const char* op, std::initializer_list<Value> vs) {
+  Graph* g = nullptr;
+  for (const Value& v : vs) {
+    if (!v) continue;
+    check(g == nullptr || v.graph() == g, op, ": inputs come from different graphs");
+    g = v.graph();
+  }
+  check(g != nullptr, op, ": no inputs");
+  return *g;
+}
+
+template <typename O, typename... Args>
+Value add_node(Graph& g, std::vector<Value> inputs, const Shape& out, Args&&... args) {
+  return g.add(std::make_unique<O>(std::forward<Args>(args)...), std::move(inputs), out, g.activation_dtype());
+}
+
+inline int32_t i32(int64_t v) { return static_cast<int32_t>(v); }
+inline uint32_t u32(int64_t v) { return static_cast<uint32_t>(v); }
+
+// Runs `body(first, count)` over [0, total) in chunks of at most `per_chunk` items.
+template <typename F>
+void for_chunks(uint64_t total, uint64_t per_chunk, F&& body) {
+  for (uint64_t first = 0; first < total; first += per_chunk) body(first, std::min(per_chunk, total - first));
+}
+
+Value conv1x1_as_gemm(Value x, Value weight, Value bias, Value residual, float output_scale);
+
+}  // namespace diffcalib::ops::detail

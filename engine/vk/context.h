@@ -1,0 +1,111 @@
+// Vulkan instance, physical-device choice, logical device and compute queue.
+// Everything else in engine/vk builds on one Context.
+#pragma once
+#include <vulkan/vulkan.h>
+
+#include <cstdint>
+#include <functional>
+#include <memory>
+#include <mutex>
+#include <string>
+#include <vector>
+
+namespace diffcalib::vk {
+
+// Throws diffcalib::Error naming the call when a Vulkan result is an error.
+void check_vk(VkResult result, const char* what);
+
+struct DeviceInfo {
+  uint32_t index = 0;
+  std::string name;
+  VkPhysicalDeviceType type = VK_PHYSICAL_DEVICE_TYPE_OTHER;
+  uint32_t api_version = 0;
+  uint64_t device_local_bytes = 0;
+};
+
+struct ContextOptions {
+  // Index or case-insensitive name substring; empty means DIFFCALIB_DEVICE, then
+  // the best device (discrete > integrated > virtual > CPU).
+  std::string device;
+  // Enables VK_LAYER_KHRONOS_validation with synchronization validation; messages
+  // are collected (see Context::validation_messages). DIFFCALIB_VALIDATION=1 also enables it.
+  bool validation = false;
+  // Overrides the per-binding element limit (tests use it to exercise split dispatches).
+  uint64_t max_binding_elements = 0;
+  // Where pipelines are cached; empty: $DIFFCALIB_CACHE_DIR, $XDG_CACHE_HOME/diffcalib, ~/.cache/diffcalib.
+  // "-" disables the on-disk cache.
+  std::string cache_dir;
+};
+
+struct DeviceLimits {
+  uint64_t max_storage_buffer_range = 0;
+  uint64_t max_texel_buffer_elements = 0;  // per binding, possibly lowered by options
+  uint64_t min_texel_offset_alignment = 16;
+  uint64_t max_allocation_size = 0;
+  uint32_t max_workgroup_count[3] = {};
+  uint32_t max_shared_memory = 0;
+  uint32_t subgroup_size = 1;
+  uint32_t max_push_constants = 128;
+  float timestamp_period_ns = 1.0f;
+  bool timestamps = false;
+  bool float16_arithmetic = false;
+  bool storage16 = false;
+  bool r16f_texel_read = false;
+  bool r16f_texel_write = false;
+};
+
+class Context {
+ public:
+  explicit Context(const ContextOptions& options = {});
+  ~Context();
+  Context(const Context&) = delete;
+  Context& operator=(const Context&) = delete;
+
+  static std::vector<DeviceInfo> list_devices();
+
+  VkInstance instance() const { return instance_; }
+  VkPhysicalDevice physical_device() const { return physical_; }
+  VkDevice device() const { return device_; }
+  VkQueue queue() const { return queue_; }
+  uint32_t queue_family() const { return queue_family_; }
+  const DeviceInfo& info() const { return info_; }
+  const DeviceLimits& limits() const { return limits_; }
+  const VkPhysicalDeviceMemoryProperties& memory_properties() const { return memory_props_; }
+  bool is_cpu() const { return info_.type == VK_PHYSICAL_DEVICE_TYPE_CPU; }
+  const std::string& cache_dir() const { return cache_dir_; }
+  const uint8_t* pipeline_cache_uuid() const { return cache_uuid_; }
+
+  // Submits one command buffer and waits for it. Thread-safe (queue access is serialised).
+  void submit_and_wait(VkCommandBuffer cb);
+
+  // Validation messages (warnings and errors) seen since the last call; clears them.
+  std::vector<std::string> take_validation_messages();
+  bool validation_enabled() const { return messenger_ != VK_NULL_HANDLE; }
+
+ private:
+  void create_instance(bool validation);
+  void pick_device(const std::string& selector);
+  void create_device();
+  void release();
+
+  VkInstance instance_ = VK_NULL_HANDLE;
+  VkDebugUtilsMessengerEXT messenger_ = VK_NULL_HANDLE;
+  VkPhysicalDevice physical_ = VK_NULL_HANDLE;
+  VkDevice device_ = VK_NULL_HANDLE;
+  VkQueue queue_ = VK_NULL_HANDLE;
+  VkFence fence_ = VK_NULL_HANDLE;
+  uint32_t queue_family_ = 0;
+  DeviceInfo info_;
+  DeviceLimits limits_;
+  VkPhysicalDeviceMemoryProperties memory_props_{};
+  uint8_t cache_uuid_[VK_UUID_SIZE] = {};
+  std::string cache_dir_;
+  std::mutex queue_mutex_;
+  std::mutex messages_mutex_;
+  std::vector<std::string> messages_;
+  friend VKAPI_ATTR VkBool32 VKAPI_CALL on_validation_message(
+      VkDebugUtilsMessageSeverityFlagBitsEXT, VkDebugUtilsMessageTypeFlagsEXT,
+      const VkDebugUtilsMessengerCallbackDataEXT*, void*);
+};
+
+}  // namespace diffcalib::vk

@@ -1,0 +1,179 @@
+#include "engine/vk/pipeline.h"
+
+#include <unistd.h>
+
+#include <cstdio>
+#include <cstring>
+#include <filesystem>
+#include <fstream>
+#include <iterator>
+
+#include "engine/error.h"
+#include "engine/vk/context.h"
+#include "engine/vk/shader_registry.h"
+
+namespace diffcalib::vk {
+
+namespace {
+
+struct CacheHeader {  // the header every VkPipelineCache blob starts with
+  uint32_t length, version, vendor, device;
+  uint8_t uuid[VK_UUID_SIZE];
+};
+
+}  // namespace
+
+PipelineCache::PipelineCache(Context& ctx) : ctx_(ctx) {
+  std::vector<char> blob;
+  if (!ctx_.cache_dir().empty()) {
+    std::ifstream f(cache_path(), std::ios::binary);
+    if (f) blob.assign(std::istreambuf_iterator<char>(f), {});
+  }
+  // Only hand the driver a blob made by this very device and driver build.
+  if (blob.size() >= sizeof(CacheHeader)) {
+    CacheHeader h;
+    std::memcpy(&h, blob.data(), sizeof h);
+    VkPhysicalDeviceProperties p;
+    vkGetPhysicalDeviceProperties(ctx_.physical_device(), &p);
+    bool ok = h.length >= sizeof h && h.version == VK_PIPELINE_CACHE_HEADER_VERSION_ONE &&
+              h.vendor == p.vendorID && h.device == p.deviceID &&
+              std::memcmp(h.uuid, p.pipelineCacheUUID, VK_UUID_SIZE) == 0;
+    if (!ok) blob.clear();
+  } else {
+    blob.clear();
+  }
+  VkPipelineCacheCreateInfo ci{VK_STRUCTURE_TYPE_PIPELINE_CACHE_CREATE_INFO};
+  ci.initialDataSize = blob.size();
+  ci.pInitialData = blob.empty() ? nullptr : blob.data();
+  if (vkCreatePipelineCache(ctx_.device(), &ci, nullptr, &cache_) != VK_SUCCESS) {
+    ci.initialDataSize = 0;
+    ci.pInitialData = nullptr;
+    check_vk(vkCreatePipelineCache(ctx_.device(), &ci, nullptr, &cache_), "vkCreatePipelineCache");
+  }
+}
+
+PipelineCache::~PipelineCache() {
+  try {
+    save();
+  } catch (...) {
+    // A cache that cannot be written only costs time on the next start.
+  }
+  VkDevice d = ctx_.device();
+  for (auto& [key, p] : pipelines_) vkDestroyPipeline(d, p->pipeline, nullptr);
+  for (auto m : modules_) vkDestroyShaderModule(d, m, nullptr);
+  for (auto& [n, l] : layouts_) vkDestroyPipelineLayout(d, l, nullptr);
+  for (auto& [n, l] : set_layouts_) vkDestroyDescriptorSetLayout(d, l, nullptr);
+  if (cache_) vkDestroyPipelineCache(d, cache_, nullptr);
+}
+
+std::string PipelineCache::cache_path() const {
+  char hex[2 * VK_UUID_SIZE + 1];
+  for (unsigned i = 0; i < VK_UUID_SIZE; ++i) std::snprintf(hex + 2 * i, 3, "%02x", ctx_.pipeline_cache_uuid()[i]);
+  return ctx_.cache_dir() + "/pipelines-" + hex + ".bin";
+}
+
+void PipelineCache::save() {
+  std::lock_guard lock(mutex_);
+  if (!dirty_ || ctx_.cache_dir().empty()) return;
+  size_t n = 0;
+  check_vk(vkGetPipelineCacheData(ctx_.device(), cache_, &n, nullptr), "vkGetPipelineCacheData");
+  std::vector<char> blob(n);
+  check_vk(vkGetPipelineCacheData(ctx_.device(), cache_, &n, blob.data()), "vkGetPipelineCacheData");
+  std::error_code ec;
+  std::filesystem::create_directories(ctx_.cache_dir(), ec);
+  // Another process may be writing the same file: each writes its own temporary
+  // file and renames it over the cache, which replaces it atomically.
+  std::string path = cache_path();
+  std::string tmp = path + ".tmp." + std::to_string(::getpid()) + "." +
+                    std::to_string(reinterpret_cast<uintptr_t>(this) & 0xffff);
+  {
+    std::ofstream f(tmp, std::ios::binary | std::ios::trunc);
+    if (!f) return;
+    f.write(blob.data(), static_cast<std::streamsize>(n));
+    if (!f) {
+      std::filesystem::remove(tmp, ec);
+      return;
+    }
+  }
+  std::filesystem::rename(tmp, path, ec);
+  if (ec) std::filesystem::remove(tmp, ec);
+  dirty_ = false;
+}
+
+VkDescriptorSetLayout PipelineCache::set_layout(int inputs) {
+  if (auto it = set_layouts_.find(inputs); it != set_layouts_.end()) return it->second;
+  std::vector<VkDescriptorSetLayoutBinding> b(inputs + 1);
+  for (int i = 0; i <= inputs; ++i) {
+    b[i].binding = static_cast<uint32_t>(i);
+    b[i].descriptorType = i < inputs ? VK_DESCRIPTOR_TYPE_UNIFORM_TEXEL_BUFFER : VK_DESCRIPTOR_TYPE_STORAGE_TEXEL_BUFFER;
+    b[i].descriptorCount = 1;
+    b[i].stageFlags = VK_SHADER_STAGE_COMPUTE_BIT;
+  }
+  VkDescriptorSetLayoutCreateInfo ci{VK_STRUCTURE_TYPE_DESCRIPTOR_SET_LAYOUT_CREATE_INFO};
+  ci.bindingCount = static_cast<uint32_t>(b.size());
+  ci.pBindings = b.data();
+  VkDescriptorSetLayout layout;
+  check_vk(vkCreateDescriptorSetLayout(ctx_.device(), &ci, nullptr, &layout), "vkCreateDescriptorSetLayout");
+  set_layouts_[inputs] = layout;
+
+  VkPushConstantRange range{VK_SHADER_STAGE_COMPUTE_BIT, 0, kPushConstantBytes};
+  VkPipelineLayoutCreateInfo li{VK_STRUCTURE_TYPE_PIPELINE_LAYOUT_CREATE_INFO};
+  li.setLayoutCount = 1;
+  li.pSetLayouts = &layout;
+  li.pushConstantRangeCount = 1;
+  li.pPushConstantRanges = &range;
+  VkPipelineLayout pl;
+  check_vk(vkCreatePipelineLayout(ctx_.device(), &li, nullptr, &pl), "vkCreatePipelineLayout");
+  layouts_[inputs] = pl;
+  return layout;
+}
+
+const Pipeline& PipelineCache::get(const std::string& shader, bool f16_output, int inputs,
+                                   std::span<const uint32_t> spec) {
+  std::lock_guard lock(mutex_);
+  auto key = std::make_tuple(shader, f16_output, inputs, std::vector<uint32_t>(spec.begin(), spec.end()));
+  if (auto it = pipelines_.find(key); it != pipelines_.end()) return *it->second;
+
+  VkShaderModule module = VK_NULL_HANDLE;
+  if (auto it = module_by_name_.find({shader, f16_output}); it != module_by_name_.end()) {
+    module = it->second;
+  } else {
+    const EmbeddedShader* found = nullptr;
+    for (const auto& s : embedded_shaders())
+      if (shader == s.name && std::string(f16_output ? "f16" : "f32") == s.variant) found = &s;
+    check(found != nullptr, "no embedded shader named '", shader, "'");
+    VkShaderModuleCreateInfo mi{VK_STRUCTURE_TYPE_SHADER_MODULE_CREATE_INFO};
+    mi.codeSize = found->words * sizeof(uint32_t);
+    mi.pCode = found->code;
+    check_vk(vkCreateShaderModule(ctx_.device(), &mi, nullptr, &module), "vkCreateShaderModule");
+    modules_.push_back(module);
+    module_by_name_[{shader, f16_output}] = module;
+  }
+
+  auto p = std::make_unique<Pipeline>();
+  p->name = shader;
+  p->inputs = inputs;
+  p->set_layout = set_layout(inputs);
+  p->layout = layouts_.at(inputs);
+
+  std::vector<VkSpecializationMapEntry> entries(spec.size());
+  for (size_t i = 0; i < spec.size(); ++i)
+    entries[i] = {static_cast<uint32_t>(i), static_cast<uint32_t>(i * sizeof(uint32_t)), sizeof(uint32_t)};
+  VkSpecializationInfo si{static_cast<uint32_t>(entries.size()), entries.data(), spec.size() * sizeof(uint32_t),
+                          spec.data()};
+  VkComputePipelineCreateInfo ci{VK_STRUCTURE_TYPE_COMPUTE_PIPELINE_CREATE_INFO};
+  ci.stage = {VK_STRUCTURE_TYPE_PIPELINE_SHADER_STAGE_CREATE_INFO};
+  ci.stage.stage = VK_SHADER_STAGE_COMPUTE_BIT;
+  ci.stage.module = module;
+  ci.stage.pName = "main";
+  ci.stage.pSpecializationInfo = spec.empty() ? nullptr : &si;
+  ci.layout = p->layout;
+  check_vk(vkCreateComputePipelines(ctx_.device(), cache_, 1, &ci, nullptr, &p->pipeline),
+           ("vkCreateComputePipelines(" + shader + ")").c_str());
+  dirty_ = true;
+  const Pipeline& ref = *p;
+  pipelines_[key] = std::move(p);
+  return ref;
+}
+
+}  // namespace diffcalib::vk

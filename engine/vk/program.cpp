@@ -1,0 +1,216 @@
+#include "engine/vk/program.h"
+
+#include <algorithm>
+
+#include "engine/error.h"
+#include "engine/vk/context.h"
+#include "engine/vk/pipeline.h"
+
+namespace diffcalib::vk {
+
+namespace {
+constexpr uint32_t kSetsPerPool = 512;
+constexpr uint32_t kMaxBindingsPerSet = 8;
+
+bool overlaps(VkBuffer b, VkDeviceSize lo, VkDeviceSize hi, VkBuffer b2, VkDeviceSize lo2, VkDeviceSize hi2) {
+  return b == b2 && lo < hi2 && lo2 < hi;
+}
+}  // namespace
+
+Program::Program(Context& ctx) : ctx_(ctx) {
+  VkCommandPoolCreateInfo pi{VK_STRUCTURE_TYPE_COMMAND_POOL_CREATE_INFO};
+  pi.queueFamilyIndex = ctx_.queue_family();
+  check_vk(vkCreateCommandPool(ctx_.device(), &pi, nullptr, &pool_), "vkCreateCommandPool");
+  VkCommandBufferAllocateInfo ai{VK_STRUCTURE_TYPE_COMMAND_BUFFER_ALLOCATE_INFO};
+  ai.commandPool = pool_;
+  ai.level = VK_COMMAND_BUFFER_LEVEL_PRIMARY;
+  ai.commandBufferCount = 1;
+  check_vk(vkAllocateCommandBuffers(ctx_.device(), &ai, &cb_), "vkAllocateCommandBuffers");
+}
+
+Program::~Program() {
+  VkDevice d = ctx_.device();
+  for (auto& [key, v] : views_) vkDestroyBufferView(d, v, nullptr);
+  for (auto p : descriptor_pools_) vkDestroyDescriptorPool(d, p, nullptr);
+  if (queries_) vkDestroyQueryPool(d, queries_, nullptr);
+  if (pool_) vkDestroyCommandPool(d, pool_, nullptr);
+}
+
+void Program::begin(bool timing) {
+  check(!recorded_ && !recording_, "Program::begin: a program is recorded once");
+  timing_ = timing && ctx_.limits().timestamps;
+  VkCommandBufferBeginInfo bi{VK_STRUCTURE_TYPE_COMMAND_BUFFER_BEGIN_INFO};
+  check_vk(vkBeginCommandBuffer(cb_, &bi), "vkBeginCommandBuffer");
+  recording_ = true;
+}
+
+VkDescriptorSet Program::allocate_set(VkDescriptorSetLayout layout) {
+  if (sets_left_ == 0) {
+    VkDescriptorPoolSize sizes[] = {
+        {VK_DESCRIPTOR_TYPE_UNIFORM_TEXEL_BUFFER, kSetsPerPool * kMaxBindingsPerSet},
+        {VK_DESCRIPTOR_TYPE_STORAGE_TEXEL_BUFFER, kSetsPerPool},
+    };
+    VkDescriptorPoolCreateInfo ci{VK_STRUCTURE_TYPE_DESCRIPTOR_POOL_CREATE_INFO};
+    ci.maxSets = kSetsPerPool;
+    ci.poolSizeCount = 2;
+    ci.pPoolSizes = sizes;
+    VkDescriptorPool pool;
+    check_vk(vkCreateDescriptorPool(ctx_.device(), &ci, nullptr, &pool), "vkCreateDescriptorPool");
+    descriptor_pools_.push_back(pool);
+    sets_left_ = kSetsPerPool;
+  }
+  VkDescriptorSetAllocateInfo ai{VK_STRUCTURE_TYPE_DESCRIPTOR_SET_ALLOCATE_INFO};
+  ai.descriptorPool = descriptor_pools_.back();
+  ai.descriptorSetCount = 1;
+  ai.pSetLayouts = &layout;
+  VkDescriptorSet set;
+  check_vk(vkAllocateDescriptorSets(ctx_.device(), &ai, &set), "vkAllocateDescriptorSets");
+  --sets_left_;
+  return set;
+}
+
+VkBufferView Program::view(const TensorBinding& b) {
+  const auto& lim = ctx_.limits();
+  check(b.elements > 0, "binding of zero elements");
+  check(b.offset % lim.min_texel_offset_alignment == 0, "binding offset ", b.offset,
+        " is not a multiple of the texel-buffer alignment ", lim.min_texel_offset_alignment);
+  check(b.elements <= lim.max_texel_buffer_elements, "binding of ", b.elements,
+        " elements exceeds the device's per-binding limit of ", lim.max_texel_buffer_elements);
+  auto key = std::make_tuple(b.buffer, b.offset, b.elements, b.f16);
+  if (auto it = views_.find(key); it != views_.end()) return it->second;
+  VkBufferViewCreateInfo ci{VK_STRUCTURE_TYPE_BUFFER_VIEW_CREATE_INFO};
+  ci.buffer = b.buffer;
+  ci.format = b.f16 ? VK_FORMAT_R16_SFLOAT : VK_FORMAT_R32_SFLOAT;
+  ci.offset = b.offset;
+  ci.range = b.bytes();
+  VkBufferView v;
+  check_vk(vkCreateBufferView(ctx_.device(), &ci, nullptr, &v), "vkCreateBufferView");
+  views_[key] = v;
+  return v;
+}
+
+void Program::hazard_barrier(std::span<const Range> reads, const Range& write, bool transfer) {
+  bool hazard = false;
+  for (const Range& w : written_) {
+    for (const Range& r : reads) hazard |= overlaps(r.buffer, r.begin, r.end, w.buffer, w.begin, w.end);
+    hazard |= overlaps(write.buffer, write.begin, write.end, w.buffer, w.begin, w.end);
+  }
+  for (const Range& r : read_) hazard |= overlaps(write.buffer, write.begin, write.end, r.buffer, r.begin, r.end);
+  if (hazard) {
+    VkMemoryBarrier mb{VK_STRUCTURE_TYPE_MEMORY_BARRIER};
+    mb.srcAccessMask = VK_ACCESS_SHADER_WRITE_BIT | VK_ACCESS_TRANSFER_WRITE_BIT;
+    mb.dstAccessMask = VK_ACCESS_SHADER_READ_BIT | VK_ACCESS_SHADER_WRITE_BIT | VK_ACCESS_TRANSFER_READ_BIT |
+                       VK_ACCESS_TRANSFER_WRITE_BIT;
+    VkPipelineStageFlags stages = VK_PIPELINE_STAGE_COMPUTE_SHADER_BIT | VK_PIPELINE_STAGE_TRANSFER_BIT;
+    vkCmdPipelineBarrier(cb_, stages, stages, 0, 1, &mb, 0, nullptr, 0, nullptr);
+    ++barriers_;
+    written_.clear();
+    read_.clear();
+  }
+  (void)transfer;
+  read_.insert(read_.end(), reads.begin(), reads.end());
+  written_.push_back(write);
+}
+
+void Program::dispatch(const Pipeline& p, std::span<const TensorBinding> inputs, const TensorBinding& output,
+                       const void* push, uint32_t push_bytes, std::array<uint32_t, 3> groups,
+                       const std::string& label) {
+  check(recording_, "Program::dispatch outside begin/end");
+  check(static_cast<int>(inputs.size()) == p.inputs, p.name, ": pipeline expects ", p.inputs, " inputs, got ",
+        inputs.size());
+  check(push_bytes <= PipelineCache::kPushConstantBytes, p.name, ": push constants too large");
+  for (int i = 0; i < 3; ++i)
+    check(groups[i] >= 1 && groups[i] <= ctx_.limits().max_workgroup_count[i], p.name, ": workgroup count ",
+          groups[i], " on axis ", i, " is outside the device limit ", ctx_.limits().max_workgroup_count[i]);
+
+  std::vector<Range> reads;
+  std::vector<VkBufferView> views;
+  for (const auto& in : inputs) {
+    views.push_back(view(in));
+    reads.push_back({in.buffer, in.offset, in.offset + in.bytes()});
+  }
+  views.push_back(view(output));
+  hazard_barrier(reads, {output.buffer, output.offset, output.offset + output.bytes()}, false);
+
+  VkDescriptorSet set = allocate_set(p.set_layout);
+  std::vector<VkWriteDescriptorSet> writes(views.size());
+  for (size_t i = 0; i < views.size(); ++i) {
+    writes[i] = {VK_STRUCTURE_TYPE_WRITE_DESCRIPTOR_SET};
+    writes[i].dstSet = set;
+    writes[i].dstBinding = static_cast<uint32_t>(i);
+    writes[i].descriptorCount = 1;
+    writes[i].descriptorType =
+        i + 1 < views.size() ? VK_DESCRIPTOR_TYPE_UNIFORM_TEXEL_BUFFER : VK_DESCRIPTOR_TYPE_STORAGE_TEXEL_BUFFER;
+    writes[i].pTexelBufferView = &views[i];
+  }
+  vkUpdateDescriptorSets(ctx_.device(), static_cast<uint32_t>(writes.size()), writes.data(), 0, nullptr);
+
+  if (timing_) {
+    if (queries_used_ + 2 > query_capacity_) {
+      // Queries live in one pool; grow by re-creating is impossible mid-recording, so
+      // reserve generously at the first timed dispatch.
+      check(query_capacity_ == 0, "Program: more than ", query_capacity_ / 2, " timed dispatches");
+      query_capacity_ = 2 * 8192;
+      VkQueryPoolCreateInfo qi{VK_STRUCTURE_TYPE_QUERY_POOL_CREATE_INFO};
+      qi.queryType = VK_QUERY_TYPE_TIMESTAMP;
+      qi.queryCount = query_capacity_;
+      check_vk(vkCreateQueryPool(ctx_.device(), &qi, nullptr, &queries_), "vkCreateQueryPool");
+    }
+    vkCmdResetQueryPool(cb_, queries_, queries_used_, 2);
+    vkCmdWriteTimestamp(cb_, VK_PIPELINE_STAGE_TOP_OF_PIPE_BIT, queries_, queries_used_);
+  }
+  vkCmdBindPipeline(cb_, VK_PIPELINE_BIND_POINT_COMPUTE, p.pipeline);
+  vkCmdBindDescriptorSets(cb_, VK_PIPELINE_BIND_POINT_COMPUTE, p.layout, 0, 1, &set, 0, nullptr);
+  if (push_bytes) vkCmdPushConstants(cb_, p.layout, VK_SHADER_STAGE_COMPUTE_BIT, 0, push_bytes, push);
+  vkCmdDispatch(cb_, groups[0], groups[1], groups[2]);
+  if (timing_) {
+    vkCmdWriteTimestamp(cb_, VK_PIPELINE_STAGE_BOTTOM_OF_PIPE_BIT, queries_, queries_used_ + 1);
+    queries_used_ += 2;
+    labels_.push_back(label);
+  }
+  ++dispatches_;
+}
+
+void Program::copy(VkBuffer src, VkDeviceSize src_offset, VkBuffer dst, VkDeviceSize dst_offset, VkDeviceSize bytes) {
+  check(recording_, "Program::copy outside begin/end");
+  Range r{src, src_offset, src_offset + bytes};
+  hazard_barrier({&r, 1}, {dst, dst_offset, dst_offset + bytes}, true);
+  VkBufferCopy c{src_offset, dst_offset, bytes};
+  vkCmdCopyBuffer(cb_, src, dst, 1, &c);
+}
+
+void Program::end() {
+  check(recording_, "Program::end without begin");
+  // Make every write visible to the host and to whatever the next submission does.
+  VkMemoryBarrier mb{VK_STRUCTURE_TYPE_MEMORY_BARRIER};
+  mb.srcAccessMask = VK_ACCESS_SHADER_WRITE_BIT | VK_ACCESS_TRANSFER_WRITE_BIT;
+  mb.dstAccessMask = VK_ACCESS_HOST_READ_BIT | VK_ACCESS_SHADER_READ_BIT | VK_ACCESS_SHADER_WRITE_BIT |
+                     VK_ACCESS_TRANSFER_READ_BIT | VK_ACCESS_TRANSFER_WRITE_BIT;
+  vkCmdPipelineBarrier(cb_, VK_PIPELINE_STAGE_COMPUTE_SHADER_BIT | VK_PIPELINE_STAGE_TRANSFER_BIT,
+                       VK_PIPELINE_STAGE_HOST_BIT | VK_PIPELINE_STAGE_COMPUTE_SHADER_BIT |
+                           VK_PIPELINE_STAGE_TRANSFER_BIT,
+                       0, 1, &mb, 0, nullptr, 0, nullptr);
+  check_vk(vkEndCommandBuffer(cb_), "vkEndCommandBuffer");
+  recording_ = false;
+  recorded_ = true;
+}
+
+void Program::run() {
+  check(recorded_, "Program::run before the program was recorded");
+  ctx_.submit_and_wait(cb_);
+}
+
+std::vector<std::pair<std::string, double>> Program::timings() const {
+  std::vector<std::pair<std::string, double>> out;
+  if (!timing_ || queries_used_ == 0) return out;
+  std::vector<uint64_t> ticks(queries_used_);
+  check_vk(vkGetQueryPoolResults(ctx_.device(), queries_, 0, queries_used_, ticks.size() * sizeof(uint64_t),
+                                 ticks.data(), sizeof(uint64_t), VK_QUERY_RESULT_64_BIT | VK_QUERY_RESULT_WAIT_BIT),
+           "vkGetQueryPoolResults");
+  double ns = ctx_.limits().timestamp_period_ns;
+  for (size_t i = 0; i < labels_.size(); ++i)
+    out.emplace_back(labels_[i], static_cast<double>(ticks[2 * i + 1] - ticks[2 * i]) * ns * 1e-6);
+  return out;
+}
+
+}  // namespace diffcalib::vk

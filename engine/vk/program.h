@@ -1,0 +1,76 @@
+// A recorded command buffer and everything it references (buffer views,
+// descriptor sets, timestamp queries). Recorded once, replayed many times.
+// Barriers are inserted only where a dispatch touches a range that an earlier
+// dispatch wrote (read-after-write, write-after-write) or read (write-after-read)
+// since the last barrier.
+#pragma once
+#include <vulkan/vulkan.h>
+
+#include <array>
+#include <cstdint>
+#include <map>
+#include <span>
+#include <string>
+#include <tuple>
+#include <vector>
+
+namespace diffcalib::vk {
+
+class Context;
+struct Pipeline;
+
+// A window of a tensor as one shader binding. `offset` (bytes) must be a multiple
+// of the device's texel-buffer offset alignment; `elements` at most its per-binding limit.
+struct TensorBinding {
+  VkBuffer buffer = VK_NULL_HANDLE;
+  VkDeviceSize offset = 0;
+  uint64_t elements = 0;
+  bool f16 = false;
+  VkDeviceSize bytes() const { return elements * (f16 ? 2 : 4); }
+};
+
+class Program {
+ public:
+  explicit Program(Context& ctx);
+  ~Program();
+  Program(const Program&) = delete;
+  Program& operator=(const Program&) = delete;
+
+  // Records GPU timestamps around every dispatch when `timing` is true.
+  void begin(bool timing = false);
+  void dispatch(const Pipeline& p, std::span<const TensorBinding> inputs, const TensorBinding& output,
+                const void* push, uint32_t push_bytes, std::array<uint32_t, 3> groups, const std::string& label);
+  void copy(VkBuffer src, VkDeviceSize src_offset, VkBuffer dst, VkDeviceSize dst_offset, VkDeviceSize bytes);
+  void end();
+  // Submits and waits; the command buffer can be submitted again.
+  void run();
+
+  size_t dispatches() const { return dispatches_; }
+  size_t barriers() const { return barriers_; }
+  // After run() with timing: (label, milliseconds) per dispatch, in order.
+  std::vector<std::pair<std::string, double>> timings() const;
+
+ private:
+  struct Range {
+    VkBuffer buffer;
+    VkDeviceSize begin, end;
+  };
+  void hazard_barrier(std::span<const Range> reads, const Range& write, bool transfer);
+  VkBufferView view(const TensorBinding& b);
+  VkDescriptorSet allocate_set(VkDescriptorSetLayout layout);
+
+  Context& ctx_;
+  VkCommandPool pool_ = VK_NULL_HANDLE;
+  VkCommandBuffer cb_ = VK_NULL_HANDLE;
+  std::vector<VkDescriptorPool> descriptor_pools_;
+  uint32_t sets_left_ = 0;
+  std::map<std::tuple<VkBuffer, VkDeviceSize, uint64_t, bool>, VkBufferView> views_;
+  std::vector<Range> written_, read_;
+  VkQueryPool queries_ = VK_NULL_HANDLE;
+  uint32_t query_capacity_ = 0, queries_used_ = 0;
+  std::vector<std::string> labels_;
+  bool timing_ = false, recording_ = false, recorded_ = false;
+  size_t dispatches_ = 0, barriers_ = 0;
+};
+
+}  // namespace diffcalib::vk

@@ -1,0 +1,68 @@
+#version 450
+#extension GL_GOOGLE_include_directive : require
+// Multi-head scaled dot-product attention, flash style: each invocation owns one
+// (query, head) row, streams the keys in blocks of KB with an online softmax
+// (running max and sum, fp32), and never materialises the Nq x Nk scores.
+// Q, K, V and the output are [batch, tokens, heads * D] with strides, the layout
+// diffusers' to_q / to_k / to_v produce, so no head permutes are needed.
+#include "common.glsl"
+layout(local_size_x = 64) in;
+layout(constant_id = 0) const int D = 64;
+layout(constant_id = 1) const int KB = 16;
+INPUT(0, Q);
+INPUT(1, K);
+INPUT(2, V);
+OUTPUT(3, O);
+layout(push_constant) uniform P {
+  int Nq, Nk, H;
+  int q_off, q_sb, q_sn;
+  int k_off, k_sb, k_sn;
+  int v_off, v_sb, v_sn;
+  int o_off, o_sb, o_sn;
+  float scale;
+} p;
+
+void main() {
+  const int i = int(gl_WorkGroupID.x * gl_WorkGroupSize.x + gl_LocalInvocationID.x);
+  const int h = int(gl_WorkGroupID.y);
+  const int b = int(gl_WorkGroupID.z);
+  if (i >= p.Nq) return;
+
+  float q[D];
+  float acc[D];
+  const int qbase = p.q_off + b * p.q_sb + i * p.q_sn + h * D;
+  for (int c = 0; c < D; ++c) {
+    q[c] = LOAD(Q, qbase + c) * p.scale;
+    acc[c] = 0.0;
+  }
+  const int kbase = p.k_off + b * p.k_sb + h * D;
+  const int vbase = p.v_off + b * p.v_sb + h * D;
+  float m = -3.402823466e38;
+  float l = 0.0;
+  for (int j0 = 0; j0 < p.Nk; j0 += KB) {
+    float s[KB];
+    float block_max = -3.402823466e38;
+    for (int jj = 0; jj < KB; ++jj) {
+      int j = min(j0 + jj, p.Nk - 1);
+      float d = 0.0;
+      for (int c = 0; c < D; ++c) d = fma(q[c], LOAD(K, kbase + j * p.k_sn + c), d);
+      s[jj] = d;
+      if (j0 + jj < p.Nk) block_max = max(block_max, d);
+    }
+    float m_new = max(m, block_max);
+    float correction = exp(m - m_new);
+    l *= correction;
+    for (int c = 0; c < D; ++c) acc[c] *= correction;
+    for (int jj = 0; jj < KB; ++jj) {
+      if (j0 + jj >= p.Nk) break;
+      int j = j0 + jj;
+      float w = exp(s[jj] - m_new);
+      l += w;
+      for (int c = 0; c < D; ++c) acc[c] = fma(w, LOAD(V, vbase + j * p.v_sn + c), acc[c]);
+    }
+    m = m_new;
+  }
+  const int obase = p.o_off + b * p.o_sb + i * p.o_sn + h * D;
+  float inv = 1.0 / l;
+  for (int c = 0; c < D; ++c) STORE(O, obase + c, acc[c] * inv);
+}

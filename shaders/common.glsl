@@ -1,0 +1,34 @@
+// Shared by every kernel: the binding convention (inputs are uniform texel
+// buffers, the output is a storage texel buffer whose format the build picks:
+// OUT_FORMAT = r32f or r16f) and small index helpers. Arithmetic is fp32.
+
+#define INPUT(b, name) layout(set = 0, binding = b) uniform samplerBuffer name
+#define OUTPUT(b, name) layout(set = 0, binding = b, OUT_FORMAT) uniform writeonly imageBuffer name
+
+#define LOAD(buf, i) texelFetch(buf, int(i)).x
+#define STORE(buf, i, v) imageStore(buf, int(i), vec4(v))
+
+// 1-D kernels use workgroups of WG1 invocations and loop over their items with a
+// grid stride, so a capped number of workgroups covers any size. Indices are built
+// from gl_WorkGroupID and gl_LocalInvocationID: lavapipe evaluates
+// gl_GlobalInvocationID about 100x slower (measured on unary.comp).
+#define WG1 64
+#define GRID_LOOP(i, n) \
+  for (uint i = gl_WorkGroupID.x * WG1 + gl_LocalInvocationID.x; i < (n); i += gl_NumWorkGroups.x * WG1)
+
+float silu(float x) { return x / (1.0 + exp(-x)); }
+
+// erf from the Chebyshev fit of erfc in Numerical Recipes (fractional error of
+// erfc below 1.2e-7), so GELU stays within about 1e-7 of torch's exact erf GELU.
+float erf_approx(float x) {
+  float z = abs(x);
+  float t = 1.0 / (1.0 + 0.5 * z);
+  float poly = -z * z - 1.26551223 +
+      t * (1.00002368 + t * (0.37409196 + t * (0.09678418 + t * (-0.18628806 + t * (0.27886807 +
+      t * (-1.13520398 + t * (1.48851587 + t * (-0.82215223 + t * 0.17087277))))))));
+  float erfc_z = t * exp(poly);
+  return x >= 0.0 ? 1.0 - erfc_z : erfc_z - 1.0;
+}
+
+// GELU as torch.nn.functional.gelu(approximate="none").
+float gelu(float x) { return 0.5 * x * (1.0 + erf_approx(x * 0.70710678118654752)); }

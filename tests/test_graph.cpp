@@ -1,0 +1,163 @@
+// A graph of many ops (an SD-2.1 resnet block and transformer block at small
+// size): the planner must reuse memory, a replay must reproduce the first run bit
+// for bit, inputs change without re-recording, and the result matches the CPU.
+#include <gtest/gtest.h>
+
+#include <random>
+
+#include "engine/graph/planner.h"
+#include "engine/ops/ops.h"
+#include "tests/testing.h"
+
+using namespace diffcalib;
+using namespace diffcalib::testing;
+
+namespace {
+
+constexpr int64_t B = 2, C = 64, H = 8, W = 8, T = 3, CTX = 48, TEMB = 96, HEADS = 2;
+
+struct Weights {
+  std::map<std::string, HostTensor> w;
+  std::mt19937 rng{7};
+  const HostTensor& get(const std::string& name, const Shape& s, float scale = 0.2f) {
+    auto it = w.find(name);
+    if (it == w.end()) it = w.emplace(name, random_tensor(s, rng, -scale, scale)).first;
+    return it->second;
+  }
+};
+
+// The same blocks on the device (Value) and on the CPU (HostTensor), weight names as diffusers'.
+struct DeviceBlocks {
+  Graph& g;
+  Weights& w;
+  Value p(const std::string& n, const Shape& s, float scale = 0.2f) { return g.param(n, w.get(n, s, scale), DType::f32); }
+
+  Value resnet(Value x, Value temb) {
+    Value h = ops::group_norm(x, 32, p("norm1.weight", {C}, 1), p("norm1.bias", {C}), 1e-5f, true);
+    h = ops::conv2d(h, p("conv1.weight", {C, C, 3, 3}, 0.05f), p("conv1.bias", {C}), ops::Conv2dParams::same(3));
+    Value t = ops::linear(ops::silu(temb), p("time_emb_proj.weight", {C, TEMB}), p("time_emb_proj.bias", {C}));
+    h = ops::add(h, g.reshape(t, {B, C, 1, 1}));
+    h = ops::group_norm(h, 32, p("norm2.weight", {C}, 1), p("norm2.bias", {C}), 1e-5f, true);
+    return ops::conv2d(h, p("conv2.weight", {C, C, 3, 3}, 0.05f), p("conv2.bias", {C}), ops::Conv2dParams::same(3), x, 1.0f);
+  }
+  Value attn(const std::string& pre, Value x, Value ctx, int64_t kv_dim, Value residual) {
+    Value q = ops::linear(x, p(pre + ".to_q.weight", {C, C}));
+    Value k = ops::linear(ctx, p(pre + ".to_k.weight", {C, kv_dim}));
+    Value v = ops::linear(ctx, p(pre + ".to_v.weight", {C, kv_dim}));
+    Value a = ops::attention(q, k, v, HEADS);
+    return ops::linear(a, p(pre + ".to_out.0.weight", {C, C}), p(pre + ".to_out.0.bias", {C}), residual);
+  }
+  Value transformer(Value x, Value ctx) {
+    Value h = ops::group_norm(x, 32, p("norm.weight", {C}, 1), p("norm.bias", {C}), 1e-6f);
+    h = ops::linear_from_channels(h, p("proj_in.weight", {C, C}), p("proj_in.bias", {C}));
+    Value n = ops::layer_norm(h, p("norm1.weight", {C}, 1), p("norm1.bias", {C}), 1e-5f);
+    h = attn("attn1", n, n, C, h);
+    n = ops::layer_norm(h, p("norm2.weight", {C}, 1), p("norm2.bias", {C}), 1e-5f);
+    h = attn("attn2", n, ctx, CTX, h);
+    n = ops::layer_norm(h, p("norm3.weight", {C}, 1), p("norm3.bias", {C}), 1e-5f);
+    Value ff = ops::geglu(ops::linear(n, p("ff.net.0.proj.weight", {8 * C, C}), p("ff.net.0.proj.bias", {8 * C})));
+    h = ops::linear(ff, p("ff.net.2.weight", {C, 4 * C}), p("ff.net.2.bias", {C}), h);
+    return ops::linear_to_channels(h, p("proj_out.weight", {C, C}), p("proj_out.bias", {C}), x, H, W);
+  }
+};
+
+struct HostBlocks {
+  Weights& w;
+  const HostTensor& p(const std::string& n) { return w.w.at(n); }
+  HostTensor lin(const HostTensor& x, const std::string& n, bool bias, const HostTensor* res = nullptr) {
+    return ops::ref::linear(x, p(n + ".weight"), bias ? &p(n + ".bias") : nullptr, res);
+  }
+  HostTensor resnet(const HostTensor& x, const HostTensor& temb) {
+    HostTensor h = ops::ref::group_norm(x, 32, p("norm1.weight"), p("norm1.bias"), 1e-5f, true);
+    h = ops::ref::conv2d(h, p("conv1.weight"), &p("conv1.bias"), ops::Conv2dParams::same(3));
+    HostTensor t = lin(ops::ref::unary(ops::UnaryOp::silu, temb), "time_emb_proj", true);
+    t.shape = {B, C, 1, 1};
+    h = ops::ref::binary(ops::BinaryOp::add, h, t);
+    h = ops::ref::group_norm(h, 32, p("norm2.weight"), p("norm2.bias"), 1e-5f, true);
+    return ops::ref::conv2d(h, p("conv2.weight"), &p("conv2.bias"), ops::Conv2dParams::same(3), &x, 1.0f);
+  }
+  HostTensor attn(const std::string& pre, const HostTensor& x, const HostTensor& ctx, const HostTensor& res) {
+    HostTensor a = ops::ref::attention(lin(x, pre + ".to_q", false), lin(ctx, pre + ".to_k", false),
+                                       lin(ctx, pre + ".to_v", false), HEADS);
+    return lin(a, pre + ".to_out.0", true, &res);
+  }
+  HostTensor transformer(const HostTensor& x, const HostTensor& ctx) {
+    using ops::BinaryOp;
+    HostTensor h = ops::ref::group_norm(x, 32, p("norm.weight"), p("norm.bias"), 1e-6f, false);
+    h = lin(ops::ref::channels_to_tokens(h), "proj_in", true);
+    HostTensor n = ops::ref::layer_norm(h, p("norm1.weight"), p("norm1.bias"), 1e-5f);
+    h = attn("attn1", n, n, h);
+    n = ops::ref::layer_norm(h, p("norm2.weight"), p("norm2.bias"), 1e-5f);
+    h = attn("attn2", n, ctx, h);
+    n = ops::ref::layer_norm(h, p("norm3.weight"), p("norm3.bias"), 1e-5f);
+    HostTensor ff = ops::ref::geglu(lin(n, "ff.net.0.proj", true));
+    h = lin(ff, "ff.net.2", true, &h);
+    HostTensor out = lin(h, "proj_out", true);
+    return ops::ref::binary(BinaryOp::add, ops::ref::tokens_to_channels(out, H, W), x);
+  }
+};
+
+class GraphTest : public VulkanTest {};
+
+}  // namespace
+
+TEST_F(GraphTest, ResnetAndTransformerBlocks) {
+  Weights w;
+  Graph g;
+  DeviceBlocks dev{g, w};
+  Value x = g.input("x", {B, C, H, W});
+  Value temb = g.input("temb", {B, TEMB});
+  Value ctx = g.input("ctx", {B, T, CTX});
+  Value y = dev.transformer(dev.resnet(x, temb), ctx);
+  g.mark_output(y, "y");
+  EXPECT_GT(g.nodes().size(), 25u);
+
+  std::mt19937 rng(3);
+  HostTensor hx = random_tensor({B, C, H, W}, rng), ht = random_tensor({B, TEMB}, rng), hc = random_tensor({B, T, CTX}, rng);
+  Executor ex(runtime(), g);
+  EXPECT_LT(ex.plan().planned_bytes(), ex.plan().activation_bytes) << "the planner must reuse memory";
+  EXPECT_LT(ex.program().barriers(), ex.program().dispatches()) << "independent dispatches need no barrier";
+  ex.set_input("x", hx.data);
+  ex.set_input("temb", ht.data);
+  ex.set_input("ctx", hc.data);
+  ex.run();
+  HostTensor first = ex.read("y");
+  ex.run();
+  HostTensor second = ex.read("y");
+  EXPECT_EQ(first.data, second.data) << "a replay must be bit-identical";
+
+  HostBlocks host{w};
+  HostTensor want = host.transformer(host.resnet(hx, ht), hc);
+  expect_close(first, want, 1e-5, 1e-5, "resnet + transformer block");
+
+  // New inputs, same recorded command buffer.
+  HostTensor hx2 = random_tensor({B, C, H, W}, rng);
+  ex.set_input("x", hx2.data);
+  ex.run();
+  expect_close(ex.read("y"), host.transformer(host.resnet(hx2, ht), hc), 1e-5, 1e-5, "after changing an input");
+}
+
+TEST(Planner, DisjointLifetimesShareAndOverlappingOnesDoNot) {
+  Graph g;
+  Value x = g.input("x", {1024});
+  Value a = ops::scale(x, 2);   // a dies at c
+  Value b = ops::scale(a, 2);
+  Value c = ops::add(a, b);     // a, b alive together here
+  Value d = ops::scale(c, 2);
+  Value e = ops::scale(d, 2);
+  g.mark_output(e, "e");
+  MemoryPlan p = plan_memory(g, 1 << 30);
+  auto span = [&](Value v) { return std::pair(p.offset[v.id()], p.offset[v.id()] + 4096); };
+  auto overlap = [&](Value u, Value v) {
+    auto [a0, a1] = span(u);
+    auto [b0, b1] = span(v);
+    return p.arena[u.id()] == p.arena[v.id()] && a0 < b1 && b0 < a1;
+  };
+  EXPECT_FALSE(overlap(a, b));
+  EXPECT_FALSE(overlap(a, c));
+  EXPECT_FALSE(overlap(b, c));
+  EXPECT_FALSE(overlap(c, d));
+  EXPECT_EQ(p.arena[e.id()], MemoryPlan::kOwn);
+  EXPECT_EQ(p.activation_bytes, 4u * 4096u);
+  EXPECT_EQ(p.planned_bytes(), 3u * 4096u);  // a, b and c are alive at once
+}

@@ -1,0 +1,346 @@
+// Every op on the Vulkan device against its CPU reference (double accumulation),
+// over odd shapes, shapes that are not multiples of the tiles, batch > 1, fp32 and
+// fp16 storage. Tolerances: max |err| <= atol + rtol * max |ref|, stated per op.
+#include <gtest/gtest.h>
+
+#include <cmath>
+#include <random>
+
+#include "engine/error.h"
+#include "engine/ops/ops.h"
+#include "tests/testing.h"
+
+using namespace diffcalib;
+using namespace diffcalib::testing;
+
+namespace {
+
+struct Tol {
+  double rtol, atol;
+};
+
+class OpTest : public VulkanTest, public ::testing::WithParamInterface<DType> {
+ protected:
+  DType dt() const { return GetParam(); }
+  bool f16() const { return GetParam() == DType::f16; }
+  Tol tol(Tol fp32, Tol fp16) const { return f16() ? fp16 : fp32; }
+
+  // A fresh graph per case; inputs are stored in the test dtype and the reference sees them rounded alike.
+  void reset() {
+    g_ = std::make_unique<Graph>(dt());
+    inputs_.clear();
+  }
+  Value in(const std::string& name, const HostTensor& t) {
+    inputs_[name] = f16() ? rounded_to_half(t) : t;
+    return g_->input(name, t.shape, dt());
+  }
+  Value param(const std::string& name, const HostTensor& t) {
+    inputs_["param:" + name] = f16() ? rounded_to_half(t) : t;
+    return g_->param(name, t, dt());
+  }
+  const HostTensor& host(const std::string& name) {
+    auto it = inputs_.find(name);
+    return it != inputs_.end() ? it->second : inputs_.at("param:" + name);
+  }
+  HostTensor run_one(Value out, Runtime& rt = runtime()) {
+    g_->mark_output(out, "out");
+    std::map<std::string, HostTensor> feed;
+    for (auto& [k, v] : inputs_)
+      if (k.rfind("param:", 0) != 0) feed[k] = v;
+    return run(rt, *g_, feed, {"out"}).at("out");
+  }
+
+  std::unique_ptr<Graph> g_;
+  std::map<std::string, HostTensor> inputs_;
+  std::mt19937 rng{1234};
+};
+
+std::string case_name(const ::testing::TestParamInfo<DType>& info) { return dtype_name(info.param); }
+
+}  // namespace
+
+TEST_P(OpTest, BinaryBroadcasts) {
+  const std::vector<std::pair<Shape, Shape>> cases = {
+      {{7}, {7}}, {{3, 5, 7}, {7}}, {{2, 3, 5, 7}, {2, 3, 1, 1}}, {{2, 1, 5}, {1, 4, 1}}, {{2, 320, 3, 5}, {2, 320, 1, 1}}};
+  for (auto op : {ops::BinaryOp::add, ops::BinaryOp::mul, ops::BinaryOp::sub})
+    for (const auto& [sa, sb] : cases) {
+      reset();
+      Value y = ops::binary(op, in("a", random_tensor(sa, rng)), in("b", random_tensor(sb, rng)), 0.5f);
+      HostTensor got = run_one(y);
+      Tol t = tol({1e-7, 1e-7}, {1e-3, 1e-7});
+      expect_close(got, ops::ref::binary(op, host("a"), host("b"), 0.5f), t.rtol, t.atol,
+                   "binary " + to_string(sa) + " " + to_string(sb));
+    }
+}
+
+TEST_P(OpTest, UnaryAndGeglu) {
+  for (Shape s : {Shape{1}, Shape{3, 77}, Shape{2, 5, 9, 13}}) {
+    for (auto op : {ops::UnaryOp::scale, ops::UnaryOp::silu, ops::UnaryOp::gelu}) {
+      reset();
+      HostTensor x = random_tensor(s, rng, -6.0f, 6.0f);
+      HostTensor got = run_one(ops::unary(op, in("x", x), 0.25f));
+      // GELU uses an erf approximation good to ~1.2e-7 relative.
+      Tol t = tol({1e-6, 1e-6}, {1e-3, 1e-6});
+      expect_close(got, ops::ref::unary(op, host("x"), 0.25f), t.rtol, t.atol, "unary " + to_string(s));
+    }
+    reset();
+    Shape gs = s;
+    gs.back() *= 2;
+    HostTensor got = run_one(ops::geglu(in("x", random_tensor(gs, rng, -4, 4))));
+    Tol t = tol({1e-6, 1e-6}, {1e-3, 1e-6});
+    expect_close(got, ops::ref::geglu(host("x")), t.rtol, t.atol, "geglu " + to_string(gs));
+  }
+}
+
+TEST_P(OpTest, LinearWithBiasAndResidual) {
+  struct C {
+    Shape x;
+    int64_t n;
+  };
+  for (const C& c : {C{{1, 1}, 1}, C{{5, 3}, 7}, C{{2, 77, 64}, 65}, C{{3, 37, 130}, 19}, C{{129, 40}, 200}}) {
+    reset();
+    HostTensor w = random_tensor({c.n, c.x.back()}, rng), b = random_tensor({c.n}, rng);
+    Shape ys = c.x;
+    ys.back() = c.n;
+    Value y = ops::linear(in("x", random_tensor(c.x, rng)), param("w", w), param("b", b), in("r", random_tensor(ys, rng)));
+    HostTensor got = run_one(y);
+    HostTensor want = ops::ref::linear(host("x"), host("w"), &host("b"), &host("r"));
+    Tol t = tol({2e-6, 1e-6}, {2e-3, 1e-5});
+    expect_close(got, want, t.rtol, t.atol, "linear " + to_string(c.x) + " -> " + std::to_string(c.n));
+  }
+}
+
+TEST_P(OpTest, LinearOverChannelsBothWays) {
+  for (Shape s : {Shape{1, 8, 3, 5}, Shape{2, 33, 7, 6}}) {
+    reset();
+    const int64_t N = 19;
+    HostTensor w = random_tensor({N, s[1]}, rng), b = random_tensor({N}, rng);
+    Value tokens = ops::linear_from_channels(in("x", random_tensor(s, rng)), param("w", w), param("b", b));
+    HostTensor got = run_one(tokens);
+    HostTensor want = ops::ref::linear(ops::ref::channels_to_tokens(host("x")), host("w"), &host("b"), nullptr);
+    Tol t = tol({2e-6, 1e-6}, {2e-3, 1e-5});
+    expect_close(got, want, t.rtol, t.atol, "linear_from_channels " + to_string(s));
+
+    reset();
+    HostTensor w2 = random_tensor({s[1], N}, rng), b2 = random_tensor({s[1]}, rng);
+    Value back = ops::linear_to_channels(in("t", random_tensor({s[0], s[2] * s[3], N}, rng)), param("w2", w2),
+                                         param("b2", b2), in("r", random_tensor(s, rng)), s[2], s[3]);
+    got = run_one(back);
+    HostTensor lin = ops::ref::linear(host("t"), host("w2"), &host("b2"), nullptr);
+    want = ops::ref::binary(ops::BinaryOp::add, host("r"), ops::ref::tokens_to_channels(lin, s[2], s[3]));
+    expect_close(got, want, t.rtol, t.atol, "linear_to_channels " + to_string(s));
+  }
+}
+
+TEST_P(OpTest, BatchedMatmul) {
+  for (auto [B, M, K, N] : std::vector<std::array<int64_t, 4>>{{1, 1, 1, 1}, {3, 17, 9, 33}, {2, 64, 64, 64}, {1, 65, 127, 3}}) {
+    reset();
+    HostTensor got = run_one(ops::matmul(in("a", random_tensor({B, M, K}, rng)), in("b", random_tensor({B, K, N}, rng)), 0.5f));
+    Tol t = tol({2e-6, 1e-6}, {2e-3, 1e-5});
+    expect_close(got, ops::ref::matmul(host("a"), host("b"), 0.5f), t.rtol, t.atol, "matmul");
+  }
+}
+
+TEST_P(OpTest, Conv2dAnyKernelStridePadding) {
+  struct C {
+    Shape x;
+    int64_t co, k;
+    ops::Conv2dParams p;
+    bool bias, residual;
+  };
+  const std::vector<C> cases = {
+      {{1, 3, 8, 8}, 5, 3, {1, 1, 1, 1}, true, false},    // 3x3 same
+      {{2, 7, 9, 11}, 13, 3, {2, 2, 1, 1}, true, false},  // 3x3 stride 2, odd sizes (VAE/U-Net downsample)
+      {{2, 6, 5, 7}, 9, 1, {1, 1, 0, 0}, true, true},     // 1x1 -> GEMM path, with residual
+      {{1, 4, 6, 5}, 3, 1, {2, 2, 0, 0}, false, false},   // 1x1 stride 2 (conv kernel)
+      {{1, 2, 7, 6}, 4, 5, {1, 2, 2, 1}, true, true},     // 5x5, asymmetric stride and padding
+      {{3, 12, 6, 6}, 33, 3, {1, 1, 1, 1}, true, true},   // batch 3, 12 input channels like DiffCalib's conv_in
+      {{1, 3, 4, 4}, 2, 2, {1, 1, 0, 0}, true, false},    // even kernel, no padding
+  };
+  for (const C& c : cases) {
+    reset();
+    HostTensor w = random_tensor({c.co, c.x[1], c.k, c.k}, rng), b = random_tensor({c.co}, rng);
+    Value x = in("x", random_tensor(c.x, rng));
+    Value bias = c.bias ? param("b", b) : Value{};
+    Shape ys{c.x[0], c.co, (c.x[2] + 2 * c.p.pad_h - c.k) / c.p.stride_h + 1, (c.x[3] + 2 * c.p.pad_w - c.k) / c.p.stride_w + 1};
+    Value r = c.residual ? in("r", random_tensor(ys, rng)) : Value{};
+    HostTensor got = run_one(ops::conv2d(x, param("w", w), bias, c.p, r, c.residual ? 2.0f : 1.0f));
+    HostTensor want = ops::ref::conv2d(host("x"), host("w"), c.bias ? &host("b") : nullptr, c.p,
+                                       c.residual ? &host("r") : nullptr, c.residual ? 2.0f : 1.0f);
+    Tol t = tol({2e-6, 1e-6}, {2e-3, 1e-5});
+    expect_close(got, want, t.rtol, t.atol, "conv2d " + to_string(c.x) + " k" + std::to_string(c.k));
+  }
+}
+
+TEST_P(OpTest, GroupNormWithAndWithoutSilu) {
+  for (auto [s, groups] : std::vector<std::pair<Shape, int>>{{{1, 4, 3, 3}, 2}, {{2, 64, 5, 7}, 32}, {{3, 96, 1, 1}, 32}, {{1, 32, 33, 17}, 8}}) {
+    for (bool silu : {false, true}) {
+      reset();
+      HostTensor x = random_tensor(s, rng, -3.0f, 5.0f);
+      Value y = ops::group_norm(in("x", x), groups, param("g", random_tensor({s[1]}, rng)), param("b", random_tensor({s[1]}, rng)),
+                                1e-5f, silu);
+      HostTensor got = run_one(y);
+      Tol t = tol({1e-5, 1e-6}, {2e-3, 1e-5});
+      expect_close(got, ops::ref::group_norm(host("x"), groups, host("g"), host("b"), 1e-5f, silu), t.rtol, t.atol,
+                   "group_norm " + to_string(s));
+    }
+  }
+}
+
+TEST_P(OpTest, LayerNorm) {
+  for (Shape s : {Shape{1, 1}, Shape{2, 77, 320}, Shape{3, 5, 33}}) {
+    reset();
+    Value y = ops::layer_norm(in("x", random_tensor(s, rng, -2, 3)), param("g", random_tensor({s.back()}, rng)),
+                              param("b", random_tensor({s.back()}, rng)), 1e-5f);
+    HostTensor got = run_one(y);
+    Tol t = tol({1e-5, 1e-6}, {2e-3, 1e-5});
+    expect_close(got, ops::ref::layer_norm(host("x"), host("g"), host("b"), 1e-5f), t.rtol, t.atol, "layer_norm " + to_string(s));
+  }
+}
+
+TEST_P(OpTest, AttentionSelfAndCross) {
+  struct C {
+    int64_t B, Nq, Nk, heads, D;
+  };
+  for (const C& c : {C{1, 1, 1, 1, 8}, C{2, 37, 37, 2, 64}, C{2, 100, 2, 5, 64}, C{1, 65, 77, 3, 40}, C{1, 19, 23, 1, 512}}) {
+    reset();
+    Value q = in("q", random_tensor({c.B, c.Nq, c.heads * c.D}, rng, -2, 2));
+    Value k = in("k", random_tensor({c.B, c.Nk, c.heads * c.D}, rng, -2, 2));
+    Value v = in("v", random_tensor({c.B, c.Nk, c.heads * c.D}, rng));
+    HostTensor got = run_one(ops::attention(q, k, v, static_cast<int>(c.heads)));
+    HostTensor want = ops::ref::attention(host("q"), host("k"), host("v"), static_cast<int>(c.heads));
+    Tol t = tol({1e-5, 1e-6}, {2e-3, 1e-5});
+    expect_close(got, want, t.rtol, t.atol,
+                 "attention Nq=" + std::to_string(c.Nq) + " Nk=" + std::to_string(c.Nk) + " D=" + std::to_string(c.D));
+  }
+}
+
+TEST_P(OpTest, ConcatAndUpsample) {
+  reset();
+  HostTensor got = run_one(ops::concat({in("a", random_tensor({2, 3, 5, 7}, rng)), in("b", random_tensor({2, 4, 5, 7}, rng)),
+                                        in("c", random_tensor({2, 1, 5, 7}, rng))}, 1));
+  expect_close(got, ops::ref::concat({&host("a"), &host("b"), &host("c")}, 1), 0, 0, "concat dim 1");
+  reset();
+  got = run_one(ops::concat({in("a", random_tensor({3, 5}, rng)), in("b", random_tensor({3, 2}, rng))}, -1));
+  expect_close(got, ops::ref::concat({&host("a"), &host("b")}, -1), 0, 0, "concat last");
+  for (auto [h, w, oh, ow] : std::vector<std::array<int64_t, 4>>{{3, 5, 6, 10}, {4, 4, 7, 9}, {5, 3, 5, 3}, {7, 7, 3, 2}}) {
+    reset();
+    got = run_one(ops::upsample_nearest(in("x", random_tensor({2, 3, h, w}, rng)), oh, ow));
+    expect_close(got, ops::ref::upsample_nearest(host("x"), oh, ow), 0, 0, "upsample");
+  }
+}
+
+TEST_P(OpTest, TimestepEmbeddingMatchesDiffusers) {
+  for (auto [dim, flip, shift] : std::vector<std::tuple<int, bool, float>>{{320, true, 0.0f}, {32, false, 1.0f}, {33, true, 0.0f}}) {
+    reset();
+    HostTensor t({4}, std::vector<float>{999.0f, 801.0f, 1.0f, 0.0f});
+    inputs_["t"] = t;
+    Value tv = g_->input("t", {4}, DType::f32);
+    HostTensor got = run_one(ops::timestep_embedding(tv, dim, flip, shift));
+    Tol tl = tol({0, 2e-6}, {0, 1e-3});
+    expect_close(got, ops::ref::timestep_embedding(t, dim, flip, shift), tl.rtol, tl.atol, "timestep_embedding");
+  }
+}
+
+INSTANTIATE_TEST_SUITE_P(Precision, OpTest, ::testing::Values(DType::f32, DType::f16), case_name);
+
+// ---- tensors larger than one binding ----------------------------------------------------------
+
+class SplitTest : public VulkanTest {
+ protected:
+  std::mt19937 rng{99};
+};
+
+// With a per-binding limit of 4096 elements every op below must split its dispatch
+// into windows; the result must not change.
+TEST_F(SplitTest, OpsSplitWhenTensorsExceedOneBinding) {
+  Runtime& small = small_binding_runtime(4096);
+  Graph g;
+  // conv1 splits by sample (2400 elements each), conv2 by output channel (4800 per sample),
+  // group norm between (sample, group) slices.
+  HostTensor x = random_tensor({3, 8, 10, 10}, rng), w = random_tensor({24, 8, 3, 3}, rng), b = random_tensor({24}, rng);
+  HostTensor w2 = random_tensor({48, 24, 3, 3}, rng), gw = random_tensor({48}, rng), gb = random_tensor({48}, rng);
+  Value xv = g.input("x", x.shape);
+  Value conv = ops::conv2d(xv, g.param("w", w, DType::f32), g.param("b", b, DType::f32), ops::Conv2dParams::same(3));
+  Value conv2 = ops::conv2d(conv, g.param("w2", w2, DType::f32), {}, ops::Conv2dParams::same(3));
+  Value gn = ops::group_norm(conv2, 8, g.param("gw", gw, DType::f32), g.param("gb", gb, DType::f32), 1e-5f, true);
+  Value sum = ops::add(conv, ops::scale(conv, 2.0f));
+  Value up = ops::upsample_nearest2x(sum);
+  HostTensor lw = random_tensor({40, 24}, rng);
+  Value tokens = ops::linear_from_channels(sum, g.param("lw", lw, DType::f32));
+  Value att = ops::attention(tokens, tokens, tokens, 2);
+  Value cat = ops::concat({sum, conv}, 1);
+  g.mark_output(gn, "gn");
+  g.mark_output(up, "up");
+  g.mark_output(att, "att");
+  g.mark_output(cat, "cat");
+  auto got = run(small, g, {{"x", x}}, {"gn", "up", "att", "cat"});
+  for (auto& m : small.context().take_validation_messages()) ADD_FAILURE() << "validation: " << m;
+  // Splitting changes no arithmetic: the same graph without splits gives the same bits.
+  auto whole = run(runtime(), g, {{"x", x}}, {"gn", "up", "att", "cat"});
+  for (const char* name : {"gn", "up", "att", "cat"}) EXPECT_EQ(got[name].data, whole[name].data) << name;
+
+  HostTensor rc = ops::ref::conv2d(x, w, &b, ops::Conv2dParams::same(3));
+  HostTensor rc2 = ops::ref::conv2d(rc, w2, nullptr, ops::Conv2dParams::same(3));
+  HostTensor rs = ops::ref::binary(ops::BinaryOp::add, rc, ops::ref::unary(ops::UnaryOp::scale, rc, 2.0f));
+  expect_close(got["gn"], ops::ref::group_norm(rc2, 8, gw, gb, 1e-5f, true), 1e-5, 1e-6, "split conv + group norm");
+  expect_close(got["up"], ops::ref::upsample_nearest(rs, 20, 20), 1e-5, 1e-6, "split upsample");
+  // (attention over these large tokens is ill-conditioned against a reference fed
+  // double-rounded tokens; the bit comparison above covers it)
+  expect_close(got["cat"], ops::ref::concat({&rs, &rc}, 1), 1e-5, 1e-6, "split concat");
+}
+
+TEST_F(SplitTest, GemmSplitsRowsOfOneLargeMatrix) {
+  Runtime& small = small_binding_runtime(4096);
+  Graph g;
+  HostTensor x = random_tensor({300, 50}, rng), w = random_tensor({30, 50}, rng);
+  g.mark_output(ops::linear(g.input("x", x.shape), g.param("w", w, DType::f32)), "y");
+  auto got = run(small, g, {{"x", x}}, {"y"});
+  expect_close(got["y"], ops::ref::linear(x, w, nullptr, nullptr), 2e-6, 1e-6, "split linear");
+  for (auto& m : small.context().take_validation_messages()) ADD_FAILURE() << "validation: " << m;
+}
+
+// A real tensor above lavapipe's 128 MiB storage-buffer range (160 MiB of fp32).
+TEST_F(SplitTest, TensorLargerThan128MiB) {
+  const int64_t n = 40 * 1024 * 1024 + 3;
+  ASSERT_GT(n * 4, int64_t(128) << 20);
+  Graph g;
+  Value a = g.input("a", {n});
+  Value b = g.input("b", {1});
+  g.mark_output(ops::binary(ops::BinaryOp::mul, a, b, 1.0f), "y");
+  HostTensor x({n});
+  for (int64_t i = 0; i < n; ++i) x.data[i] = static_cast<float>(i % 1000) - 500.0f;
+  auto got = run(runtime(), g, {{"a", x}, {"b", HostTensor({1}, std::vector<float>{0.5f})}}, {"y"});
+  int64_t wrong = 0;
+  int64_t first_wrong = -1;
+  for (int64_t i = 0; i < n; ++i)
+    if (got["y"].data[i] != x.data[i] * 0.5f) {
+      if (first_wrong < 0) first_wrong = i;
+      ++wrong;
+    }
+  EXPECT_EQ(wrong, 0) << "first wrong element " << first_wrong;
+}
+
+// ---- bad input to the builder ------------------------------------------------------------------
+
+TEST(OpErrors, InvalidShapesNameTheOpAndShapes) {
+  Graph g;
+  Value x = g.input("x", {1, 3, 8, 8});
+  Value w = g.param("w", {4, 5, 3, 3}, std::vector<float>(180), DType::f32);
+  try {
+    ops::conv2d(x, w, {}, ops::Conv2dParams::same(3));
+    FAIL();
+  } catch (const Error& e) {
+    std::string m = e.what();
+    EXPECT_NE(m.find("conv2d"), std::string::npos) << m;
+    EXPECT_NE(m.find("[1, 3, 8, 8]"), std::string::npos) << m;
+    EXPECT_NE(m.find("[4, 5, 3, 3]"), std::string::npos) << m;
+  }
+  EXPECT_THROW(ops::add(x, g.input("y", {2, 8})), Error);
+  EXPECT_THROW(ops::group_norm(x, 2, g.input("gg", {3}), g.input("gb", {3}), 1e-5f), Error);
+  EXPECT_THROW(ops::attention(g.input("q", {1, 4, 10}), g.input("k", {1, 4, 10}), g.input("v", {1, 4, 10}), 3), Error);
+  EXPECT_THROW(ops::linear(g.input("l", {2, 7}), g.input("lw", {3, 8})), Error);
+  EXPECT_THROW(g.input("bad", {2, 0, 3}), Error);
+  EXPECT_THROW(g.reshape(x, {5, 5}), Error);
+  EXPECT_THROW(ops::concat({x, g.input("c", {1, 3, 8, 9})}, 1), Error);
+}

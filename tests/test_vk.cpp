@@ -1,0 +1,105 @@
+// The Vulkan layer: device choice, the sub-allocator, the pipeline cache file.
+#include <gtest/gtest.h>
+
+#include <cstdlib>
+#include <filesystem>
+
+#include "engine/error.h"
+#include "tests/testing.h"
+
+using namespace diffcalib;
+using diffcalib::testing::runtime;
+
+TEST(Vk, ListsAtLeastOneDevice) {
+  auto devices = vk::Context::list_devices();
+  ASSERT_FALSE(devices.empty());
+  for (const auto& d : devices) EXPECT_FALSE(d.name.empty());
+}
+
+TEST(Vk, UnknownDeviceNameIsAClearError) {
+  vk::ContextOptions o;
+  o.device = "no-such-device-xyz";
+  try {
+    vk::Context ctx(o);
+    FAIL() << "expected an error";
+  } catch (const Error& e) {
+    EXPECT_NE(std::string(e.what()).find("no Vulkan device matches 'no-such-device-xyz'"), std::string::npos) << e.what();
+  }
+}
+
+TEST(Vk, SelectsDeviceByIndexAndName) {
+  auto devices = vk::Context::list_devices();
+  vk::ContextOptions by_index;
+  by_index.device = "0";
+  by_index.cache_dir = "-";
+  vk::Context a(by_index);
+  EXPECT_EQ(a.info().index, 0u);
+  vk::ContextOptions by_name;
+  by_name.device = devices[0].name.substr(0, 4);
+  by_name.cache_dir = "-";
+  vk::Context b(by_name);
+  EXPECT_NE(b.info().name.find(by_name.device), std::string::npos);
+}
+
+TEST(Vk, AllocatorReusesFreedRangesAndCountsPeak) {
+  vk::Allocator alloc(runtime().context());
+  {
+    vk::Buffer a(alloc, 1000, "a"), b(alloc, 5000, "b");
+    EXPECT_EQ(a.offset() % vk::Allocator::kAlignment, 0u);
+    EXPECT_NE(a.offset(), b.offset());
+    EXPECT_EQ(alloc.stats().in_use, 1024u + 5120u);
+  }
+  EXPECT_EQ(alloc.stats().in_use, 0u);
+  vk::Buffer c(alloc, 6000, "c");
+  EXPECT_EQ(c.offset(), 0u) << "freed neighbours must coalesce";
+  EXPECT_EQ(alloc.stats().peak, 6144u);
+  EXPECT_EQ(alloc.stats().reserved, 256u << 20);  // one block
+}
+
+TEST(Vk, BudgetIsEnforcedWithAClearError) {
+  vk::Allocator alloc(runtime().context(), 8 << 20);
+  vk::Buffer a(alloc, 6 << 20, "first");
+  try {
+    vk::Buffer b(alloc, 4 << 20, "second tensor");
+    FAIL() << "expected out of memory";
+  } catch (const Error& e) {
+    EXPECT_NE(std::string(e.what()).find("out of device memory: second tensor"), std::string::npos) << e.what();
+  }
+}
+
+TEST(Vk, PipelineCacheIsWrittenAtomically) {
+  auto dir = std::filesystem::temp_directory_path() / ("diffcalib-cache-test-" + std::to_string(::getpid()));
+  std::filesystem::remove_all(dir);
+  {
+    vk::ContextOptions o;
+    o.cache_dir = dir.string();
+    vk::Context ctx(o);
+    vk::PipelineCache pc(ctx);
+    pc.get("unary", false, 1, std::vector<uint32_t>{1});
+    pc.save();
+  }
+  size_t files = 0, temporaries = 0;
+  for (auto& e : std::filesystem::directory_iterator(dir)) {
+    ++files;
+    temporaries += e.path().string().find(".tmp.") != std::string::npos;
+    EXPECT_GE(std::filesystem::file_size(e.path()), 32u);  // at least the header (lavapipe stores no more)
+  }
+  EXPECT_EQ(files, 1u);
+  EXPECT_EQ(temporaries, 0u);
+  // A corrupt cache file is ignored, not handed to the driver.
+  for (auto& e : std::filesystem::directory_iterator(dir)) std::filesystem::resize_file(e.path(), 20);
+  {
+    vk::ContextOptions o;
+    o.cache_dir = dir.string();
+    vk::Context ctx(o);
+    vk::PipelineCache pc(ctx);
+    EXPECT_NO_THROW(pc.get("unary", false, 1, std::vector<uint32_t>{1}));
+  }
+  std::filesystem::remove_all(dir);
+}
+
+TEST(Vk, TestsRunUnderTheValidationLayer) {
+  const char* off = std::getenv("DIFFCALIB_TEST_NO_VALIDATION");
+  if (off && std::string(off) == "1") return;  // explicitly disabled by the developer
+  EXPECT_TRUE(runtime().context().validation_enabled());
+}

@@ -1,0 +1,83 @@
+#include "tests/testing.h"
+
+#include <cmath>
+#include <cstdlib>
+#include <memory>
+
+namespace diffcalib::testing {
+
+namespace {
+bool validation_wanted() {
+  const char* off = std::getenv("DIFFCALIB_TEST_NO_VALIDATION");
+  return !(off && std::string(off) == "1");
+}
+}  // namespace
+
+Runtime& runtime() {
+  static std::unique_ptr<Runtime> rt = [] {
+    RuntimeOptions o;
+    o.context.validation = validation_wanted();
+    return std::make_unique<Runtime>(o);
+  }();
+  return *rt;
+}
+
+Runtime& small_binding_runtime(uint64_t elements) {
+  static std::map<uint64_t, std::unique_ptr<Runtime>> rts;
+  auto& rt = rts[elements];
+  if (!rt) {
+    RuntimeOptions o;
+    o.context.validation = validation_wanted();
+    o.context.max_binding_elements = elements;
+    rt = std::make_unique<Runtime>(o);
+  }
+  return *rt;
+}
+
+void VulkanTest::TearDown() {
+  auto messages = runtime().context().take_validation_messages();
+  for (const auto& m : messages) ADD_FAILURE() << "validation: " << m;
+}
+
+HostTensor random_tensor(const Shape& s, std::mt19937& rng, float lo, float hi) {
+  std::uniform_real_distribution<float> u(lo, hi);
+  HostTensor t(s);
+  for (auto& v : t.data) v = u(rng);
+  return t;
+}
+
+HostTensor rounded_to_half(const HostTensor& t) {
+  HostTensor r = t;
+  for (auto& v : r.data) v = round_to_half(v);
+  return r;
+}
+
+Diff compare(const HostTensor& got, const HostTensor& want) {
+  Diff d;
+  for (size_t i = 0; i < want.data.size(); ++i) {
+    double e = std::abs(double(got.data[i]) - want.data[i]);
+    if (!(e <= d.max_abs)) d.max_abs = std::isnan(e) ? INFINITY : e;
+    d.max_ref = std::max(d.max_ref, std::abs(double(want.data[i])));
+  }
+  return d;
+}
+
+void expect_close(const HostTensor& got, const HostTensor& want, double rtol, double atol, const std::string& what) {
+  ASSERT_EQ(got.shape, want.shape) << what;
+  Diff d = compare(got, want);
+  double tol = atol + rtol * d.max_ref;
+  EXPECT_LE(d.max_abs, tol) << what << ": max abs error " << d.max_abs << " (max |ref| " << d.max_ref
+                            << ", tolerance " << tol << ")";
+}
+
+std::map<std::string, HostTensor> run(Runtime& rt, const Graph& g, const std::map<std::string, HostTensor>& inputs,
+                                      const std::vector<std::string>& outputs) {
+  Executor ex(rt, g);
+  for (const auto& [name, t] : inputs) ex.set_input(name, t.data);
+  ex.run();
+  std::map<std::string, HostTensor> out;
+  for (const auto& name : outputs) out[name] = ex.read(name);
+  return out;
+}
+
+}  // namespace diffcalib::testing

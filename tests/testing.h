@@ -1,0 +1,44 @@
+// Shared test helpers: one Runtime per test binary with the validation layer on
+// (any validation message fails the test that caused it), random tensors, and
+// comparison against CPU references.
+#pragma once
+#include <gtest/gtest.h>
+
+#include <map>
+#include <random>
+#include <string>
+
+#include "engine/graph/executor.h"
+#include "engine/graph/graph.h"
+#include "engine/runtime.h"
+
+namespace diffcalib::testing {
+
+// The process-wide runtime used by tests (validation on when the layer is installed,
+// which the test script ensures; DIFFCALIB_TEST_NO_VALIDATION=1 turns it off).
+Runtime& runtime();
+// A runtime whose per-binding limit is `elements`, so ops must split their dispatches.
+Runtime& small_binding_runtime(uint64_t elements);
+
+// Fails the current test if the validation layer reported anything.
+class VulkanTest : public ::testing::Test {
+ protected:
+  void TearDown() override;
+};
+
+HostTensor random_tensor(const Shape& s, std::mt19937& rng, float lo = -1.0f, float hi = 1.0f);
+HostTensor rounded_to_half(const HostTensor& t);
+
+struct Diff {
+  double max_abs = 0, max_ref = 0;
+};
+Diff compare(const HostTensor& got, const HostTensor& want);
+
+// Asserts max |got - want| <= atol + rtol * max |want|, printing both.
+void expect_close(const HostTensor& got, const HostTensor& want, double rtol, double atol, const std::string& what);
+
+// Builds nothing: runs an already built graph with the given inputs and returns the named outputs.
+std::map<std::string, HostTensor> run(Runtime& rt, const Graph& g, const std::map<std::string, HostTensor>& inputs,
+                                      const std::vector<std::string>& outputs);
+
+}  // namespace diffcalib::testing
