@@ -39,7 +39,7 @@ void run_info(const InfoOptions& o) {
   std::printf("  shared memory %u KiB, subgroup %u, fp16 arithmetic %s, fp16 texel read/write %s/%s, timestamps %s\n",
               l.max_shared_memory >> 10, l.subgroup_size, l.float16_arithmetic ? "yes" : "no",
               l.r16f_texel_read ? "yes" : "no", l.r16f_texel_write ? "yes" : "no", l.timestamps ? "yes" : "no");
-  std::printf("  kernels: %s\n", ctx.is_cpu() ? "CPU-device variants (8x8 register blocks, no shared memory)"
+  std::printf("  kernels: %s\n", ctx.cpu_kernels() ? "CPU-device variants (8x8 register blocks, no shared memory)"
                                               : "GPU variants (4x4 register blocks, 16x16 workgroups)");
 }
 

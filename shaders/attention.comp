@@ -1,5 +1,6 @@
 #version 450
 #extension GL_GOOGLE_include_directive : require
+#extension GL_EXT_control_flow_attributes : require
 // Multi-head scaled dot-product attention, flash style: each invocation owns one
 // (query, head) row, streams the keys in blocks of KB with an online softmax
 // (running max and sum, fp32), and never materialises the Nq x Nk scores.
@@ -42,7 +43,7 @@ void main() {
   for (int j0 = 0; j0 < p.Nk; j0 += KB) {
     float s[KB];
     float block_max = -3.402823466e38;
-    for (int jj = 0; jj < KB; ++jj) {
+    [[unroll]] for (int jj = 0; jj < KB; ++jj) {
       int j = min(j0 + jj, p.Nk - 1);
       float d = 0.0;
       for (int c = 0; c < D; ++c) d = fma(q[c], LOAD(K, kbase + j * p.k_sn + c), d);
@@ -53,7 +54,7 @@ void main() {
     float correction = exp(m - m_new);
     l *= correction;
     for (int c = 0; c < D; ++c) acc[c] *= correction;
-    for (int jj = 0; jj < KB; ++jj) {
+    [[unroll]] for (int jj = 0; jj < KB; ++jj) {
       if (j0 + jj >= p.Nk) break;
       int j = j0 + jj;
       float w = exp(s[jj] - m_new);

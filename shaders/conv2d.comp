@@ -1,5 +1,6 @@
 #version 450
 #extension GL_GOOGLE_include_directive : require
+#extension GL_EXT_control_flow_attributes : require
 // 2-D convolution (NCHW, OIHW weights) as an implicit GEMM: M = output channels,
 // N = output pixels, K = Ci*KH*KW gathered on the fly (no im2col buffer). Each
 // invocation computes TM channels x TN pixels in registers. KH, KW are
@@ -33,18 +34,18 @@ void main() {
 
   int iy0[TN];
   int ix0[TN];
-  for (int j = 0; j < TN; ++j) {
+  [[unroll]] for (int j = 0; j < TN; ++j) {
     int q = min(n0 + j, npix - 1);
     iy0[j] = (q / p.OW) * p.sy - p.py;
     ix0[j] = (q % p.OW) * p.sx - p.px;
   }
   int wrow[TM];
   const int ksize = p.Ci * KH * KW;
-  for (int i = 0; i < TM; ++i) wrow[i] = p.w_off + min(m0 + i, p.Co - 1) * ksize;
+  [[unroll]] for (int i = 0; i < TM; ++i) wrow[i] = p.w_off + min(m0 + i, p.Co - 1) * ksize;
 
   float acc[TM][TN];
-  for (int i = 0; i < TM; ++i)
-    for (int j = 0; j < TN; ++j) acc[i][j] = 0.0;
+  [[unroll]] for (int i = 0; i < TM; ++i)
+    [[unroll]] for (int j = 0; j < TN; ++j) acc[i][j] = 0.0;
 
   const int plane = p.H * p.Wd;
   int xbase = p.x_off + b * p.x_sb;
@@ -54,24 +55,24 @@ void main() {
       for (int kx = 0; kx < KW; ++kx, ++wk) {
         float xv[TN];
         float wv[TM];
-        for (int j = 0; j < TN; ++j) {
+        [[unroll]] for (int j = 0; j < TN; ++j) {
           int iy = iy0[j] + ky, ix = ix0[j] + kx;
           bool inside = iy >= 0 && iy < p.H && ix >= 0 && ix < p.Wd;
           float v = LOAD(X, inside ? xbase + iy * p.Wd + ix : xbase);
           xv[j] = inside ? v : 0.0;
         }
-        for (int i = 0; i < TM; ++i) wv[i] = LOAD(W, wrow[i] + wk);
-        for (int i = 0; i < TM; ++i)
-          for (int j = 0; j < TN; ++j) acc[i][j] = fma(wv[i], xv[j], acc[i][j]);
+        [[unroll]] for (int i = 0; i < TM; ++i) wv[i] = LOAD(W, wrow[i] + wk);
+        [[unroll]] for (int i = 0; i < TM; ++i)
+          [[unroll]] for (int j = 0; j < TN; ++j) acc[i][j] = fma(wv[i], xv[j], acc[i][j]);
       }
     }
   }
 
-  for (int i = 0; i < TM; ++i) {
+  [[unroll]] for (int i = 0; i < TM; ++i) {
     int co = m0 + i;
     if (co >= p.Co) break;
     float bias = HAS_BIAS == 1 ? LOAD(BIASV, p.bias_off + co) : 0.0;
-    for (int j = 0; j < TN; ++j) {
+    [[unroll]] for (int j = 0; j < TN; ++j) {
       int q = n0 + j;
       if (q >= npix) break;
       int o = b * p.y_sb + co * npix + q;

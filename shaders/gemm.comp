@@ -1,5 +1,6 @@
 #version 450
 #extension GL_GOOGLE_include_directive : require
+#extension GL_EXT_control_flow_attributes : require
 // C[b](m, n) = (alpha * sum_k A[b](m, k) B[b](k, n) + bias + residual[b](m, n)) / div
 // Every operand is addressed by strides, so transposed and permuted views (linear
 // layers over NCHW activations, 1x1 convolutions) need no copies. Each invocation
@@ -33,27 +34,27 @@ void main() {
 
   int arow[TM];
   int bcol[TN];
-  for (int i = 0; i < TM; ++i) arow[i] = p.a_off + b * p.a_sb + min(m0 + i, p.M - 1) * p.a_sm;
-  for (int j = 0; j < TN; ++j) bcol[j] = p.b_off + b * p.b_sb + min(n0 + j, p.N - 1) * p.b_sn;
+  [[unroll]] for (int i = 0; i < TM; ++i) arow[i] = p.a_off + b * p.a_sb + min(m0 + i, p.M - 1) * p.a_sm;
+  [[unroll]] for (int j = 0; j < TN; ++j) bcol[j] = p.b_off + b * p.b_sb + min(n0 + j, p.N - 1) * p.b_sn;
 
   float acc[TM][TN];
-  for (int i = 0; i < TM; ++i)
-    for (int j = 0; j < TN; ++j) acc[i][j] = 0.0;
+  [[unroll]] for (int i = 0; i < TM; ++i)
+    [[unroll]] for (int j = 0; j < TN; ++j) acc[i][j] = 0.0;
 
   for (int k = 0; k < p.K; ++k) {
     float av[TM];
     float bv[TN];
     // all fetches of a step before its FMAs
-    for (int i = 0; i < TM; ++i) av[i] = LOAD(A, arow[i] + k * p.a_sk);
-    for (int j = 0; j < TN; ++j) bv[j] = LOAD(B, bcol[j] + k * p.b_sk);
-    for (int i = 0; i < TM; ++i)
-      for (int j = 0; j < TN; ++j) acc[i][j] = fma(av[i], bv[j], acc[i][j]);
+    [[unroll]] for (int i = 0; i < TM; ++i) av[i] = LOAD(A, arow[i] + k * p.a_sk);
+    [[unroll]] for (int j = 0; j < TN; ++j) bv[j] = LOAD(B, bcol[j] + k * p.b_sk);
+    [[unroll]] for (int i = 0; i < TM; ++i)
+      [[unroll]] for (int j = 0; j < TN; ++j) acc[i][j] = fma(av[i], bv[j], acc[i][j]);
   }
 
-  for (int i = 0; i < TM; ++i) {
+  [[unroll]] for (int i = 0; i < TM; ++i) {
     int m = m0 + i;
     if (m >= p.M) break;
-    for (int j = 0; j < TN; ++j) {
+    [[unroll]] for (int j = 0; j < TN; ++j) {
       int n = n0 + j;
       if (n >= p.N) break;
       float v = acc[i][j] * p.alpha;

@@ -5,6 +5,7 @@
 
 #include <random>
 
+#include "engine/error.h"
 #include "engine/graph/planner.h"
 #include "engine/ops/ops.h"
 #include "tests/testing.h"
@@ -160,4 +161,31 @@ TEST(Planner, DisjointLifetimesShareAndOverlappingOnesDoNot) {
   EXPECT_EQ(p.arena[e.id()], MemoryPlan::kOwn);
   EXPECT_EQ(p.activation_bytes, 4u * 4096u);
   EXPECT_EQ(p.planned_bytes(), 3u * 4096u);  // a, b and c are alive at once
+}
+
+TEST(Executor, OutOfDeviceMemoryIsAClearError) {
+  RuntimeOptions o;
+  o.max_device_memory = 1 << 20;
+  o.context.cache_dir = "-";
+  Runtime small(o);
+  Graph g;
+  Value x = g.input("x", {2, 1024, 1024});  // 8 MiB
+  g.mark_output(ops::scale(x, 2.0f), "y");
+  try {
+    Executor ex(small, g);
+    FAIL() << "expected out of memory";
+  } catch (const Error& e) {
+    EXPECT_NE(std::string(e.what()).find("out of device memory"), std::string::npos) << e.what();
+  }
+}
+
+TEST(Executor, UnknownInputsAndWrongSizesAreRejected) {
+  Graph g;
+  Value x = g.input("x", {4});
+  g.mark_output(ops::scale(x, 2.0f), "y");
+  Executor ex(runtime(), g);
+  std::vector<float> three(3), four(4);
+  EXPECT_THROW(ex.set_input("nope", four), Error);
+  EXPECT_THROW(ex.set_input("x", three), Error);
+  EXPECT_THROW(ex.read("nope"), Error);
 }

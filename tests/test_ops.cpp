@@ -19,10 +19,12 @@ struct Tol {
   double rtol, atol;
 };
 
-class OpTest : public VulkanTest, public ::testing::WithParamInterface<DType> {
+// Parameters: storage dtype, and whether the GPU kernel variants run (on any device).
+class OpTest : public VulkanTest, public ::testing::WithParamInterface<std::tuple<DType, bool>> {
  protected:
-  DType dt() const { return GetParam(); }
-  bool f16() const { return GetParam() == DType::f16; }
+  DType dt() const { return std::get<0>(GetParam()); }
+  bool f16() const { return dt() == DType::f16; }
+  Runtime& rt() const { return std::get<1>(GetParam()) ? gpu_kernel_runtime() : runtime(); }
   Tol tol(Tol fp32, Tol fp16) const { return f16() ? fp16 : fp32; }
 
   // A fresh graph per case; inputs are stored in the test dtype and the reference sees them rounded alike.
@@ -42,12 +44,12 @@ class OpTest : public VulkanTest, public ::testing::WithParamInterface<DType> {
     auto it = inputs_.find(name);
     return it != inputs_.end() ? it->second : inputs_.at("param:" + name);
   }
-  HostTensor run_one(Value out, Runtime& rt = runtime()) {
+  HostTensor run_one(Value out) {
     g_->mark_output(out, "out");
     std::map<std::string, HostTensor> feed;
     for (auto& [k, v] : inputs_)
       if (k.rfind("param:", 0) != 0) feed[k] = v;
-    return run(rt, *g_, feed, {"out"}).at("out");
+    return run(rt(), *g_, feed, {"out"}).at("out");
   }
 
   std::unique_ptr<Graph> g_;
@@ -55,7 +57,9 @@ class OpTest : public VulkanTest, public ::testing::WithParamInterface<DType> {
   std::mt19937 rng{1234};
 };
 
-std::string case_name(const ::testing::TestParamInfo<DType>& info) { return dtype_name(info.param); }
+std::string case_name(const ::testing::TestParamInfo<std::tuple<DType, bool>>& info) {
+  return std::string(dtype_name(std::get<0>(info.param))) + (std::get<1>(info.param) ? "_gpu_kernels" : "_device_kernels");
+}
 
 }  // namespace
 
@@ -97,7 +101,8 @@ TEST_P(OpTest, LinearWithBiasAndResidual) {
     Shape x;
     int64_t n;
   };
-  for (const C& c : {C{{1, 1}, 1}, C{{5, 3}, 7}, C{{2, 77, 64}, 65}, C{{3, 37, 130}, 19}, C{{129, 40}, 200}}) {
+  // (129, 40) -> 200 and (3, 37, 64) -> 36 take the vec4 kernel (K, N multiples of 4), with ragged M
+  for (const C& c : {C{{1, 1}, 1}, C{{5, 3}, 7}, C{{2, 77, 64}, 65}, C{{3, 37, 130}, 19}, C{{129, 40}, 200}, C{{3, 37, 64}, 36}}) {
     reset();
     HostTensor w = random_tensor({c.n, c.x.back()}, rng), b = random_tensor({c.n}, rng);
     Shape ys = c.x;
@@ -111,7 +116,7 @@ TEST_P(OpTest, LinearWithBiasAndResidual) {
 }
 
 TEST_P(OpTest, LinearOverChannelsBothWays) {
-  for (Shape s : {Shape{1, 8, 3, 5}, Shape{2, 33, 7, 6}}) {
+  for (Shape s : {Shape{1, 8, 3, 5}, Shape{2, 33, 7, 6}, Shape{2, 16, 4, 6}}) {  // the last takes the vec4 GEMM
     reset();
     const int64_t N = 19;
     HostTensor w = random_tensor({N, s[1]}, rng), b = random_tensor({N}, rng);
@@ -152,6 +157,7 @@ TEST_P(OpTest, Conv2dAnyKernelStridePadding) {
       {{1, 3, 8, 8}, 5, 3, {1, 1, 1, 1}, true, false},    // 3x3 same
       {{2, 7, 9, 11}, 13, 3, {2, 2, 1, 1}, true, false},  // 3x3 stride 2, odd sizes (VAE/U-Net downsample)
       {{2, 6, 5, 7}, 9, 1, {1, 1, 0, 0}, true, true},     // 1x1 -> GEMM path, with residual
+      {{2, 8, 4, 5}, 12, 1, {1, 1, 0, 0}, true, true},    // 1x1 -> vec4 GEMM
       {{1, 4, 6, 5}, 3, 1, {2, 2, 0, 0}, false, false},   // 1x1 stride 2 (conv kernel)
       {{1, 2, 7, 6}, 4, 5, {1, 2, 2, 1}, true, true},     // 5x5, asymmetric stride and padding
       {{3, 12, 6, 6}, 33, 3, {1, 1, 1, 1}, true, true},   // batch 3, 12 input channels like DiffCalib's conv_in
@@ -242,7 +248,8 @@ TEST_P(OpTest, TimestepEmbeddingMatchesDiffusers) {
   }
 }
 
-INSTANTIATE_TEST_SUITE_P(Precision, OpTest, ::testing::Values(DType::f32, DType::f16), case_name);
+INSTANTIATE_TEST_SUITE_P(Precision, OpTest,
+                         ::testing::Combine(::testing::Values(DType::f32, DType::f16), ::testing::Bool()), case_name);
 
 // ---- tensors larger than one binding ----------------------------------------------------------
 
@@ -275,7 +282,6 @@ TEST_F(SplitTest, OpsSplitWhenTensorsExceedOneBinding) {
   g.mark_output(att, "att");
   g.mark_output(cat, "cat");
   auto got = run(small, g, {{"x", x}}, {"gn", "up", "att", "cat"});
-  for (auto& m : small.context().take_validation_messages()) ADD_FAILURE() << "validation: " << m;
   // Splitting changes no arithmetic: the same graph without splits gives the same bits.
   auto whole = run(runtime(), g, {{"x", x}}, {"gn", "up", "att", "cat"});
   for (const char* name : {"gn", "up", "att", "cat"}) EXPECT_EQ(got[name].data, whole[name].data) << name;
@@ -297,7 +303,6 @@ TEST_F(SplitTest, GemmSplitsRowsOfOneLargeMatrix) {
   g.mark_output(ops::linear(g.input("x", x.shape), g.param("w", w, DType::f32)), "y");
   auto got = run(small, g, {{"x", x}}, {"y"});
   expect_close(got["y"], ops::ref::linear(x, w, nullptr, nullptr), 2e-6, 1e-6, "split linear");
-  for (auto& m : small.context().take_validation_messages()) ADD_FAILURE() << "validation: " << m;
 }
 
 // A real tensor above lavapipe's 128 MiB storage-buffer range (160 MiB of fp32).

@@ -22,9 +22,36 @@ Runtime& runtime() {
   return *rt;
 }
 
-Runtime& small_binding_runtime(uint64_t elements) {
+Runtime& gpu_kernel_runtime() {
+  static std::unique_ptr<Runtime> rt = [] {
+    RuntimeOptions o;
+    o.context.validation = validation_wanted();
+    o.context.kernels = "gpu";
+    return std::make_unique<Runtime>(o);
+  }();
+  return *rt;
+}
+
+namespace {
+std::map<uint64_t, std::unique_ptr<Runtime>>& small_runtimes() {
   static std::map<uint64_t, std::unique_ptr<Runtime>> rts;
-  auto& rt = rts[elements];
+  return rts;
+}
+}  // namespace
+
+std::vector<std::string> take_all_validation_messages() {
+  std::vector<std::string> all = runtime().context().take_validation_messages();
+  auto more = gpu_kernel_runtime().context().take_validation_messages();
+  all.insert(all.end(), more.begin(), more.end());
+  for (auto& [n, rt] : small_runtimes()) {
+    auto m = rt->context().take_validation_messages();
+    all.insert(all.end(), m.begin(), m.end());
+  }
+  return all;
+}
+
+Runtime& small_binding_runtime(uint64_t elements) {
+  auto& rt = small_runtimes()[elements];
   if (!rt) {
     RuntimeOptions o;
     o.context.validation = validation_wanted();
@@ -35,7 +62,7 @@ Runtime& small_binding_runtime(uint64_t elements) {
 }
 
 void VulkanTest::TearDown() {
-  auto messages = runtime().context().take_validation_messages();
+  auto messages = take_all_validation_messages();
   for (const auto& m : messages) ADD_FAILURE() << "validation: " << m;
 }
 

@@ -17,6 +17,8 @@ namespace diffcalib::testing {
 // The process-wide runtime used by tests (validation on when the layer is installed,
 // which the test script ensures; DIFFCALIB_TEST_NO_VALIDATION=1 turns it off).
 Runtime& runtime();
+// A runtime that uses the GPU kernel variants even on a CPU device, so both are tested.
+Runtime& gpu_kernel_runtime();
 // A runtime whose per-binding limit is `elements`, so ops must split their dispatches.
 Runtime& small_binding_runtime(uint64_t elements);
 
@@ -25,6 +27,8 @@ class VulkanTest : public ::testing::Test {
  protected:
   void TearDown() override;
 };
+// Collects (and clears) validation messages of every runtime the tests made.
+std::vector<std::string> take_all_validation_messages();
 
 HostTensor random_tensor(const Shape& s, std::mt19937& rng, float lo = -1.0f, float hi = 1.0f);
 HostTensor rounded_to_half(const HostTensor& t);

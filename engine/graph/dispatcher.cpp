@@ -22,6 +22,19 @@ Window Dispatcher::window(const TensorRef& t, uint64_t first, uint64_t count) co
   return w;
 }
 
+std::optional<Window> Dispatcher::window_vec4(const TensorRef& t, uint64_t first, uint64_t count) const {
+  Window w = window(t, first, count);
+  if (w.shift % 4 != 0) return std::nullopt;
+  // Round the range up to whole texels; allocations are padded to 256 bytes, so this stays inside.
+  uint64_t padded = (w.binding.elements + 3) / 4 * 4;
+  if (t.offset + (w.binding.offset - t.offset) + padded * dtype_size(t.dtype) >
+      t.offset + (static_cast<uint64_t>(t.numel()) * dtype_size(t.dtype) + 255) / 256 * 256)
+    return std::nullopt;
+  w.binding.elements = padded;
+  w.binding.vec4 = true;
+  return w;
+}
+
 uint64_t Dispatcher::slices_per_binding(uint64_t elements_per_slice, const std::string& op) const {
   const uint64_t slack = limits().min_texel_offset_alignment;  // worst-case shift, in elements
   uint64_t limit = max_binding_elements();

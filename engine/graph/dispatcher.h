@@ -4,6 +4,7 @@
 #include <array>
 #include <cstdint>
 #include <initializer_list>
+#include <optional>
 #include <span>
 #include <string>
 #include <vector>
@@ -40,12 +41,15 @@ class Dispatcher {
       : ctx_(ctx), pipelines_(pipelines), program_(program) {}
 
   const vk::DeviceLimits& limits() const { return ctx_.limits(); }
-  bool cpu_device() const { return ctx_.is_cpu(); }
+  // True when ops should use their CPU-device kernel variants.
+  bool cpu_device() const { return ctx_.cpu_kernels(); }
   // The most elements one binding may span.
   uint64_t max_binding_elements() const { return ctx_.limits().max_texel_buffer_elements; }
 
   Window window(const TensorRef& t, uint64_t first, uint64_t count) const;
   Window whole(const TensorRef& t) const { return window(t, 0, static_cast<uint64_t>(t.numel())); }
+  // The same window read as vec4 texels, when `first` falls on a texel boundary (shift % 4 == 0).
+  std::optional<Window> window_vec4(const TensorRef& t, uint64_t first, uint64_t count) const;
   // The largest number of consecutive outer slices (each `elements_per_slice` long)
   // that fit one binding wherever they start; throws when even one does not fit.
   uint64_t slices_per_binding(uint64_t elements_per_slice, const std::string& op) const;

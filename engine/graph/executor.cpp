@@ -35,10 +35,14 @@ Executor::Executor(Runtime& rt, const Graph& g, const ExecutorOptions& options)
     : rt_(rt), g_(g), options_(options) {
   plan_ = plan_memory(g, rt.context().limits().max_allocation_size, vk::Allocator::kAlignment);
   const auto& values = g.values();
+  // Parameters no node reads (e.g. weights an op replaced by a transposed copy) stay on the host.
+  std::vector<bool> read(values.size(), false);
+  for (const Node& n : g.nodes())
+    for (int in : n.inputs) read[static_cast<size_t>(g.storage_of(in))] = true;
   own_.resize(values.size());
   for (size_t i = 0; i < values.size(); ++i) {
     const ValueInfo& v = values[i];
-    bool own = v.kind == ValueKind::input || v.kind == ValueKind::param || v.output;
+    bool own = v.kind == ValueKind::input || (v.kind == ValueKind::param && read[i]) || v.output;
     if (!own) continue;
     own_[i] = vk::Buffer(rt.allocator(), value_bytes(v), v.name);
     if (v.kind == ValueKind::param) parameter_bytes_ += value_bytes(v);
@@ -97,7 +101,7 @@ void Executor::upload_parameters() {
     pending_bytes = 0;
   };
   for (size_t i = 0; i < values.size(); ++i) {
-    if (values[i].kind != ValueKind::param) continue;
+    if (values[i].kind != ValueKind::param || !own_[i]) continue;
     if (own_[i].mapped()) {
       encode(values[i].data, values[i].dtype, own_[i].mapped());
       continue;

@@ -1,6 +1,7 @@
 // Matrix products through shaders/gemm.comp: linear layers (also over the channels
 // of NCHW tensors), batched matmul. Fused epilogue: bias, residual, scale.
 #include <algorithm>
+#include <optional>
 
 #include "engine/ops/op_util.h"
 #include "engine/ops/ops.h"
@@ -78,9 +79,16 @@ class GemmNode : public Op {
       int64_t nb = std::min(batch_chunk, s.batch - b0);
       for (int64_t m0 = 0; m0 < s.M; m0 += row_chunk) {
         int64_t rows = std::min(row_chunk, s.M - m0);
-        Window wa = d.window(A, b0 * s.a.b + m0 * s.a.r, batch_extent(s.a, rows, s.K, nb));
-        Window wb = s.bm.b == 0 ? d.window(B, 0, extent(s.bm, s.K, s.N))
-                                : d.window(B, b0 * s.bm.b, batch_extent(s.bm, s.K, s.N, nb));
+        const uint64_t a_first = b0 * s.a.b + m0 * s.a.r, a_count = batch_extent(s.a, rows, s.K, nb);
+        const uint64_t b_first = s.bm.b == 0 ? 0 : b0 * s.bm.b;
+        const uint64_t b_count = s.bm.b == 0 ? extent(s.bm, s.K, s.N) : batch_extent(s.bm, s.K, s.N, nb);
+        Window wa = d.window(A, a_first, a_count);
+        Window wb = d.window(B, b_first, b_count);
+        std::optional<Window> wa4, wb4;
+        if (vec4_layout()) {
+          wa4 = d.window_vec4(A, a_first, a_count);
+          wb4 = d.window_vec4(B, b_first, b_count);
+        }
         Window wc = d.window(out, b0 * s.c.b + m0 * s.c.r, batch_extent(s.c, rows, s.N, nb));
         Window wbias = s.bias == 2 ? d.window(bias, m0, rows) : s.bias == 1 ? d.whole(bias) : d.window(bias, 0, 1);
         Window wr = s.residual ? d.window(res, b0 * s.c.b + m0 * s.c.r, batch_extent(s.c, rows, s.N, nb))
@@ -95,6 +103,13 @@ class GemmNode : public Op {
         } push{i32(rows), i32(s.N), i32(s.K), i32(wa.shift), i32(s.a.b), i32(s.a.r), i32(s.a.c),
                i32(wb.shift), i32(s.bm.b), i32(s.bm.r), i32(s.bm.c), i32(wc.shift), i32(s.c.b), i32(s.c.r),
                i32(s.c.c), i32(wbias.shift), i32(wr.shift), s.alpha, s.div};
+        if (wa4 && wb4) {
+          push.a_off = i32(wa4->shift), push.b_off = i32(wb4->shift);
+          std::array<uint32_t, 3> groups{ceil_div(s.N, 8 * 8), ceil_div(rows, 8 * 8), static_cast<uint32_t>(nb)};
+          d.dispatch("gemm_vec4", {8, 8, 8, 8, static_cast<uint32_t>(s.bias), s.residual ? 1u : 0u},
+                     {*wa4, *wb4, wbias, wr}, wc, push, groups, name_);
+          continue;
+        }
         std::array<uint32_t, 3> groups{ceil_div(s.N, t.wg_x * t.tn), ceil_div(rows, t.wg_y * t.tm),
                                        static_cast<uint32_t>(nb)};
         d.dispatch("gemm", {t.wg_x, t.wg_y, t.tm, t.tn, static_cast<uint32_t>(s.bias), s.residual ? 1u : 0u},
@@ -104,6 +119,14 @@ class GemmNode : public Op {
   }
 
  private:
+  // A contiguous along K, B along N, both in whole texels: the vec4 kernel applies.
+  bool vec4_layout() const {
+    const GemmSpec& s = s_;
+    auto m4 = [](int64_t v) { return v % 4 == 0; };
+    return s.a.c == 1 && s.bm.c == 1 && m4(s.K) && m4(s.N) && (m4(s.a.r) || s.M == 1) && m4(s.a.b) &&
+           m4(s.bm.r) && m4(s.bm.b);
+  }
+
   std::string name_;
   GemmSpec s_;
 };
@@ -117,6 +140,22 @@ Value make_gemm(const char* name, const GemmSpec& s, Value a, Value b, Value bia
     inputs.push_back(residual);
   }
   return add_node<GemmNode>(g, inputs, out, name, s);
+}
+
+// Linear weights W [N, K] as W^T [K, N] (contiguous along N, what the vec4 kernel
+// reads), transposed once on the host when W is a parameter; nullopt otherwise.
+std::optional<Value> transposed_weight(Value w) {
+  Graph& g = *w.graph();
+  const ValueInfo& info = g.value(g.storage_of(w.id()));
+  if (info.kind != ValueKind::param || info.data.empty()) return std::nullopt;
+  const std::string name = info.name + "^T";
+  if (int id = g.find(name); id >= 0) return Value(&g, id);
+  const int64_t N = w.dim(0), K = w.dim(1);
+  std::vector<float> t(static_cast<size_t>(N * K));
+  for (int64_t n = 0; n < N; ++n)
+    for (int64_t k = 0; k < K; ++k) t[static_cast<size_t>(k * N + n)] = info.data[static_cast<size_t>(n * K + k)];
+  DType dtype = info.dtype;
+  return g.param(name, {K, N}, std::move(t), dtype);
 }
 
 void check_weight(const char* name, Value w, Value bias, int64_t K) {
@@ -158,6 +197,10 @@ Value linear(Value x, Value weight, Value bias, Value residual) {
   s.residual = static_cast<bool>(residual);
   Shape out = x.shape();
   out.back() = N;
+  if (auto wt = transposed_weight(weight)) {
+    s.bm = {0, N, 1};
+    return make_gemm("linear", s, x, *wt, bias, residual, out);
+  }
   return make_gemm("linear", s, x, weight, bias, residual, out);
 }
 
@@ -166,13 +209,15 @@ Value linear_from_channels(Value x, Value weight, Value bias) {
   const int64_t B = x.dim(0), K = x.dim(1), HW = x.dim(2) * x.dim(3);
   check_weight("linear_from_channels", weight, bias, K);
   const int64_t N = weight.dim(0);
+  // Computed transposed, C^T = W X per sample, so both operands are read along
+  // their contiguous axes: A = W [N, K], B = X [K, HW]; C^T(n, m) lands at tokens[m][n].
   GemmSpec s;
-  s.batch = B, s.M = HW, s.N = N, s.K = K;
-  s.a = {K * HW, 1, HW};  // token m, channel k of NCHW
-  s.bm = {0, 1, K};
-  s.c = {HW * N, N, 1};
-  s.bias = bias ? 1 : 0;
-  return make_gemm("linear_from_channels", s, x, weight, bias, {}, {B, HW, N});
+  s.batch = B, s.M = N, s.N = HW, s.K = K;
+  s.a = {0, K, 1};
+  s.bm = {K * HW, HW, 1};
+  s.c = {HW * N, 1, N};
+  s.bias = bias ? 2 : 0;
+  return make_gemm("linear_from_channels", s, weight, x, bias, {}, {B, HW, N});
 }
 
 Value linear_to_channels(Value x, Value weight, Value bias, Value residual, int64_t height, int64_t width) {
@@ -188,6 +233,10 @@ Value linear_to_channels(Value x, Value weight, Value bias, Value residual, int6
   s.c = {N * HW, 1, HW};  // token m, channel n of NCHW
   s.bias = bias ? 1 : 0;
   s.residual = static_cast<bool>(residual);
+  if (auto wt = transposed_weight(weight)) {
+    s.bm = {0, N, 1};
+    return make_gemm("linear_to_channels", s, x, *wt, bias, residual, {B, N, height, width});
+  }
   return make_gemm("linear_to_channels", s, x, weight, bias, residual, {B, N, height, width});
 }
 

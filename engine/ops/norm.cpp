@@ -27,8 +27,12 @@ class GroupNormNode : public Op {
         uint32_t C, HW, G, x_off, y_off, g_off, b_off, slice0, slices;
         float eps;
       } push{u32(C), u32(HW), u32(groups_), wx.shift, wy.shift, wg.shift, wb.shift, u32(first), u32(n), eps_};
-      check(n <= d.limits().max_workgroup_count[0], name(), ": too many (sample, group) slices");
-      d.dispatch("group_norm", {silu_ ? 1u : 0u}, {wx, wg, wb}, wy, push, {u32(n), 1, 1}, name());
+      const bool per_lane = d.cpu_device();  // see shaders/group_norm.comp
+      const uint32_t wg_size = per_lane ? 8 : 256;
+      const uint32_t groups = per_lane ? ceil_div(n, wg_size) : u32(n);
+      check(groups <= d.limits().max_workgroup_count[0], name(), ": too many (sample, group) slices");
+      d.dispatch("group_norm", {wg_size, silu_ ? 1u : 0u, per_lane ? 1u : 0u}, {wx, wg, wb}, wy, push, {groups, 1, 1},
+                 name());
     });
   }
 

@@ -180,6 +180,12 @@ Context::Context(const ContextOptions& options) {
   }
   if (options.max_binding_elements)
     limits_.max_texel_buffer_elements = std::min(limits_.max_texel_buffer_elements, options.max_binding_elements);
+  std::string kernels = options.kernels;
+  if (kernels.empty())
+    if (const char* env = std::getenv("DIFFCALIB_KERNELS")) kernels = env;
+  check(kernels.empty() || kernels == "cpu" || kernels == "gpu", "kernel variants must be 'cpu' or 'gpu', not '",
+        kernels, "'");
+  cpu_kernels_ = kernels.empty() ? is_cpu() : kernels == "cpu";
   cache_dir_ = options.cache_dir.empty() ? default_cache_dir() : (options.cache_dir == "-" ? "" : options.cache_dir);
 }
 

@@ -30,6 +30,9 @@ struct ContextOptions {
   // Enables VK_LAYER_KHRONOS_validation with synchronization validation; messages
   // are collected (see Context::validation_messages). DIFFCALIB_VALIDATION=1 also enables it.
   bool validation = false;
+  // Kernel variants: "cpu" (register-blocked, no shared memory), "gpu" (shared-memory
+  // reductions, smaller blocks) or empty for the device's own kind. DIFFCALIB_KERNELS also sets it.
+  std::string kernels;
   // Overrides the per-binding element limit (tests use it to exercise split dispatches).
   uint64_t max_binding_elements = 0;
   // Where pipelines are cached; empty: $DIFFCALIB_CACHE_DIR, $XDG_CACHE_HOME/diffcalib, ~/.cache/diffcalib.
@@ -72,6 +75,8 @@ class Context {
   const DeviceLimits& limits() const { return limits_; }
   const VkPhysicalDeviceMemoryProperties& memory_properties() const { return memory_props_; }
   bool is_cpu() const { return info_.type == VK_PHYSICAL_DEVICE_TYPE_CPU; }
+  // Whether ops pick their CPU-device kernel variants (see ContextOptions::kernels).
+  bool cpu_kernels() const { return cpu_kernels_; }
   const std::string& cache_dir() const { return cache_dir_; }
   const uint8_t* pipeline_cache_uuid() const { return cache_uuid_; }
 
@@ -100,6 +105,7 @@ class Context {
   VkPhysicalDeviceMemoryProperties memory_props_{};
   uint8_t cache_uuid_[VK_UUID_SIZE] = {};
   std::string cache_dir_;
+  bool cpu_kernels_ = false;
   std::mutex queue_mutex_;
   std::mutex messages_mutex_;
   std::vector<std::string> messages_;

@@ -26,6 +26,7 @@ struct TensorBinding {
   VkDeviceSize offset = 0;
   uint64_t elements = 0;
   bool f16 = false;
+  bool vec4 = false;  // read as 4-component texels (RGBA views); elements then a multiple of 4
   VkDeviceSize bytes() const { return elements * (f16 ? 2 : 4); }
 };
 
@@ -64,7 +65,7 @@ class Program {
   VkCommandBuffer cb_ = VK_NULL_HANDLE;
   std::vector<VkDescriptorPool> descriptor_pools_;
   uint32_t sets_left_ = 0;
-  std::map<std::tuple<VkBuffer, VkDeviceSize, uint64_t, bool>, VkBufferView> views_;
+  std::map<std::tuple<VkBuffer, VkDeviceSize, uint64_t, bool, bool>, VkBufferView> views_;
   std::vector<Range> written_, read_;
   VkQueryPool queries_ = VK_NULL_HANDLE;
   uint32_t query_capacity_ = 0, queries_used_ = 0;

@@ -1,0 +1,74 @@
+#version 450
+#extension GL_GOOGLE_include_directive : require
+#extension GL_EXT_control_flow_attributes : require
+// The fast GEMM for operands with A contiguous along K and B contiguous along N
+// (K and N multiples of 4): A and B are read as vec4 texels (RGBA views), each
+// invocation accumulates an 8 x 8 block of C in 16 vec4 registers, and each step
+// of 4 k issues all its 16 fetches before its 64 vec4 FMAs. No shared memory, no
+// barriers: the kernel that reaches the texel-fetch limit on lavapipe (PERF-NOTES.md).
+// Same epilogue and push constants as gemm.comp; strides are in scalars.
+#include "common.glsl"
+layout(local_size_x_id = 0, local_size_y_id = 1) in;
+layout(constant_id = 4) const int BIAS = 0;      // 0 none, 1 per column n, 2 per row m
+layout(constant_id = 5) const int RESIDUAL = 0;
+INPUT(0, A4);
+INPUT(1, B4);
+INPUT(2, BIASV);
+INPUT(3, R);
+OUTPUT(4, C);
+layout(push_constant) uniform P {
+  int M, N, K;
+  int a_off, a_sb, a_sm, a_sk;
+  int b_off, b_sb, b_sk, b_sn;
+  int c_off, c_sb, c_sm, c_sn;
+  int bias_off, r_off;
+  float alpha, div;
+} p;
+
+void main() {
+  const int n0 = int(gl_WorkGroupID.x * gl_WorkGroupSize.x + gl_LocalInvocationID.x) * 8;
+  const int m0 = int(gl_WorkGroupID.y * gl_WorkGroupSize.y + gl_LocalInvocationID.y) * 8;
+  const int b = int(gl_WorkGroupID.z);
+  if (n0 >= p.N || m0 >= p.M) return;
+
+  int arow[8];
+  [[unroll]] for (int i = 0; i < 8; ++i) arow[i] = (p.a_off + b * p.a_sb + min(m0 + i, p.M - 1) * p.a_sm) >> 2;
+  const int last4 = (p.N >> 2) - 1;
+  const int bcol0 = ((p.b_off + b * p.b_sb) >> 2) + min(n0 >> 2, last4);
+  const int bcol1 = ((p.b_off + b * p.b_sb) >> 2) + min((n0 >> 2) + 1, last4);
+  const int bstep = p.b_sk >> 2;
+
+  vec4 acc[8][2];
+  [[unroll]] for (int i = 0; i < 8; ++i) acc[i][0] = acc[i][1] = vec4(0.0);
+
+  for (int k = 0; k < p.K; k += 4) {
+    vec4 a[8];
+    vec4 b0[4], b1[4];
+    [[unroll]] for (int i = 0; i < 8; ++i) a[i] = texelFetch(A4, arow[i] + (k >> 2));
+    [[unroll]] for (int kk = 0; kk < 4; ++kk) {
+      b0[kk] = texelFetch(B4, bcol0 + (k + kk) * bstep);
+      b1[kk] = texelFetch(B4, bcol1 + (k + kk) * bstep);
+    }
+    [[unroll]] for (int i = 0; i < 8; ++i) {
+      [[unroll]] for (int kk = 0; kk < 4; ++kk) {
+        acc[i][0] = fma(vec4(a[i][kk]), b0[kk], acc[i][0]);
+        acc[i][1] = fma(vec4(a[i][kk]), b1[kk], acc[i][1]);
+      }
+    }
+  }
+
+  [[unroll]] for (int i = 0; i < 8; ++i) {
+    int m = m0 + i;
+    if (m >= p.M) break;
+    [[unroll]] for (int j = 0; j < 8; ++j) {
+      int n = n0 + j;
+      if (n >= p.N) break;
+      float v = acc[i][j >> 2][j & 3] * p.alpha;
+      if (BIAS == 1) v += LOAD(BIASV, p.bias_off + n);
+      if (BIAS == 2) v += LOAD(BIASV, p.bias_off + m);
+      int c = b * p.c_sb + m * p.c_sm + n * p.c_sn;
+      if (RESIDUAL == 1) v = LOAD(R, p.r_off + c) + v;
+      STORE(C, p.c_off + c, v / p.div);
+    }
+  }
+}

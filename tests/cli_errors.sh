@@ -1,0 +1,19 @@
+#!/usr/bin/env bash
+# Bad command-line input ends with a non-zero exit and one line on stderr.
+set -u
+bin="$1"
+status=0
+expect_error() {
+  local want="$1"; shift
+  local err rc
+  err=$("$bin" "$@" 2>&1 >/dev/null); rc=$?
+  if [ $rc -eq 0 ]; then echo "FAIL: '$*' exited 0"; status=1; return; fi
+  if [ "$(printf '%s\n' "$err" | wc -l)" -ne 1 ]; then echo "FAIL: '$*' printed more than one line: $err"; status=1; return; fi
+  case "$err" in *"$want"*) echo "ok: $* -> $err" ;; *) echo "FAIL: '$*' said '$err', expected '$want'"; status=1 ;; esac
+}
+expect_error "no Vulkan device matches 'no-such-gpu'" info --device no-such-gpu
+expect_error "--op must be gemm, conv, attention or groupnorm" bench --op nope --shape 1,2,3
+expect_error "not a comma-separated list" bench --op gemm --shape 1,x,3
+expect_error "gemm --shape is M,N,K" bench --op gemm --shape 1,2
+expect_error "--precision must be fp16 or fp32" bench --op gemm --precision fp64
+exit $status
