@@ -13,12 +13,13 @@ namespace diffcalib {
 struct RuntimeOptions {
   vk::ContextOptions context;
   uint64_t max_device_memory = 0;  // 0: the device heap
+  bool staging_transfers = false;  // always copy through staging buffers (see Allocator)
 };
 
 class Runtime {
  public:
   explicit Runtime(const RuntimeOptions& o = {})
-      : ctx_(o.context), alloc_(ctx_, o.max_device_memory), pipelines_(ctx_) {}
+      : ctx_(o.context), alloc_(ctx_, o.max_device_memory, o.staging_transfers), pipelines_(ctx_) {}
   vk::Context& context() { return ctx_; }
   vk::Allocator& allocator() { return alloc_; }
   vk::PipelineCache& pipelines() { return pipelines_; }

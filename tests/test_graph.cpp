@@ -189,3 +189,27 @@ TEST(Executor, UnknownInputsAndWrongSizesAreRejected) {
   EXPECT_THROW(ex.set_input("x", three), Error);
   EXPECT_THROW(ex.read("nope"), Error);
 }
+
+// Devices whose memory the host cannot map (discrete GPUs) upload parameters and
+// inputs and download outputs through staging buffers and recorded copies.
+TEST(Executor, StagingTransfersGiveTheSameResults) {
+  RuntimeOptions o;
+  o.staging_transfers = true;
+  o.context.validation = runtime().context().validation_enabled();
+  o.context.cache_dir = "-";
+  Runtime staged(o);
+  ASSERT_FALSE(staged.allocator().device_memory_mappable());
+  std::mt19937 rng(5);
+  Graph g;
+  HostTensor w = random_tensor({24, 16}, rng), x = random_tensor({3, 16}, rng), x2 = random_tensor({3, 16}, rng);
+  g.mark_output(ops::linear(g.input("x", {3, 16}), g.param("w", w, DType::f16)), "y");
+  Executor ex(staged, g);
+  ex.set_input("x", x.data);
+  ex.run();
+  HostTensor w16 = rounded_to_half(w);
+  expect_close(ex.read("y"), ops::ref::linear(x, w16, nullptr, nullptr), 1e-3, 1e-5, "staged run");
+  ex.set_input("x", x2.data);
+  ex.run();
+  expect_close(ex.read("y"), ops::ref::linear(x2, w16, nullptr, nullptr), 1e-3, 1e-5, "staged replay");
+  for (auto& m : staged.context().take_validation_messages()) ADD_FAILURE() << "validation: " << m;
+}

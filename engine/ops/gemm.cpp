@@ -85,7 +85,7 @@ class GemmNode : public Op {
         Window wa = d.window(A, a_first, a_count);
         Window wb = d.window(B, b_first, b_count);
         std::optional<Window> wa4, wb4;
-        if (vec4_layout()) {
+        if (d.cpu_device() && vec4_layout()) {
           wa4 = d.window_vec4(A, a_first, a_count);
           wb4 = d.window_vec4(B, b_first, b_count);
         }
@@ -103,6 +103,12 @@ class GemmNode : public Op {
         } push{i32(rows), i32(s.N), i32(s.K), i32(wa.shift), i32(s.a.b), i32(s.a.r), i32(s.a.c),
                i32(wb.shift), i32(s.bm.b), i32(s.bm.r), i32(s.bm.c), i32(wc.shift), i32(s.c.b), i32(s.c.r),
                i32(s.c.c), i32(wbias.shift), i32(wr.shift), s.alpha, s.div};
+        if (!d.cpu_device()) {  // GPUs: shared-memory tiles
+          std::array<uint32_t, 3> groups{ceil_div(s.N, 64), ceil_div(rows, 64), static_cast<uint32_t>(nb)};
+          d.dispatch("gemm_tiled", {static_cast<uint32_t>(s.bias), s.residual ? 1u : 0u}, {wa, wb, wbias, wr}, wc,
+                     push, groups, name_);
+          continue;
+        }
         if (wa4 && wb4) {
           push.a_off = i32(wa4->shift), push.b_off = i32(wb4->shift);
           std::array<uint32_t, 3> groups{ceil_div(s.N, 8 * 8), ceil_div(rows, 8 * 8), static_cast<uint32_t>(nb)};

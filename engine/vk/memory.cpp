@@ -21,7 +21,7 @@ std::string mib(uint64_t bytes) { return std::to_string((bytes + (1 << 20) - 1) 
 
 }  // namespace
 
-Allocator::Allocator(Context& ctx, uint64_t budget) : ctx_(ctx) {
+Allocator::Allocator(Context& ctx, uint64_t budget, bool never_map) : ctx_(ctx) {
   // Probe which memory types a buffer with our usage may live in.
   VkBufferCreateInfo bi{VK_STRUCTURE_TYPE_BUFFER_CREATE_INFO};
   bi.size = 1 << 20;
@@ -43,7 +43,7 @@ Allocator::Allocator(Context& ctx, uint64_t budget) : ctx_(ctx) {
   int device_type = prefer_unified ? unified : (local >= 0 ? local : unified);
   check(device_type >= 0, "device '", ctx.info().name, "' offers no device-local memory for buffers");
   device_type_ = static_cast<uint32_t>(device_type);
-  device_mappable_ = (props.memoryTypes[device_type_].propertyFlags & mappable) == mappable;
+  device_mappable_ = !never_map && (props.memoryTypes[device_type_].propertyFlags & mappable) == mappable;
   int host_type = find_type(props, req.memoryTypeBits, mappable | VK_MEMORY_PROPERTY_HOST_CACHED_BIT);
   if (host_type < 0) host_type = find_type(props, req.memoryTypeBits, mappable);
   check(host_type >= 0, "device '", ctx.info().name, "' offers no host-visible memory");

@@ -34,7 +34,9 @@ struct MemoryStats {
 class Allocator {
  public:
   // budget: the most device bytes to reserve (0: the device heap's size).
-  Allocator(Context& ctx, uint64_t budget = 0);
+  // never_map: treat device memory as not host-visible even where it is, so uploads and
+  // downloads go through staging buffers as on discrete GPUs (tests use it on lavapipe).
+  Allocator(Context& ctx, uint64_t budget = 0, bool never_map = false);
   ~Allocator();
   Allocator(const Allocator&) = delete;
   Allocator& operator=(const Allocator&) = delete;
