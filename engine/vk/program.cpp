@@ -91,7 +91,7 @@ VkBufferView Program::view(const TensorBinding& b) {
   return v;
 }
 
-void Program::hazard_barrier(std::span<const Range> reads, const Range& write, bool transfer) {
+void Program::hazard_barrier(std::span<const Range> reads, const Range& write) {
   bool hazard = false;
   for (const Range& w : written_) {
     for (const Range& r : reads) hazard |= overlaps(r.buffer, r.begin, r.end, w.buffer, w.begin, w.end);
@@ -109,7 +109,6 @@ void Program::hazard_barrier(std::span<const Range> reads, const Range& write, b
     written_.clear();
     read_.clear();
   }
-  (void)transfer;
   read_.insert(read_.end(), reads.begin(), reads.end());
   written_.push_back(write);
 }
@@ -132,7 +131,7 @@ void Program::dispatch(const Pipeline& p, std::span<const TensorBinding> inputs,
     reads.push_back({in.buffer, in.offset, in.offset + in.bytes()});
   }
   views.push_back(view(output));
-  hazard_barrier(reads, {output.buffer, output.offset, output.offset + output.bytes()}, false);
+  hazard_barrier(reads, {output.buffer, output.offset, output.offset + output.bytes()});
 
   VkDescriptorSet set = allocate_set(p.set_layout);
   std::vector<VkWriteDescriptorSet> writes(views.size());
@@ -176,7 +175,7 @@ void Program::dispatch(const Pipeline& p, std::span<const TensorBinding> inputs,
 void Program::copy(VkBuffer src, VkDeviceSize src_offset, VkBuffer dst, VkDeviceSize dst_offset, VkDeviceSize bytes) {
   check(recording_, "Program::copy outside begin/end");
   Range r{src, src_offset, src_offset + bytes};
-  hazard_barrier({&r, 1}, {dst, dst_offset, dst_offset + bytes}, true);
+  hazard_barrier({&r, 1}, {dst, dst_offset, dst_offset + bytes});
   VkBufferCopy c{src_offset, dst_offset, bytes};
   vkCmdCopyBuffer(cb_, src, dst, 1, &c);
 }

@@ -56,7 +56,7 @@ class Program {
     VkBuffer buffer;
     VkDeviceSize begin, end;
   };
-  void hazard_barrier(std::span<const Range> reads, const Range& write, bool transfer);
+  void hazard_barrier(std::span<const Range> reads, const Range& write);
   VkBufferView view(const TensorBinding& b);
   VkDescriptorSet allocate_set(VkDescriptorSetLayout layout);
 
