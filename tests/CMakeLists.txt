@@ -18,3 +18,5 @@ diffcalib_test(test_graph)
 
 add_test(NAME cli_errors COMMAND ${CMAKE_CURRENT_SOURCE_DIR}/cli_errors.sh $<TARGET_FILE:diffcalib>)
 set_tests_properties(cli_errors PROPERTIES ENVIRONMENT "DIFFCALIB_CACHE_DIR=${CMAKE_BINARY_DIR}/pipeline-cache")
+diffcalib_test(test_models)
+diffcalib_test(test_io)

@@ -162,13 +162,15 @@ TEST_P(OpTest, Conv2dAnyKernelStridePadding) {
       {{1, 2, 7, 6}, 4, 5, {1, 2, 2, 1}, true, true},     // 5x5, asymmetric stride and padding
       {{3, 12, 6, 6}, 33, 3, {1, 1, 1, 1}, true, true},   // batch 3, 12 input channels like DiffCalib's conv_in
       {{1, 3, 4, 4}, 2, 2, {1, 1, 0, 0}, true, false},    // even kernel, no padding
+      {{2, 5, 9, 8}, 6, 3, {2, 2, 0, 0, 1, 1}, true, false},  // the VAE encoder's (0, 1, 0, 1) pad, stride 2
   };
   for (const C& c : cases) {
     reset();
     HostTensor w = random_tensor({c.co, c.x[1], c.k, c.k}, rng), b = random_tensor({c.co}, rng);
     Value x = in("x", random_tensor(c.x, rng));
     Value bias = c.bias ? param("b", b) : Value{};
-    Shape ys{c.x[0], c.co, (c.x[2] + 2 * c.p.pad_h - c.k) / c.p.stride_h + 1, (c.x[3] + 2 * c.p.pad_w - c.k) / c.p.stride_w + 1};
+    Shape ys{c.x[0], c.co, (c.x[2] + c.p.pad_h + c.p.bottom() - c.k) / c.p.stride_h + 1,
+             (c.x[3] + c.p.pad_w + c.p.right() - c.k) / c.p.stride_w + 1};
     Value r = c.residual ? in("r", random_tensor(ys, rng)) : Value{};
     HostTensor got = run_one(ops::conv2d(x, param("w", w), bias, c.p, r, c.residual ? 2.0f : 1.0f));
     HostTensor want = ops::ref::conv2d(host("x"), host("w"), c.bias ? &host("b") : nullptr, c.p,

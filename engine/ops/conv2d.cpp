@@ -11,7 +11,9 @@ using namespace detail;
 
 namespace {
 
-int64_t out_size(int64_t in, int64_t k, int stride, int pad) { return (in + 2 * pad - k) / stride + 1; }
+int64_t out_size(int64_t in, int64_t k, int stride, int pad_begin, int pad_end) {
+  return (in + pad_begin + pad_end - k) / stride + 1;
+}
 
 class Conv2dNode : public Op {
  public:
@@ -86,16 +88,18 @@ Value conv2d(Value x, Value weight, Value bias, const Conv2dParams& p, Value res
   check(weight.rank() == 4, "conv2d: weight must be [Co, Ci, KH, KW], got ", weight.shape());
   check(weight.dim(1) == x.dim(1), "conv2d: input ", x.shape(), " has ", x.dim(1), " channels, weight ",
         weight.shape(), " expects ", weight.dim(1));
-  check(p.stride_h >= 1 && p.stride_w >= 1 && p.pad_h >= 0 && p.pad_w >= 0, "conv2d: invalid stride or padding");
+  check(p.stride_h >= 1 && p.stride_w >= 1 && p.pad_h >= 0 && p.pad_w >= 0 && p.bottom() >= 0 && p.right() >= 0,
+        "conv2d: invalid stride or padding");
   if (bias) check(bias.rank() == 1 && bias.dim(0) == weight.dim(0), "conv2d: bias ", bias.shape(), " for weight ",
                   weight.shape());
-  const int64_t OH = out_size(x.dim(2), weight.dim(2), p.stride_h, p.pad_h);
-  const int64_t OW = out_size(x.dim(3), weight.dim(3), p.stride_w, p.pad_w);
+  const int64_t OH = out_size(x.dim(2), weight.dim(2), p.stride_h, p.pad_h, p.bottom());
+  const int64_t OW = out_size(x.dim(3), weight.dim(3), p.stride_w, p.pad_w, p.right());
   check(OH >= 1 && OW >= 1, "conv2d: kernel ", weight.shape(), " is larger than the padded input ", x.shape());
   check(weight.dim(2) <= 7 && weight.dim(3) <= 7, "conv2d: kernels larger than 7x7 are not supported");
   Shape out{x.dim(0), weight.dim(0), OH, OW};
   if (residual) check(residual.shape() == out, "conv2d: residual ", residual.shape(), " does not match the output ", out);
-  if (weight.dim(2) == 1 && weight.dim(3) == 1 && p.stride_h == 1 && p.stride_w == 1 && p.pad_h == 0 && p.pad_w == 0)
+  if (weight.dim(2) == 1 && weight.dim(3) == 1 && p.stride_h == 1 && p.stride_w == 1 && p.pad_h == 0 && p.pad_w == 0 &&
+      p.bottom() == 0 && p.right() == 0)
     return conv1x1_as_gemm(x, weight, bias, residual, output_scale);
   std::vector<Value> inputs{x, weight};
   if (bias) inputs.push_back(bias);
@@ -109,7 +113,7 @@ HostTensor conv2d(const HostTensor& x, const HostTensor& w, const HostTensor* bi
                   const HostTensor* residual, float output_scale) {
   const int64_t B = x.shape[0], Ci = x.shape[1], H = x.shape[2], W = x.shape[3];
   const int64_t Co = w.shape[0], KH = w.shape[2], KW = w.shape[3];
-  const int64_t OH = out_size(H, KH, p.stride_h, p.pad_h), OW = out_size(W, KW, p.stride_w, p.pad_w);
+  const int64_t OH = out_size(H, KH, p.stride_h, p.pad_h, p.bottom()), OW = out_size(W, KW, p.stride_w, p.pad_w, p.right());
   HostTensor y({B, Co, OH, OW});
   for (int64_t b = 0; b < B; ++b)
     for (int64_t co = 0; co < Co; ++co)

@@ -42,7 +42,10 @@ Value matmul(Value a, Value b, float alpha = 1.0f);
 // ---- conv2d.cpp --------------------------------------------------------------
 struct Conv2dParams {
   int stride_h = 1, stride_w = 1;
-  int pad_h = 0, pad_w = 0;
+  int pad_h = 0, pad_w = 0;           // top and left
+  int pad_bottom = -1, pad_right = -1;  // -1: as top / left (diffusers' VAE pads (0, 1, 0, 1))
+  int bottom() const { return pad_bottom < 0 ? pad_h : pad_bottom; }
+  int right() const { return pad_right < 0 ? pad_w : pad_right; }
   static Conv2dParams same(int kernel, int stride = 1) {
     return {stride, stride, kernel / 2, kernel / 2};
   }

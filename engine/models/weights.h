@@ -1,0 +1,41 @@
+// A checkpoint's tensors handed to a model builder as graph parameters. Every
+// tensor must be used exactly once and have the shape the config implies:
+// a missing, extra or mis-shaped tensor is an error naming the key and shapes.
+#pragma once
+#include <memory>
+#include <set>
+#include <string>
+
+#include "engine/graph/graph.h"
+#include "engine/io/tensor_file.h"
+
+namespace diffcalib::models {
+
+class Weights {
+ public:
+  // dtype: how parameters are stored on the device (fp16/bf16 files convert on load).
+  Weights(std::unique_ptr<io::TensorFile> file, DType dtype, std::string model_name);
+  // A parameter with this key and exactly this shape.
+  Value get(Graph& g, const std::string& key, const Shape& shape);
+  // The same, for when only the first `rows` of dimension 0 are needed (the mean half of quant_conv).
+  Value get_rows(Graph& g, const std::string& key, const Shape& shape, int64_t rows);
+  bool has(const std::string& key) const { return file_->contains(key); }
+  // Throws when some tensor of the file was never asked for.
+  void check_all_used() const;
+  uint64_t parameter_count() const { return parameters_; }
+  io::StoredType file_dtype() const;
+  const io::TensorFile& file() const { return *file_; }
+
+ private:
+  const io::StoredTensor& find(const std::string& key, const Shape& shape);
+  std::unique_ptr<io::TensorFile> file_;
+  DType dtype_;
+  std::string model_;
+  std::set<std::string> used_;
+  uint64_t parameters_ = 0;
+};
+
+// The checkpoint in a diffusers model folder: diffusion_pytorch_model.safetensors, else .bin.
+std::unique_ptr<io::TensorFile> open_checkpoint(const std::string& folder);
+
+}  // namespace diffcalib::models

@@ -1,0 +1,156 @@
+// The file readers refuse bad input with a clear error and never run code.
+#include <gtest/gtest.h>
+
+#include <cmath>
+#include <filesystem>
+#include <fstream>
+
+#include "engine/error.h"
+#include "engine/io/config.h"
+#include "engine/io/npy.h"
+#include "engine/io/tensor_file.h"
+
+using namespace diffcalib;
+namespace fs = std::filesystem;
+
+namespace {
+
+const std::string kGolden = std::string(DIFFCALIB_SOURCE_DIR) + "/tests/golden/";
+
+class IoTest : public ::testing::Test {
+ protected:
+  void SetUp() override {
+    dir_ = fs::temp_directory_path() / ("diffcalib-io-" + std::to_string(::getpid()) + "-" +
+                                        ::testing::UnitTest::GetInstance()->current_test_info()->name());
+    fs::create_directories(dir_);
+  }
+  void TearDown() override { fs::remove_all(dir_); }
+  std::string write(const std::string& name, const std::string& bytes) {
+    std::string p = (dir_ / name).string();
+    std::ofstream(p, std::ios::binary).write(bytes.data(), static_cast<std::streamsize>(bytes.size()));
+    return p;
+  }
+  static std::string safetensors(const std::string& header, const std::string& data) {
+    std::string out(8, '\0');
+    uint64_t n = header.size();
+    for (int i = 0; i < 8; ++i) out[i] = static_cast<char>((n >> (8 * i)) & 0xff);
+    return out + header + data;
+  }
+  template <typename F>
+  static void expect_error(F&& f, const std::string& fragment) {
+    try {
+      f();
+      ADD_FAILURE() << "expected an error containing '" << fragment << "'";
+    } catch (const Error& e) {
+      EXPECT_NE(std::string(e.what()).find(fragment), std::string::npos) << e.what();
+    }
+  }
+  fs::path dir_;
+};
+
+std::string read_all(const std::string& p) {
+  std::ifstream f(p, std::ios::binary);
+  return {std::istreambuf_iterator<char>(f), {}};
+}
+
+}  // namespace
+
+TEST_F(IoTest, SafetensorsReadsF32F16AndBf16) {
+  std::string data;
+  auto put16 = [&](uint16_t v) { data += static_cast<char>(v & 0xff), data += static_cast<char>(v >> 8); };
+  float f[2] = {1.5f, -2.0f};
+  data.append(reinterpret_cast<const char*>(f), 8);
+  put16(0x3c00), put16(0xc000);  // f16 1, -2
+  put16(0x3f80), put16(0x4040);  // bf16 1, 3
+  std::string h = R"({"a":{"dtype":"F32","shape":[2],"data_offsets":[0,8]},"b":{"dtype":"F16","shape":[2],"data_offsets":[8,12]},)"
+                  R"("c":{"dtype":"BF16","shape":[1,2],"data_offsets":[12,16]},"__metadata__":{"format":"pt"}})";
+  auto t = io::open_safetensors(write("ok.safetensors", safetensors(h, data)));
+  EXPECT_EQ(t->load("a"), (std::vector<float>{1.5f, -2.0f}));
+  EXPECT_EQ(t->load("b"), (std::vector<float>{1.0f, -2.0f}));
+  EXPECT_EQ(t->load("c"), (std::vector<float>{1.0f, 3.0f}));
+  EXPECT_EQ(t->at("c").shape, (Shape{1, 2}));
+}
+
+TEST_F(IoTest, SafetensorsRefusesMalformedFiles) {
+  const std::string good = R"({"a":{"dtype":"F32","shape":[2],"data_offsets":[0,8]}})";
+  expect_error([&] { io::open_safetensors(write("short", "abc")); }, "too short");
+  expect_error([&] { io::open_safetensors((dir_ / "missing.safetensors").string()); }, "cannot open");
+  std::string header_beyond(8, '\0');
+  header_beyond[0] = '\x7f', header_beyond[1] = '\x7f';
+  expect_error([&] { io::open_safetensors(write("beyond", header_beyond + "{}")); }, "runs past the end");
+  expect_error([&] { io::open_safetensors(write("json", safetensors("{not json", ""))); }, "not valid JSON");
+  expect_error([&] { io::open_safetensors(write("offsets", safetensors(good, "1234"))); }, "outside the data section");
+  expect_error([&] { io::open_safetensors(write("dtype", safetensors(R"({"a":{"dtype":"I64","shape":[1],"data_offsets":[0,8]}})", "12345678"))); },
+               "unsupported dtype 'I64'");
+  expect_error([&] { io::open_safetensors(write("size", safetensors(R"({"a":{"dtype":"F32","shape":[3],"data_offsets":[0,8]}})", "12345678"))); },
+               "8 bytes for shape [3]");
+  expect_error([&] { io::open_safetensors(write("neg", safetensors(R"({"a":{"dtype":"F32","shape":[-1],"data_offsets":[0,4]}})", "1234"))); },
+               "negative dimension");
+  // every truncation of a real checkpoint is refused cleanly
+  std::string real = read_all(kGolden + "unet/diffusion_pytorch_model.safetensors");
+  for (size_t cut : {size_t(7), size_t(100), real.size() / 2, real.size() - 1})
+    EXPECT_THROW(io::open_safetensors(write("cut", real.substr(0, cut))), Error) << "cut at " << cut;
+}
+
+TEST_F(IoTest, PickleThatCallsOsSystemIsRefusedAndNotRun) {
+  fs::remove("/tmp/diffcalib-pickle-was-executed");
+  expect_error([&] { io::open_torch(kGolden + "refuse/os_system.pt"); }, "refusing to load 'posix.system'");
+  EXPECT_FALSE(fs::exists("/tmp/diffcalib-pickle-was-executed"));
+}
+
+TEST_F(IoTest, TorchReaderRefusesTruncatedAndForeignFiles) {
+  std::string real = read_all(kGolden + "vae/diffusion_pytorch_model.bin");
+  for (size_t cut : {size_t(10), size_t(1000), real.size() / 2, real.size() - 30})
+    EXPECT_THROW(io::open_torch(write("cut.bin", real.substr(0, cut))), Error) << "cut at " << cut;
+  expect_error([&] { io::open_torch(write("text.bin", std::string(100, 'x'))); }, "not a zip archive");
+}
+
+TEST_F(IoTest, OfficialEmptyTextEmbeddingLoads) {
+  // The official DiffCalib file (fp16 [1, 2, 1024] pickled on cuda:0) lives beside the
+  // project, not in it (not ours to commit): ../shared/reference/empty_text_embed.pt.
+  const std::string path = std::string(DIFFCALIB_SOURCE_DIR) + "/../shared/reference/empty_text_embed.pt";
+  if (!fs::exists(path)) GTEST_SKIP() << "the official file is not beside this checkout (" << path << ")";
+  auto t = io::open_torch(path);
+  ASSERT_TRUE(t->contains(""));
+  EXPECT_EQ(t->at("").shape, (Shape{1, 2, 1024}));
+  EXPECT_EQ(t->at("").type, io::StoredType::f16);
+  std::vector<float> v = t->load("");
+  EXPECT_NEAR(v[0], -0.31348, 1e-4);
+  EXPECT_NEAR(v[1], -0.44751, 1e-4);
+  EXPECT_NEAR(v[1024], 1.40918, 1e-4);
+  double n0 = 0, n1 = 0;
+  for (int i = 0; i < 1024; ++i) n0 += double(v[i]) * v[i], n1 += double(v[1024 + i]) * v[1024 + i];
+  EXPECT_NEAR(std::sqrt(n0), 17.257, 1e-2);
+  EXPECT_NEAR(std::sqrt(n1), 33.342, 1e-2);
+}
+
+TEST_F(IoTest, NpyRoundTripsAndRefusesMalformedFiles) {
+  HostTensor t({2, 3}, std::vector<float>{1, 2, 3, 4, 5, 6});
+  std::string p = (dir_ / "a.npy").string();
+  io::write_npy(p, t);
+  HostTensor r = io::read_npy(p);
+  EXPECT_EQ(r.shape, t.shape);
+  EXPECT_EQ(r.data, t.data);
+  HostTensor one({5}, 1.0f);
+  io::write_npy(p, one);
+  EXPECT_EQ(io::read_npy(p).shape, (Shape{5}));
+  std::string bytes = read_all(p);
+  expect_error([&] { io::read_npy(write("bad.npy", "hello")); }, "not a .npy file");
+  expect_error([&] { io::read_npy(write("cut.npy", bytes.substr(0, bytes.size() - 4))); }, "shorter than shape");
+  std::string i64 = bytes;
+  i64.replace(i64.find("<f4"), 3, "<i8");
+  expect_error([&] { io::read_npy(write("i64.npy", i64)); }, "unsupported dtype");
+  std::string fortran = bytes;
+  fortran.replace(fortran.find("False"), 5, "True ");
+  expect_error([&] { io::read_npy(write("f.npy", fortran)); }, "Fortran");
+}
+
+TEST_F(IoTest, ConfigErrorsNameTheFileAndKey) {
+  expect_error([&] { io::read_json(write("c.json", "{\"a\": ")); }, "not valid JSON");
+  io::Config c(nlohmann::json::parse(R"({"a": "x", "b": [1, 2]})"), "cfg.json");
+  expect_error([&] { c.integer("a"); }, "cfg.json: 'a' must be an integer");
+  expect_error([&] { c.integer("zzz"); }, "missing key 'zzz'");
+  EXPECT_EQ(c.integers("b", 2), (std::vector<int64_t>{1, 2}));
+  expect_error([&] { c.integers("b", 3); }, "a list of 3");
+  EXPECT_EQ(c.integer("zzz", 7), 7);
+}

@@ -1,0 +1,123 @@
+// The U-Net and VAE built from diffusers configs reproduce diffusers' outputs
+// (tests/golden, written by tools/golden/make_golden.py with diffusers 0.25 on
+// PyTorch 1.13, fp32, fp16 weights). The reference reproduces itself exactly
+// between processes, so fp32 must be within 1e-4 max abs.
+#include <gtest/gtest.h>
+
+#include "engine/error.h"
+#include "engine/io/npy.h"
+#include "engine/models/unet.h"
+#include "engine/models/vae.h"
+#include "tests/testing.h"
+
+using namespace diffcalib;
+using namespace diffcalib::testing;
+
+namespace {
+
+const std::string kGolden = std::string(DIFFCALIB_SOURCE_DIR) + "/tests/golden/";
+
+HostTensor golden(const std::string& name) { return io::read_npy(kGolden + name + ".npy"); }
+
+struct Tol {
+  double fp32 = 1e-4, fp16 = 0;
+};
+
+class ModelTest : public VulkanTest, public ::testing::WithParamInterface<DType> {
+ protected:
+  DType dt() const { return GetParam(); }
+};
+
+HostTensor run_unet(DType dt, const std::string& name) {
+  HostTensor sample = golden("unet_" + name + "_sample"), t = golden("unet_" + name + "_t"), ctx = golden("unet_context");
+  auto cfg = models::UNetConfig::parse(io::Config::load(kGolden + "unet/config.json"));
+  models::Weights w(models::open_checkpoint(kGolden + "unet"), dt, "unet");
+  Graph g(dt);
+  Value y = models::build_unet(g, w, cfg, g.input("sample", sample.shape, dt), g.input("t", t.shape),
+                               g.input("ctx", ctx.shape, dt));
+  w.check_all_used();
+  g.mark_output(y, "out");
+  return run(runtime(), g, {{"sample", sample}, {"t", t}, {"ctx", ctx}}, {"out"}).at("out");
+}
+
+}  // namespace
+
+TEST_P(ModelTest, UNetMatchesDiffusers) {
+  for (const char* name : {"8x8", "8x8_t1", "odd5x7"}) {
+    HostTensor got = run_unet(dt(), name), want = golden(std::string("unet_") + name + "_out");
+    Diff d = compare(got, want);
+    // fp16 storage of every activation: stated tolerance 2e-2 of the output's range
+    double tol = dt() == DType::f32 ? 1e-4 : 2e-2 * d.max_ref;
+    EXPECT_LE(d.max_abs, tol) << "unet " << name << " " << dtype_name(dt()) << ": max abs error " << d.max_abs
+                              << " (max |ref| " << d.max_ref << ")";
+    std::printf("unet %-7s %s: max abs error %.3g (max |ref| %.3g)\n", name, dtype_name(dt()), d.max_abs, d.max_ref);
+  }
+}
+
+TEST_P(ModelTest, VaeEncodeMeanAndDecodeMatchDiffusers) {
+  auto cfg = models::VaeConfig::parse(io::Config::load(kGolden + "vae/config.json"));
+  for (const char* name : {"32x32", "odd24x40"}) {
+    const std::string p = std::string("vae_") + name + "_";
+    HostTensor image = golden(p + "image"), latent = golden(p + "latent");
+    models::Weights w(models::open_checkpoint(kGolden + "vae"), dt(), "vae");
+    Graph ge(dt()), gd(dt());
+    ge.mark_output(models::build_vae_encoder(ge, w, cfg, ge.input("image", image.shape, dt())), "mean");
+    gd.mark_output(models::build_vae_decoder(gd, w, cfg, gd.input("latent", latent.shape, dt())), "decoded");
+    w.check_all_used();
+    HostTensor mean = run(runtime(), ge, {{"image", image}}, {"mean"}).at("mean");
+    HostTensor decoded = run(runtime(), gd, {{"latent", latent}}, {"decoded"}).at("decoded");
+    for (auto [got, want, what] : {std::tuple{&mean, golden(p + "mean"), "encode mean"},
+                                   std::tuple{&decoded, golden(p + "decoded"), "decode"}}) {
+      Diff d = compare(*got, want);
+      double tol = dt() == DType::f32 ? 1e-4 : 2e-2 * d.max_ref;
+      EXPECT_LE(d.max_abs, tol) << "vae " << name << " " << what << " " << dtype_name(dt()) << ": max abs error "
+                                << d.max_abs << " (max |ref| " << d.max_ref << ")";
+      std::printf("vae %-8s %-11s %s: max abs error %.3g (max |ref| %.3g)\n", name, what, dtype_name(dt()), d.max_abs,
+                  d.max_ref);
+    }
+  }
+}
+
+INSTANTIATE_TEST_SUITE_P(Precision, ModelTest, ::testing::Values(DType::f32, DType::f16),
+                         [](const auto& info) { return std::string(dtype_name(info.param)); });
+
+TEST(Checkpoints, BinAndSafetensorsHoldTheSameTensors) {
+  auto st = io::open_safetensors(kGolden + "vae/diffusion_pytorch_model.safetensors");
+  auto bin = io::open_torch(kGolden + "vae/diffusion_pytorch_model.bin");
+  ASSERT_EQ(st->tensors().size(), bin->tensors().size());
+  for (const auto& [key, t] : st->tensors()) {
+    ASSERT_TRUE(bin->contains(key)) << key;
+    EXPECT_EQ(bin->at(key).shape, t.shape) << key;
+    EXPECT_EQ(bin->load(key), st->load(key)) << key;
+  }
+}
+
+TEST(Checkpoints, ConfigThatDisagreesWithTheWeightsNamesKeyAndShapes) {
+  nlohmann::json j = io::read_json(kGolden + "unet/config.json");
+  j["cross_attention_dim"] = 48;
+  auto cfg = models::UNetConfig::parse(io::Config(j, "edited config"));
+  models::Weights w(models::open_checkpoint(kGolden + "unet"), DType::f32, "unet");
+  Graph g;
+  try {
+    models::build_unet(g, w, cfg, g.input("s", {1, 12, 8, 8}), g.input("t", {1}), g.input("c", {1, 2, 48}));
+    FAIL() << "expected a shape error";
+  } catch (const Error& e) {
+    std::string m = e.what();
+    EXPECT_NE(m.find("attn2.to_k.weight"), std::string::npos) << m;
+    EXPECT_NE(m.find("has shape [32, 32]"), std::string::npos) << m;  // what the file holds
+    EXPECT_NE(m.find("implies [32, 48]"), std::string::npos) << m;  // what the config implies
+  }
+}
+
+TEST(Checkpoints, UnusedTensorsAreAnError) {
+  auto cfg = models::VaeConfig::parse(io::Config::load(kGolden + "vae/config.json"));
+  models::Weights w(models::open_checkpoint(kGolden + "vae"), DType::f32, "vae");
+  Graph g;
+  models::build_vae_encoder(g, w, cfg, g.input("x", {1, 3, 16, 16}));
+  try {
+    w.check_all_used();  // the decoder's tensors were never asked for
+    FAIL();
+  } catch (const Error& e) {
+    EXPECT_NE(std::string(e.what()).find("does not use"), std::string::npos) << e.what();
+  }
+}

@@ -1,0 +1,179 @@
+#!/usr/bin/env python3
+"""Writes tests/golden/: tiny SD-2.1-shaped diffusers models with random weights,
+their inputs and outputs, for the engine's model tests.
+
+Development tool only (the build and the tests never run Python). Environment:
+a venv over Debian's python3-torch (1.13) with
+    pip install diffusers==0.25.0 huggingface_hub==0.20.3 safetensors
+Run:  .venv/bin/python tools/golden/make_golden.py [--out tests/golden]
+"""
+import argparse
+import json
+import os
+
+import numpy as np
+import safetensors.torch  # noqa: F401  (diffusers 0.25 expects it imported)
+import torch
+
+from diffusers import AutoencoderKL, UNet2DConditionModel  # noqa: E402
+
+SEED = 20261214
+
+
+class PlainAttnProcessor:
+    """diffusers 0.25's AttnProcessor with the products written as broadcast
+    multiply-and-sum. Its baddbmm(torch.empty(...), beta=0) / bmm path returned NaN
+    intermittently on Debian's PyTorch 1.13 CPU (REFERENCE.md; seen here in the
+    2-key cross attention even with a zeroed input), so no BLAS call is left in it."""
+
+    def __call__(self, attn, hidden_states, encoder_hidden_states=None, attention_mask=None, temb=None, scale=1.0):
+        assert attention_mask is None and attn.spatial_norm is None
+        residual = hidden_states
+        input_ndim = hidden_states.ndim
+        if input_ndim == 4:
+            b, c, h, w = hidden_states.shape
+            hidden_states = hidden_states.view(b, c, h * w).transpose(1, 2)
+        if attn.group_norm is not None:
+            hidden_states = attn.group_norm(hidden_states.transpose(1, 2)).transpose(1, 2)
+        query = attn.to_q(hidden_states)
+        context = hidden_states if encoder_hidden_states is None else encoder_hidden_states
+        key = attn.to_k(context)
+        value = attn.to_v(context)
+        q = attn.head_to_batch_dim(query).float()
+        k = attn.head_to_batch_dim(key).float()
+        v = attn.head_to_batch_dim(value).float()
+        scores = (q[:, :, None, :] * k[:, None, :, :]).sum(-1) * attn.scale
+        probs = scores.softmax(dim=-1)
+        out = (probs[:, :, :, None] * v[:, None, :, :]).sum(2).to(query.dtype)
+        out = attn.batch_to_head_dim(out)
+        out = attn.to_out[0](out)
+        out = attn.to_out[1](out)
+        if input_ndim == 4:
+            out = out.transpose(-1, -2).reshape(b, c, h, w)
+        if attn.residual_connection:
+            out = out + residual
+        return out / attn.rescale_output_factor
+
+
+
+
+def perturb(model, gen):
+    """Random values for every parameter a fresh model initialises to constants
+    (norm scales and biases, zero biases), so every weight matters to the output."""
+    with torch.no_grad():
+        for name, p in model.named_parameters():
+            flat = p.detach().flatten()
+            if torch.all(flat == flat[0]):
+                base = 1.0 if name.endswith("weight") and flat[0].item() == 1.0 else 0.0
+                p.copy_(base + 0.1 * torch.randn(p.shape, generator=gen))
+
+
+def save_npy(out, name, t):
+    a = t.detach().cpu().numpy().astype(np.float32)
+    assert np.isfinite(a).all(), f"{name} has non-finite values"
+    np.save(os.path.join(out, name + ".npy"), a)
+
+
+def save_model(model, folder):
+    """Saves fp16 weights (to keep tests/golden small) and leaves the model in fp32
+    holding exactly those values, so the reference runs on what the files hold."""
+    os.makedirs(folder, exist_ok=True)
+    model.half()
+    model.save_pretrained(folder, safe_serialization=True)
+    model.float()
+
+
+def make_unet(out, gen):
+    unet = UNet2DConditionModel(
+        sample_size=8, in_channels=12, out_channels=8,
+        down_block_types=("CrossAttnDownBlock2D", "CrossAttnDownBlock2D", "CrossAttnDownBlock2D", "DownBlock2D"),
+        up_block_types=("UpBlock2D", "CrossAttnUpBlock2D", "CrossAttnUpBlock2D", "CrossAttnUpBlock2D"),
+        block_out_channels=(32, 32, 32, 32), layers_per_block=2,
+        attention_head_dim=(2, 2, 2, 2),  # diffusers' quirk: these are head counts
+        cross_attention_dim=32, use_linear_projection=True, upcast_attention=True,
+        norm_num_groups=32, norm_eps=1e-5, flip_sin_to_cos=True, freq_shift=0)
+    perturb(unet, gen)
+    unet.eval()
+    unet.set_attn_processor(PlainAttnProcessor())
+    save_model(unet, os.path.join(out, "unet"))
+    n = sum(p.numel() for p in unet.parameters())
+    context = torch.randn(2, 2, 32, generator=gen)
+    save_npy(out, "unet_context", context)
+    cases = [("8x8", 8, 8, [999, 501]), ("8x8_t1", 8, 8, [1, 1]), ("odd5x7", 5, 7, [801, 101])]
+    with torch.no_grad():
+        for name, h, w, ts in cases:
+            sample = torch.randn(2, 12, h, w, generator=gen)
+            t = torch.tensor(ts, dtype=torch.float32)
+            y = unet(sample, t, encoder_hidden_states=context).sample
+            save_npy(out, f"unet_{name}_sample", sample)
+            save_npy(out, f"unet_{name}_t", t)
+            save_npy(out, f"unet_{name}_out", y)
+    return n, [c[0] for c in cases]
+
+
+def make_vae(out, gen):
+    vae = AutoencoderKL(
+        in_channels=3, out_channels=3,
+        down_block_types=("DownEncoderBlock2D",) * 4, up_block_types=("UpDecoderBlock2D",) * 4,
+        block_out_channels=(32, 32, 32, 32), layers_per_block=2, latent_channels=4,
+        norm_num_groups=32, sample_size=32, scaling_factor=0.18215)
+    perturb(vae, gen)
+    vae.eval()
+    vae.set_attn_processor(PlainAttnProcessor())
+    folder = os.path.join(out, "vae")
+    save_model(vae, folder)
+    # the same weights as a PyTorch zip-pickle checkpoint, for the .bin reader
+    torch.save({k: v.half() for k, v in vae.state_dict().items()}, os.path.join(folder, "diffusion_pytorch_model.bin"))
+    n = sum(p.numel() for p in vae.parameters())
+    with torch.no_grad():
+        for name, h, w in [("32x32", 32, 32), ("odd24x40", 24, 40)]:
+            image = torch.rand(2, 3, h, w, generator=gen) * 2 - 1
+            mean = vae.encode(image).latent_dist.mean
+            latent = torch.randn(mean.shape, generator=gen)
+            decoded = vae.decode(latent).sample
+            save_npy(out, f"vae_{name}_image", image)
+            save_npy(out, f"vae_{name}_mean", mean)
+            save_npy(out, f"vae_{name}_latent", latent)
+            save_npy(out, f"vae_{name}_decoded", decoded)
+    return n
+
+
+class _RunsACommand:
+    """Unpickling this would run a shell command: the engine must refuse it."""
+
+    def __reduce__(self):
+        return (os.system, ("touch /tmp/diffcalib-pickle-was-executed",))
+
+
+def make_refusals(out):
+    """PyTorch-style archives whose pickle calls os.system, for the loader's refusal test."""
+    import pickle
+    import zipfile
+    folder = os.path.join(out, "refuse")
+    os.makedirs(folder, exist_ok=True)
+    with zipfile.ZipFile(os.path.join(folder, "os_system.pt"), "w", zipfile.ZIP_STORED) as z:
+        z.writestr("os_system/data.pkl", pickle.dumps({"weight": _RunsACommand()}, protocol=2))
+        z.writestr("os_system/version", "3\n")
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "..", "..", "tests", "golden"))
+    args = ap.parse_args()
+    out = os.path.abspath(args.out)
+    os.makedirs(out, exist_ok=True)
+    torch.manual_seed(SEED)
+    gen = torch.Generator().manual_seed(SEED)
+    unet_params, unet_cases = make_unet(out, gen)
+    vae_params = make_vae(out, gen)
+    make_refusals(out)
+    manifest = {"generator": "tools/golden/make_golden.py", "seed": SEED, "torch": torch.__version__,
+                "diffusers": __import__("diffusers").__version__, "unet_parameters": unet_params,
+                "vae_parameters": vae_params, "unet_cases": unet_cases}
+    with open(os.path.join(out, "manifest.json"), "w") as f:
+        json.dump(manifest, f, indent=2)
+    print(json.dumps(manifest))
+
+
+if __name__ == "__main__":
+    main()
