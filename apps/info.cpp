@@ -1,7 +1,15 @@
-// `diffcalib info`: the Vulkan devices and what the engine will use of them.
+// `diffcalib info [DIR]`: the Vulkan devices and what the engine will use of
+// them; with a model folder, its architecture, parameter counts, and the device
+// memory a run needs at a processing size and ensemble batch.
 #include <cstdio>
+#include <filesystem>
 
 #include "apps/commands.h"
+#include "engine/error.h"
+#include "engine/graph/planner.h"
+#include "engine/io/config.h"
+#include "engine/models/unet.h"
+#include "engine/models/vae.h"
 #include "engine/runtime.h"
 
 namespace diffcalib::app {
@@ -19,16 +27,33 @@ const char* type_name(VkPhysicalDeviceType t) {
 }
 
 struct InfoOptions {
+  std::string dir;
   std::string device;
+  std::string processing_res;
+  int batch = 10;
+  std::string precision = "fp16";
 };
 
-void run_info(const InfoOptions& o) {
+std::string mib(uint64_t b) { return std::to_string((b + (1 << 19)) >> 20) + " MiB"; }
+
+std::string with_commas(uint64_t v) {
+  const std::string digits = std::to_string(v);
+  std::string out;
+  for (size_t i = 0; i < digits.size(); ++i) {
+    if (i && (digits.size() - i) % 3 == 0) out += ',';
+    out += digits[i];
+  }
+  return out;
+}
+
+void print_devices(const InfoOptions& o) {
   std::printf("Vulkan devices:\n");
   for (const auto& d : vk::Context::list_devices())
     std::printf("  %u: %s (%s, %.1f GiB device-local)\n", d.index, d.name.c_str(), type_name(d.type),
                 static_cast<double>(d.device_local_bytes) / (1 << 30));
   vk::ContextOptions co;
   co.device = o.device;
+  co.cache_dir = "-";
   vk::Context ctx(co);
   const auto& l = ctx.limits();
   std::printf("selected: %u: %s\n", ctx.info().index, ctx.info().name.c_str());
@@ -39,17 +64,153 @@ void run_info(const InfoOptions& o) {
   std::printf("  shared memory %u KiB, subgroup %u, fp16 arithmetic %s, fp16 texel read/write %s/%s, timestamps %s\n",
               l.max_shared_memory >> 10, l.subgroup_size, l.float16_arithmetic ? "yes" : "no",
               l.r16f_texel_read ? "yes" : "no", l.r16f_texel_write ? "yes" : "no", l.timestamps ? "yes" : "no");
-  std::printf("  kernels: %s\n", ctx.cpu_kernels() ? "CPU-device variants (8x8 register blocks, no shared memory)"
-                                              : "GPU variants (4x4 register blocks, 16x16 workgroups)");
+  std::printf("  kernels: %s\n", ctx.cpu_kernels() ? "CPU-device variants (register blocks, no shared memory)"
+                                                   : "GPU variants (shared-memory tiles)");
+}
+
+std::pair<int64_t, int64_t> parse_res(const std::string& s, int64_t fallback) {
+  if (s.empty()) return {fallback, fallback};
+  size_t x = s.find('x');
+  try {
+    size_t used = 0;
+    if (x == std::string::npos) {
+      long v = std::stol(s, &used);
+      check(used == s.size() && v > 0, "");
+      return {v, v};
+    }
+    long w = std::stol(s.substr(0, x), &used);
+    check(used == x, "");
+    long h = std::stol(s.substr(x + 1), &used);
+    check(used == s.size() - x - 1 && w > 0 && h > 0, "");
+    return {w, h};
+  } catch (...) {
+    fail("--processing-res must be N or WxH, not '", s, "'");
+  }
+}
+
+// Parameter and activation bytes of a graph built with shape-only weights.
+struct Measured {
+  uint64_t parameters = 0, parameter_bytes = 0, activation_bytes = 0, io_bytes = 0;
+};
+
+Measured measure(const Graph& g) {
+  Measured m;
+  MemoryPlan plan = plan_memory(g, uint64_t(1) << 62);
+  m.activation_bytes = plan.planned_bytes();
+  std::vector<bool> read(g.values().size(), false);
+  for (const Node& n : g.nodes())
+    for (int in : n.inputs) read[static_cast<size_t>(g.storage_of(in))] = true;
+  for (size_t i = 0; i < g.values().size(); ++i) {
+    const ValueInfo& v = g.values()[i];
+    uint64_t bytes = static_cast<uint64_t>(numel(v.shape)) * dtype_size(v.dtype);
+    if (v.kind == ValueKind::param && read[i]) m.parameter_bytes += bytes;
+    if (v.kind == ValueKind::input || v.output) m.io_bytes += bytes;
+  }
+  return m;
+}
+
+void print_model(const InfoOptions& o) {
+  namespace fs = std::filesystem;
+  const fs::path dir(o.dir);
+  check(fs::is_directory(dir), o.dir, ": not a directory");
+  check(o.precision == "fp16" || o.precision == "fp32", "--precision must be fp16 or fp32");
+  check(o.batch >= 1, "--batch must be at least 1");
+  const DType dt = o.precision == "fp16" ? DType::f16 : DType::f32;
+  auto ucfg = models::UNetConfig::parse(io::Config::load((dir / "unet" / "config.json").string()));
+  auto vcfg = models::VaeConfig::parse(io::Config::load((dir / "vae" / "config.json").string()));
+  int64_t default_res = 768;
+  if (fs::exists(dir / "diffcalib.json"))
+    default_res = io::Config::load((dir / "diffcalib.json").string()).integer("processing_res", 768);
+  auto [W, H] = parse_res(o.processing_res, default_res);
+  const int64_t f = vcfg.downscale();
+  check(W % f == 0 && H % f == 0, "processing size ", W, "x", H, " must be a multiple of the VAE's factor ", f);
+
+  auto checkpoint = [&](const char* sub) -> std::string {
+    for (const char* name : {"diffusion_pytorch_model.safetensors", "diffusion_pytorch_model.bin"})
+      if (fs::exists(dir / sub / name)) {
+        auto file = io::open_tensor_file((dir / sub / name).string());
+        std::string t = file->tensors().empty() ? "?" : io::stored_type_name(file->tensors().begin()->second.type);
+        return std::string(name) + " (" + t + ", " + std::to_string(file->tensors().size()) + " tensors)";
+      }
+    return "none (config only)";
+  };
+
+  std::printf("model: %s\n", o.dir.c_str());
+  std::printf("U-Net (UNet2DConditionModel): in %lld, out %lld, cross-attention %lld, %s projection, groups %d\n",
+              static_cast<long long>(ucfg.in_channels), static_cast<long long>(ucfg.out_channels),
+              static_cast<long long>(ucfg.cross_attention_dim), ucfg.use_linear_projection ? "linear" : "conv",
+              ucfg.norm_num_groups);
+  const size_t n = ucfg.block_out_channels.size();
+  for (size_t i = 0; i < n; ++i) {
+    long long ch = ucfg.block_out_channels[i], heads = ucfg.heads[i];
+    bool attn = ucfg.down_block_types[i] == "CrossAttnDownBlock2D";
+    std::printf("  down_blocks.%zu %-20s %5lld ch, %d resnets%s\n", i, ucfg.down_block_types[i].c_str(), ch,
+                ucfg.layers_per_block,
+                attn ? (", " + std::to_string(heads) + " heads x " + std::to_string(ch / heads)).c_str() : "");
+  }
+  std::printf("  mid_block     UNetMidBlock2DCrossAttn %5lld ch, %lld heads x %lld\n",
+              static_cast<long long>(ucfg.block_out_channels.back()), static_cast<long long>(ucfg.heads.back()),
+              static_cast<long long>(ucfg.block_out_channels.back() / ucfg.heads.back()));
+  for (size_t i = 0; i < n; ++i)
+    std::printf("  up_blocks.%zu   %-20s %5lld ch, %d resnets\n", i, ucfg.up_block_types[i].c_str(),
+                static_cast<long long>(ucfg.block_out_channels[n - 1 - i]), ucfg.layers_per_block + 1);
+  std::printf("VAE (AutoencoderKL): latent %lld channels, factor %lld, blocks",
+              static_cast<long long>(vcfg.latent_channels), static_cast<long long>(f));
+  for (int64_t ch : vcfg.block_out_channels) std::printf(" %lld", static_cast<long long>(ch));
+  std::printf(", %d resnets per block, scaling factor %g\n", vcfg.layers_per_block, vcfg.scaling_factor);
+
+  // Build each graph with shape-only weights at the requested size and measure it.
+  const int64_t h = H / f, w = W / f, E = o.batch;
+  models::Weights uw(nullptr, dt, "unet");
+  Graph ug(dt);
+  Value y = models::build_unet(ug, uw, ucfg, ug.input("sample", {E, ucfg.in_channels, h, w}, dt), ug.input("t", {E}),
+                               ug.input("context", {E, 2, ucfg.cross_attention_dim}, dt));
+  ug.mark_output(y, "out");
+  Measured mu = measure(ug);
+  models::Weights vw(nullptr, dt, "vae");
+  Graph eg(dt), dg(dt);
+  eg.mark_output(models::build_vae_encoder(eg, vw, vcfg, eg.input("image", {1, vcfg.in_channels, H, W}, dt)), "mean");
+  uint64_t encoder_parameters = vw.parameter_count();
+  dg.mark_output(models::build_vae_decoder(dg, vw, vcfg, dg.input("latent", {1, vcfg.latent_channels, h, w}, dt)), "out");
+  Measured me = measure(eg), md = measure(dg);
+
+  std::printf("parameters: U-Net %s (checkpoint: %s)\n", with_commas(uw.parameter_count()).c_str(),
+              checkpoint("unet").c_str());
+  std::printf("            VAE %s = encoder %s + decoder %s (checkpoint: %s)\n",
+              with_commas(vw.parameter_count()).c_str(), with_commas(encoder_parameters).c_str(),
+              with_commas(vw.parameter_count() - encoder_parameters).c_str(), checkpoint("vae").c_str());
+  std::printf("device memory, %s, %lldx%lld (latent %lldx%lld), ensemble batch %lld:\n", o.precision.c_str(),
+              static_cast<long long>(W), static_cast<long long>(H), static_cast<long long>(w), static_cast<long long>(h),
+              static_cast<long long>(E));
+  auto row = [](const char* what, const Measured& m) {
+    std::printf("  %-28s weights %9s  activations %9s  inputs/outputs %9s\n", what, mib(m.parameter_bytes).c_str(),
+                mib(m.activation_bytes).c_str(), mib(m.io_bytes).c_str());
+  };
+  row("U-Net step (whole batch)", mu);
+  row("VAE encode (one image)", me);
+  row("VAE decode (one member)", md);
+  uint64_t weights = mu.parameter_bytes + me.parameter_bytes + md.parameter_bytes;
+  uint64_t peak = weights + std::max({mu.activation_bytes + mu.io_bytes, me.activation_bytes + me.io_bytes,
+                                      md.activation_bytes + md.io_bytes});
+  std::printf("  plan: all weights resident, one stage's activations at a time: about %s\n", mib(peak).c_str());
 }
 
 }  // namespace
 
 void add_info_command(CLI::App& app) {
-  auto opts = std::make_shared<InfoOptions>();
-  CLI::App* cmd = app.add_subcommand("info", "Vulkan devices and engine capabilities");
-  cmd->add_option("--device", opts->device, "device index or name substring (default: DIFFCALIB_DEVICE, then best)");
-  cmd->callback([opts] { run_info(*opts); });
+  auto o = std::make_shared<InfoOptions>();
+  CLI::App* cmd = app.add_subcommand("info", "Vulkan devices; with DIR, a model folder's architecture and memory needs");
+  cmd->add_option("DIR", o->dir, "a DiffCalib model folder (unet/, vae/, ...)");
+  cmd->add_option("--device", o->device, "device index or name substring (default: DIFFCALIB_DEVICE, then best)");
+  cmd->add_option("--processing-res", o->processing_res, "N or WxH (default: the folder's diffcalib.json, else 768)");
+  cmd->add_option("--batch", o->batch, "ensemble members per U-Net batch (default 10)");
+  cmd->add_option("--precision", o->precision, "fp16 | fp32 (default fp16)");
+  cmd->callback([o] {
+    if (o->dir.empty())
+      print_devices(*o);
+    else
+      print_model(*o);
+  });
 }
 
 }  // namespace diffcalib::app

@@ -20,3 +20,4 @@ add_test(NAME cli_errors COMMAND ${CMAKE_CURRENT_SOURCE_DIR}/cli_errors.sh $<TAR
 set_tests_properties(cli_errors PROPERTIES ENVIRONMENT "DIFFCALIB_CACHE_DIR=${CMAKE_BINARY_DIR}/pipeline-cache")
 diffcalib_test(test_models)
 diffcalib_test(test_io)
+add_test(NAME cli_info COMMAND ${CMAKE_CURRENT_SOURCE_DIR}/cli_info.sh $<TARGET_FILE:diffcalib> ${CMAKE_SOURCE_DIR})

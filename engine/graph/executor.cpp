@@ -43,6 +43,7 @@ Executor::Executor(Runtime& rt, const Graph& g, const ExecutorOptions& options)
   for (size_t i = 0; i < values.size(); ++i) {
     const ValueInfo& v = values[i];
     bool own = v.kind == ValueKind::input || (v.kind == ValueKind::param && read[i]) || v.output;
+    check(!(v.shape_only && read[i]), "parameter '", v.name, "' has no values (the graph was built to be measured)");
     if (!own) continue;
     own_[i] = vk::Buffer(rt.allocator(), value_bytes(v), v.name);
     if (v.kind == ValueKind::param) parameter_bytes_ += value_bytes(v);

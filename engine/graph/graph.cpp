@@ -45,6 +45,18 @@ Value Graph::param(const std::string& name, const Shape& shape, std::vector<floa
   return {this, static_cast<int>(values_.size() - 1)};
 }
 
+Value Graph::shape_only_param(const std::string& name, const Shape& shape, DType dtype) {
+  check_shape("parameter '" + name + "'", shape);
+  ValueInfo v;
+  v.name = name;
+  v.shape = shape;
+  v.dtype = dtype;
+  v.kind = ValueKind::param;
+  v.shape_only = true;
+  values_.push_back(std::move(v));
+  return {this, static_cast<int>(values_.size() - 1)};
+}
+
 Value Graph::reshape(Value v, const Shape& shape) {
   check(v.graph() == this, "reshape: value from another graph");
   check_shape("reshape", shape);

@@ -39,6 +39,7 @@ struct ValueInfo {
   int producer = -1;        // node index for intermediates
   int alias_of = -1;        // for aliases (reshape): the value whose memory this is
   bool output = false;      // kept after execution, readable by the host
+  bool shape_only = false;  // a parameter without values (see Graph::shape_only_param)
   std::vector<float> data;  // parameters: host values, converted to dtype on upload
 };
 
@@ -74,6 +75,9 @@ class Graph {
   Value input(const std::string& name, const Shape& shape, DType dtype = DType::f32);
   Value param(const std::string& name, const Shape& shape, std::vector<float> data, DType dtype);
   Value param(const std::string& name, const HostTensor& t, DType dtype) { return param(name, t.shape, t.data, dtype); }
+  // A parameter with a shape and no values: graphs built to be measured (parameter
+  // counts, memory plans), never run. The executor refuses them.
+  Value shape_only_param(const std::string& name, const Shape& shape, DType dtype);
   // Shares the memory of `v` with another shape of the same element count (no copy).
   Value reshape(Value v, const Shape& shape);
   Value add(std::unique_ptr<Op> op, std::vector<Value> inputs, const Shape& shape, DType dtype);

@@ -10,6 +10,7 @@ Weights::Weights(std::unique_ptr<io::TensorFile> file, DType dtype, std::string 
     : file_(std::move(file)), dtype_(dtype), model_(std::move(model_name)) {}
 
 const io::StoredTensor& Weights::find(const std::string& key, const Shape& shape) {
+  check(file_ != nullptr, "internal: Weights::find without a file");
   check(file_->contains(key), model_, ": checkpoint ", file_->path(), " has no tensor '", key, "' (expected shape ",
         shape, ")");
   const io::StoredTensor& t = file_->at(key);
@@ -20,11 +21,21 @@ const io::StoredTensor& Weights::find(const std::string& key, const Shape& shape
 }
 
 Value Weights::get(Graph& g, const std::string& key, const Shape& shape) {
+  if (!file_) {
+    parameters_ += static_cast<uint64_t>(numel(shape));
+    return g.shape_only_param(key, shape, dtype_);
+  }
   const io::StoredTensor& t = find(key, shape);
   return g.param(key, shape, io::to_float(t, key), dtype_);
 }
 
 Value Weights::get_rows(Graph& g, const std::string& key, const Shape& shape, int64_t rows) {
+  if (!file_) {
+    parameters_ += static_cast<uint64_t>(numel(shape));
+    Shape part = shape;
+    part[0] = rows;
+    return g.shape_only_param(key, part, dtype_);
+  }
   const io::StoredTensor& t = find(key, shape);
   std::vector<float> all = io::to_float(t, key);
   Shape part = shape;
@@ -34,6 +45,7 @@ Value Weights::get_rows(Graph& g, const std::string& key, const Shape& shape, in
 }
 
 void Weights::check_all_used() const {
+  if (!file_) return;
   std::string extra;
   int n = 0;
   for (const auto& [key, t] : file_->tensors())
@@ -46,7 +58,7 @@ void Weights::check_all_used() const {
 }
 
 io::StoredType Weights::file_dtype() const {
-  return file_->tensors().empty() ? io::StoredType::f32 : file_->tensors().begin()->second.type;
+  return !file_ || file_->tensors().empty() ? io::StoredType::f32 : file_->tensors().begin()->second.type;
 }
 
 std::unique_ptr<io::TensorFile> open_checkpoint(const std::string& folder) {

@@ -14,12 +14,13 @@ namespace diffcalib::models {
 class Weights {
  public:
   // dtype: how parameters are stored on the device (fp16/bf16 files convert on load).
+  // Without a file, every parameter is shape-only (graphs built to be measured).
   Weights(std::unique_ptr<io::TensorFile> file, DType dtype, std::string model_name);
   // A parameter with this key and exactly this shape.
   Value get(Graph& g, const std::string& key, const Shape& shape);
   // The same, for when only the first `rows` of dimension 0 are needed (the mean half of quant_conv).
   Value get_rows(Graph& g, const std::string& key, const Shape& shape, int64_t rows);
-  bool has(const std::string& key) const { return file_->contains(key); }
+  bool has(const std::string& key) const { return file_ && file_->contains(key); }
   // Throws when some tensor of the file was never asked for.
   void check_all_used() const;
   uint64_t parameter_count() const { return parameters_; }

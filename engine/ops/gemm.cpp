@@ -153,10 +153,11 @@ Value make_gemm(const char* name, const GemmSpec& s, Value a, Value b, Value bia
 std::optional<Value> transposed_weight(Value w) {
   Graph& g = *w.graph();
   const ValueInfo& info = g.value(g.storage_of(w.id()));
-  if (info.kind != ValueKind::param || info.data.empty()) return std::nullopt;
+  if (info.kind != ValueKind::param) return std::nullopt;
   const std::string name = info.name + "^T";
   if (int id = g.find(name); id >= 0) return Value(&g, id);
   const int64_t N = w.dim(0), K = w.dim(1);
+  if (info.shape_only) return g.shape_only_param(name, {K, N}, info.dtype);
   std::vector<float> t(static_cast<size_t>(N * K));
   for (int64_t n = 0; n < N; ++n)
     for (int64_t k = 0; k < K; ++k) t[static_cast<size_t>(k * N + n)] = info.data[static_cast<size_t>(n * K + k)];

@@ -1,0 +1,24 @@
+#!/usr/bin/env bash
+# `diffcalib info DIR` reports the architecture and parameter counts of a model folder.
+set -u
+bin="$1"; src="$2"
+status=0
+expect_line() {  # expect_line "text" args...
+  local want="$1"; shift
+  local out
+  out=$("$bin" "$@" 2>&1) || { echo "FAIL: '$*' exited non-zero: $out"; status=1; return; }
+  case "$out" in *"$want"*) echo "ok: $* -> $want" ;; *) echo "FAIL: '$*' lacks '$want'"; echo "$out"; status=1 ;; esac
+}
+# the full SD-2.1 DiffCalib U-Net (12 in, 8 out): about 866 M parameters
+expect_line "U-Net 865,945,288" info "$src/tests/data/sd21-config"
+expect_line "VAE 83,653,863" info "$src/tests/data/sd21-config"
+expect_line "20 heads x 64" info "$src/tests/data/sd21-config"
+# the golden model: the count diffusers reported (tests/golden/manifest.json)
+expect_line "U-Net 1,090,152" info "$src/tests/golden" --processing-res 64
+expect_line "latent 8x8), ensemble batch 3" info "$src/tests/golden" --processing-res 64 --batch 3
+# bad input: one line, non-zero
+err=$("$bin" info "$src/tests/golden" --processing-res 60 2>&1 >/dev/null) && { echo "FAIL: 60 accepted"; status=1; }
+case "$err" in *"multiple of the VAE's factor 8"*) echo "ok: --processing-res 60 refused" ;; *) echo "FAIL: $err"; status=1 ;; esac
+err=$("$bin" info /nonexistent 2>&1 >/dev/null) && { echo "FAIL: missing dir accepted"; status=1; }
+case "$err" in *"not a directory"*) echo "ok: missing folder refused" ;; *) echo "FAIL: $err"; status=1 ;; esac
+exit $status
