@@ -23,6 +23,10 @@ endif()
 find_package(Vulkan REQUIRED)
 find_package(Threads REQUIRED)
 find_program(GLSLANG_VALIDATOR glslangValidator REQUIRED)
+# Debian 12's OpenImageIO CMake package references files it does not ship; pkg-config works.
+find_package(PkgConfig REQUIRED)
+pkg_check_modules(OIIO REQUIRED IMPORTED_TARGET OpenImageIO)
+find_package(Eigen3 REQUIRED NO_MODULE)
 
 include(cmake/shaders.cmake)
 diffcalib_embed_shaders(diffcalib_shaders ${CMAKE_CURRENT_SOURCE_DIR}/shaders)
@@ -32,7 +36,7 @@ file(GLOB ENGINE_SOURCES CONFIGURE_DEPENDS
   engine/io/*.cpp engine/models/*.cpp engine/diffusion/*.cpp)
 add_library(diffcalib_engine STATIC ${ENGINE_SOURCES})
 target_include_directories(diffcalib_engine PUBLIC ${CMAKE_CURRENT_SOURCE_DIR})
-target_link_libraries(diffcalib_engine PUBLIC Vulkan::Vulkan Threads::Threads PRIVATE diffcalib_shaders)
+target_link_libraries(diffcalib_engine PUBLIC Vulkan::Vulkan Threads::Threads PRIVATE diffcalib_shaders PkgConfig::OIIO)
 
 find_package(BLAS)
 add_executable(diffcalib apps/diffcalib.cpp apps/bench.cpp apps/info.cpp)

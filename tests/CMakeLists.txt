@@ -21,3 +21,4 @@ set_tests_properties(cli_errors PROPERTIES ENVIRONMENT "DIFFCALIB_CACHE_DIR=${CM
 diffcalib_test(test_models)
 diffcalib_test(test_io)
 add_test(NAME cli_info COMMAND ${CMAKE_CURRENT_SOURCE_DIR}/cli_info.sh $<TARGET_FILE:diffcalib> ${CMAKE_SOURCE_DIR})
+diffcalib_test(test_pipeline)

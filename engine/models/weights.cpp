@@ -6,8 +6,8 @@
 
 namespace diffcalib::models {
 
-Weights::Weights(std::unique_ptr<io::TensorFile> file, DType dtype, std::string model_name)
-    : file_(std::move(file)), dtype_(dtype), model_(std::move(model_name)) {}
+Weights::Weights(std::unique_ptr<io::TensorFile> file, DType dtype, std::string model_name, bool check_only)
+    : file_(std::move(file)), dtype_(dtype), model_(std::move(model_name)), check_only_(check_only) {}
 
 const io::StoredTensor& Weights::find(const std::string& key, const Shape& shape) {
   check(file_ != nullptr, "internal: Weights::find without a file");
@@ -26,6 +26,7 @@ Value Weights::get(Graph& g, const std::string& key, const Shape& shape) {
     return g.shape_only_param(key, shape, dtype_);
   }
   const io::StoredTensor& t = find(key, shape);
+  if (check_only_) return g.shape_only_param(key, shape, dtype_);
   return g.param(key, shape, io::to_float(t, key), dtype_);
 }
 
@@ -37,9 +38,10 @@ Value Weights::get_rows(Graph& g, const std::string& key, const Shape& shape, in
     return g.shape_only_param(key, part, dtype_);
   }
   const io::StoredTensor& t = find(key, shape);
-  std::vector<float> all = io::to_float(t, key);
   Shape part = shape;
   part[0] = rows;
+  if (check_only_) return g.shape_only_param(key, part, dtype_);
+  std::vector<float> all = io::to_float(t, key);
   all.resize(static_cast<size_t>(numel(part)));
   return g.param(key + "[:" + std::to_string(rows) + "]", part, std::move(all), dtype_);
 }

@@ -15,7 +15,8 @@ class Weights {
  public:
   // dtype: how parameters are stored on the device (fp16/bf16 files convert on load).
   // Without a file, every parameter is shape-only (graphs built to be measured).
-  Weights(std::unique_ptr<io::TensorFile> file, DType dtype, std::string model_name);
+  // With check_only, shapes are checked against the file but no values are read.
+  Weights(std::unique_ptr<io::TensorFile> file, DType dtype, std::string model_name, bool check_only = false);
   // A parameter with this key and exactly this shape.
   Value get(Graph& g, const std::string& key, const Shape& shape);
   // The same, for when only the first `rows` of dimension 0 are needed (the mean half of quant_conv).
@@ -32,6 +33,7 @@ class Weights {
   std::unique_ptr<io::TensorFile> file_;
   DType dtype_;
   std::string model_;
+  bool check_only_ = false;
   std::set<std::string> used_;
   uint64_t parameters_ = 0;
 };

@@ -156,6 +156,83 @@ def make_refusals(out):
         z.writestr("os_system/version", "3\n")
 
 
+def write_ppm(path, img):
+    h, w, _ = img.shape
+    with open(path, "wb") as f:
+        f.write(b"P6\n%d %d\n255\n" % (w, h))
+        f.write(img.astype(np.uint8).tobytes())
+
+
+def make_pipeline(out, gen):
+    """The reference DiffCalib inference (REFERENCE.md steps 1-6) with diffusers
+    components on the tiny models, with recorded noise, for both released
+    conventions, at a non-square processing size (64x48: latent 8x6)."""
+    from diffusers import DDIMScheduler
+    sched_cfg = {"_class_name": "DDIMScheduler", "beta_end": 0.012, "beta_schedule": "scaled_linear",
+                 "beta_start": 0.00085, "clip_sample": False, "num_train_timesteps": 1000,
+                 "prediction_type": "v_prediction", "set_alpha_to_one": False, "skip_prk_steps": True,
+                 "steps_offset": 1, "timestep_spacing": "leading", "trained_betas": None}
+    os.makedirs(os.path.join(out, "scheduler"), exist_ok=True)
+    with open(os.path.join(out, "scheduler", "scheduler_config.json"), "w") as f:
+        json.dump(sched_cfg, f, indent=2)
+    embed = torch.randn(1, 2, 32, generator=gen).half()
+    torch.save(embed, os.path.join(out, "empty_text_embed.pt"))  # a bare tensor, as the official file
+    embed = embed.float()
+    unet = UNet2DConditionModel.from_pretrained(os.path.join(out, "unet")).float().eval()
+    vae = AutoencoderKL.from_pretrained(os.path.join(out, "vae")).float().eval()
+    unet.set_attn_processor(PlainAttnProcessor())
+    vae.set_attn_processor(PlainAttnProcessor())
+    img = (torch.rand(48, 64, 3, generator=gen) * 255).round().numpy()
+    write_ppm(os.path.join(out, "pipeline_image.ppm"), img)
+    # DDIM timesteps and coefficients, for the scheduler test
+    s = DDIMScheduler.from_config(sched_cfg)
+    s.set_timesteps(10)
+    with open(os.path.join(out, "ddim.json"), "w") as f:
+        json.dump({"timesteps": s.timesteps.tolist(), "alphas_cumprod": s.alphas_cumprod.tolist(),
+                   "final_alpha_cumprod": float(s.final_alpha_cumprod)}, f)
+    x = torch.randn(2, 4, 3, 3, generator=gen)
+    v = torch.randn(2, 4, 3, 3, generator=gen)
+    save_npy(out, "ddim_x", x)
+    save_npy(out, "ddim_v", v)
+    save_npy(out, "ddim_x_prev_901", s.step(v, 901, x).prev_sample)
+    save_npy(out, "ddim_x_prev_1", s.step(v, 1, x).prev_sample)
+
+    E, steps = 3, 4
+    variants = {
+        "best": (["rgb", "depth", "incident"], "image_latent"),
+        "pcd": (["rgb", "incident", "depth"], "noise"),
+    }
+    manifests = {}
+    with torch.no_grad():
+        rgb = torch.from_numpy(img).float().permute(2, 0, 1)[None] / 255 * 2 - 1
+        rgb_latent = vae.encode(rgb).latent_dist.mean * 0.18215
+        for name, (order, depth_init) in variants.items():
+            c = 4 if depth_init == "image_latent" else 8
+            noise = torch.randn(E, c, 6, 8, generator=gen)
+            save_npy(out, f"pipeline_{name}_noise", noise)
+            incident = noise[:, :4].clone()
+            depth = rgb_latent.repeat(E, 1, 1, 1) if depth_init == "image_latent" else noise[:, 4:8].clone()
+            sched = DDIMScheduler.from_config(sched_cfg)
+            sched.set_timesteps(steps)
+            context = embed.repeat(E, 1, 1)
+            for t in sched.timesteps:
+                parts = {"rgb": rgb_latent.repeat(E, 1, 1, 1), "depth": depth, "incident": incident}
+                pred = unet(torch.cat([parts[k] for k in order], 1), t, encoder_hidden_states=context).sample
+                incident = sched.step(pred[:, :4], t, incident).prev_sample
+                depth = sched.step(pred[:, 4:8], t, depth).prev_sample
+            inc = torch.stack([vae.decode(incident[e:e + 1] / 0.18215).sample.clip(-1, 1)[0] for e in range(E)])
+            dep = torch.stack([vae.decode(depth[e:e + 1] / 0.18215).sample.clip(-1, 1)[0] for e in range(E)])
+            save_npy(out, f"pipeline_{name}_incident", inc.mean(0).permute(1, 2, 0))
+            save_npy(out, f"pipeline_{name}_depth", dep.mean(0).mean(0))
+            manifests[name] = {"unet_input_order": order, "depth_latent_init": depth_init,
+                               "unet_output_order": ["incident", "depth"], "processing_res": 64}
+    with open(os.path.join(out, "diffcalib.json"), "w") as f:
+        json.dump(manifests["best"], f, indent=2)
+    with open(os.path.join(out, "diffcalib_pcd.json"), "w") as f:
+        json.dump(manifests["pcd"], f, indent=2)
+    return {"ensemble": E, "steps": steps, "processing": [64, 48]}
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "..", "..", "tests", "golden"))
@@ -167,9 +244,10 @@ def main():
     unet_params, unet_cases = make_unet(out, gen)
     vae_params = make_vae(out, gen)
     make_refusals(out)
+    pipeline = make_pipeline(out, gen)
     manifest = {"generator": "tools/golden/make_golden.py", "seed": SEED, "torch": torch.__version__,
                 "diffusers": __import__("diffusers").__version__, "unet_parameters": unet_params,
-                "vae_parameters": vae_params, "unet_cases": unet_cases}
+                "vae_parameters": vae_params, "unet_cases": unet_cases, "pipeline": pipeline}
     with open(os.path.join(out, "manifest.json"), "w") as f:
         json.dump(manifest, f, indent=2)
     print(json.dumps(manifest))

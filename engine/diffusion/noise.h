@@ -1,0 +1,26 @@
+// The documented generator behind --seed: xoshiro256** seeded through
+// SplitMix64, standard normals by Box-Muller (both outputs used, in order),
+// computed in double and rounded to float. Initial latents are drawn member by
+// member, incident latent first, then (when it starts from noise) depth, each in
+// C order. The same seed gives the same latents on every machine.
+#pragma once
+#include <cstddef>
+#include <cstdint>
+#include <vector>
+
+namespace diffcalib::diffusion {
+
+class NormalGenerator {
+ public:
+  explicit NormalGenerator(uint64_t seed);
+  float next();
+  std::vector<float> take(size_t n);
+
+ private:
+  uint64_t next_u64();
+  uint64_t s_[4];
+  bool have_spare_ = false;
+  double spare_ = 0;
+};
+
+}  // namespace diffcalib::diffusion

@@ -1,0 +1,270 @@
+#include "engine/diffusion/pipeline.h"
+
+#include <algorithm>
+#include <chrono>
+#include <cmath>
+#include <filesystem>
+
+#include "engine/diffusion/noise.h"
+#include "engine/error.h"
+#include "engine/io/npy.h"
+#include "engine/io/tensor_file.h"
+
+namespace diffcalib::diffusion {
+
+namespace fs = std::filesystem;
+
+namespace {
+
+double ms_since(std::chrono::steady_clock::time_point t0) {
+  return std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count();
+}
+
+// Rows [first, first + count) of the leading dimension of a [N, ...] tensor.
+std::vector<float> rows(const HostTensor& t, int64_t first, int64_t count) {
+  const int64_t per = t.numel() / t.shape[0];
+  return {t.data.begin() + first * per, t.data.begin() + (first + count) * per};
+}
+
+void check_finite(const std::vector<float>& v, const char* stage) {
+  for (float x : v)
+    check(std::isfinite(x), "the network produced non-finite values in the ", stage,
+          " (try --precision fp32; the model or its weights may be broken)");
+}
+
+}  // namespace
+
+Manifest Manifest::load(const std::string& path) {
+  Manifest m;
+  if (!fs::exists(path)) return m;
+  io::Config c = io::Config::load(path);
+  if (c.has("unet_input_order")) m.unet_input_order = c.strings("unet_input_order");
+  if (c.has("unet_output_order")) m.unet_output_order = c.strings("unet_output_order");
+  m.depth_latent_init = c.string("depth_latent_init", "image_latent");
+  m.processing_res = static_cast<int>(c.integer("processing_res", 768));
+  auto sorted = [](std::vector<std::string> v) {
+    std::sort(v.begin(), v.end());
+    return v;
+  };
+  check(sorted(m.unet_input_order) == std::vector<std::string>{"depth", "incident", "rgb"}, path,
+        ": unet_input_order must list rgb, depth and incident once each");
+  check(sorted(m.unet_output_order) == std::vector<std::string>{"depth", "incident"}, path,
+        ": unet_output_order must list incident and depth once each");
+  check(m.depth_latent_init == "image_latent" || m.depth_latent_init == "noise", path,
+        ": depth_latent_init must be 'image_latent' or 'noise'");
+  check(m.processing_res >= 8 && m.processing_res <= 8192, path, ": processing_res out of range");
+  return m;
+}
+
+HostTensor load_empty_text_embedding(const std::string& folder) {
+  HostTensor t;
+  const fs::path dir(folder);
+  if (fs::exists(dir / "empty_text_embed.npy")) {
+    t = io::read_npy((dir / "empty_text_embed.npy").string());
+  } else {
+    fs::path p = fs::exists(dir / "empty_text_embed.safetensors") ? dir / "empty_text_embed.safetensors"
+                                                                  : dir / "empty_text_embed.pt";
+    check(fs::exists(p), folder, ": no empty_text_embed.pt, .safetensors or .npy");
+    auto file = io::open_tensor_file(p.string());
+    check(file->tensors().size() == 1, p.string(), ": expected one tensor, found ", file->tensors().size());
+    const auto& [key, st] = *file->tensors().begin();
+    t = HostTensor(st.shape, io::to_float(st, key));
+  }
+  if (t.shape.size() == 2) t.shape.insert(t.shape.begin(), 1);
+  check(t.shape.size() == 3 && t.shape[0] == 1, folder, ": the empty text embedding must be [1, T, D], not ",
+        t.shape);
+  return t;
+}
+
+Pipeline::Pipeline(Runtime& rt, const std::string& folder, DType precision, const std::string& manifest_path)
+    : rt_(rt), folder_(folder), precision_(precision) {
+  const fs::path dir(folder);
+  check(fs::is_directory(dir), folder, ": model folder not found");
+  manifest_ = Manifest::load(manifest_path.empty() ? (dir / "diffcalib.json").string() : manifest_path);
+  unet_cfg_ = models::UNetConfig::parse(io::Config::load((dir / "unet" / "config.json").string()));
+  vae_cfg_ = models::VaeConfig::parse(io::Config::load((dir / "vae" / "config.json").string()));
+  scheduler_ = DdimScheduler::from_config(io::Config::load((dir / "scheduler" / "scheduler_config.json").string()));
+  empty_embed_ = load_empty_text_embedding(folder);
+  const int64_t L = vae_cfg_.latent_channels;
+  check(unet_cfg_.in_channels == 3 * L && unet_cfg_.out_channels == 2 * L, folder, ": the U-Net takes ",
+        unet_cfg_.in_channels, " and gives ", unet_cfg_.out_channels, " channels; DiffCalib needs ", 3 * L, " and ",
+        2 * L);
+  check(empty_embed_.shape[2] == unet_cfg_.cross_attention_dim, folder, ": the empty text embedding is ",
+        empty_embed_.shape, " but the U-Net's cross_attention_dim is ", unet_cfg_.cross_attention_dim);
+  // Check every tensor of both checkpoints against the configs now (shapes only).
+  {
+    models::Weights w(models::open_checkpoint((dir / "unet").string()), precision_, "unet", true);
+    Graph g(precision_);
+    models::build_unet(g, w, unet_cfg_, g.input("s", {1, 3 * L, 8, 8}), g.input("t", {1}),
+                       g.input("c", {1, empty_embed_.shape[1], unet_cfg_.cross_attention_dim}));
+    w.check_all_used();
+  }
+  {
+    models::Weights w(models::open_checkpoint((dir / "vae").string()), precision_, "vae", true);
+    Graph ge(precision_), gd(precision_);
+    const int64_t f = vae_cfg_.downscale();
+    models::build_vae_encoder(ge, w, vae_cfg_, ge.input("x", {1, vae_cfg_.in_channels, f, f}));
+    models::build_vae_decoder(gd, w, vae_cfg_, gd.input("z", {1, L, 1, 1}));
+    w.check_all_used();
+  }
+}
+
+Pipeline::~Pipeline() = default;
+
+Executor& Pipeline::encoder(int64_t H, int64_t W) {
+  auto& b = cache_[{'e', 1, H, W}];
+  if (!b.exec) {
+    models::Weights w(models::open_checkpoint(folder_ + "/vae"), precision_, "vae");
+    b.graph = std::make_unique<Graph>(precision_);
+    Value mean = models::build_vae_encoder(*b.graph, w, vae_cfg_, b.graph->input("image", {1, 3, H, W}, DType::f32));
+    b.graph->mark_output(mean, "mean");
+    b.exec = std::make_unique<Executor>(rt_, *b.graph);
+  }
+  return *b.exec;
+}
+
+Executor& Pipeline::decoder(int64_t h, int64_t w) {
+  auto& b = cache_[{'d', 1, h, w}];
+  if (!b.exec) {
+    models::Weights wt(models::open_checkpoint(folder_ + "/vae"), precision_, "vae");
+    b.graph = std::make_unique<Graph>(precision_);
+    Value img = models::build_vae_decoder(*b.graph, wt, vae_cfg_,
+                                          b.graph->input("latent", {1, vae_cfg_.latent_channels, h, w}, DType::f32));
+    b.graph->mark_output(img, "image");
+    b.exec = std::make_unique<Executor>(rt_, *b.graph);
+  }
+  return *b.exec;
+}
+
+Executor& Pipeline::unet(int64_t batch, int64_t h, int64_t w) {
+  auto& b = cache_[{'u', batch, h, w}];
+  if (!b.exec) {
+    models::Weights wt(models::open_checkpoint(folder_ + "/unet"), precision_, "unet");
+    b.graph = std::make_unique<Graph>(precision_);
+    Graph& g = *b.graph;
+    Value y = models::build_unet(g, wt, unet_cfg_, g.input("sample", {batch, unet_cfg_.in_channels, h, w}, DType::f32),
+                                 g.input("t", {batch}),
+                                 g.input("context", {batch, empty_embed_.shape[1], empty_embed_.shape[2]}, DType::f32));
+    g.mark_output(y, "out");
+    b.exec = std::make_unique<Executor>(rt_, g);
+  }
+  return *b.exec;
+}
+
+RunResult Pipeline::run(const HostTensor& image, const RunOptions& o) {
+  check(image.shape.size() == 3 && image.shape[0] == 3, "pipeline: image must be [3, H, W], not ", image.shape);
+  const int64_t H = image.shape[1], W = image.shape[2], f = vae_cfg_.downscale();
+  check(H % f == 0 && W % f == 0, "processing size ", W, "x", H, " must be a multiple of ", f);
+  check(o.ensemble >= 1 && o.ensemble <= 1000, "--ensemble must be between 1 and 1000");
+  const int64_t E = o.ensemble, L = vae_cfg_.latent_channels, h = H / f, w = W / f, plane = L * h * w;
+  const float scale = vae_cfg_.scaling_factor;
+  const std::vector<int> timesteps = scheduler_.timesteps(o.steps);
+  RunResult r;
+
+  // 1-2. encode; the latent is the mean of the distribution, scaled
+  auto t0 = std::chrono::steady_clock::now();
+  Executor& enc = encoder(H, W);
+  enc.set_input("image", image.data);
+  enc.run();
+  std::vector<float> rgb = enc.read("mean").data;
+  check_finite(rgb, "VAE encoder");
+  for (float& v : rgb) v *= scale;
+  r.encode_ms = ms_since(t0);
+
+  // initial latents: incident from noise; depth from noise or a copy of the image latent
+  const int nc = manifest_.noise_channels();
+  HostTensor noise;
+  if (o.noise) {
+    noise = *o.noise;
+    check(noise.shape == Shape{E, nc, h, w}, "--noise must be float32 ", to_string(Shape{E, nc, h, w}),
+          " (ensemble, ", nc, " channels, latent height, width), not ", noise.shape);
+  } else {
+    noise = HostTensor({E, nc, h, w});
+    NormalGenerator gen(o.seed);
+    noise.data = gen.take(static_cast<size_t>(noise.numel()));
+  }
+  std::vector<float> incident(static_cast<size_t>(E * plane)), depth(static_cast<size_t>(E * plane));
+  for (int64_t e = 0; e < E; ++e) {
+    const float* n = noise.data.data() + e * nc * h * w;  // incident's 4 channels, then depth's
+    std::copy(n, n + plane, incident.begin() + e * plane);
+    if (manifest_.depth_from_noise()) std::copy(n + plane, n + 2 * plane, depth.begin() + e * plane);
+    else std::copy(rgb.begin(), rgb.end(), depth.begin() + e * plane);
+  }
+
+  // 3-4. denoise, in chunks of members when asked (the same result either way)
+  t0 = std::chrono::steady_clock::now();
+  const int64_t batch = o.max_batch > 0 ? std::min<int64_t>(o.max_batch, E) : E;
+  for (int64_t e0 = 0; e0 < E; e0 += batch) {
+    const int64_t nb = std::min(batch, E - e0);
+    Executor& net = unet(nb, h, w);
+    std::vector<float> context;
+    for (int64_t i = 0; i < nb; ++i) context.insert(context.end(), empty_embed_.data.begin(), empty_embed_.data.end());
+    net.set_input("context", context);
+    std::vector<float> x(static_cast<size_t>(nb * 3 * plane));
+    for (int t : timesteps) {
+      for (int64_t i = 0; i < nb; ++i) {
+        float* dst = x.data() + i * 3 * plane;
+        for (const std::string& part : manifest_.unet_input_order) {
+          const float* src = part == "rgb" ? rgb.data()
+                             : part == "depth" ? depth.data() + (e0 + i) * plane
+                                               : incident.data() + (e0 + i) * plane;
+          std::copy(src, src + plane, dst);
+          dst += plane;
+        }
+      }
+      net.set_input("sample", x);
+      net.set_input("t", std::vector<float>(static_cast<size_t>(nb), static_cast<float>(t)));
+      net.run();
+      HostTensor pred = net.read("out");
+      check_finite(pred.data, "U-Net");
+      for (int64_t i = 0; i < nb; ++i) {
+        const float* p = pred.data.data() + i * 2 * plane;
+        for (int k = 0; k < 2; ++k) {
+          std::vector<float>& lat = manifest_.unet_output_order[static_cast<size_t>(k)] == "incident" ? incident : depth;
+          scheduler_.step({p + k * plane, static_cast<size_t>(plane)}, t, o.steps,
+                          {lat.data() + (e0 + i) * plane, static_cast<size_t>(plane)});
+        }
+      }
+    }
+  }
+  r.denoise_ms = ms_since(t0);
+
+  // 5-6. decode each member, clip, average
+  t0 = std::chrono::steady_clock::now();
+  Executor& dec = decoder(h, w);
+  const int64_t pix = H * W;
+  r.incident = HostTensor({H, W, 3});
+  r.depth = HostTensor({H, W});
+  std::vector<double> inc_sum(static_cast<size_t>(3 * pix), 0.0), dep_sum(static_cast<size_t>(3 * pix), 0.0);
+  for (int64_t e = 0; e < E; ++e) {
+    for (int which = 0; which < 2; ++which) {
+      std::vector<float> z = rows(HostTensor({E, L, h, w}, which == 0 ? incident : depth), e, 1);
+      for (float& v : z) v /= scale;
+      dec.set_input("latent", z);
+      dec.run();
+      HostTensor img = dec.read("image");
+      check_finite(img.data, "VAE decoder");
+      for (float& v : img.data) v = std::clamp(v, -1.0f, 1.0f);
+      auto& sum = which == 0 ? inc_sum : dep_sum;
+      for (size_t i = 0; i < img.data.size(); ++i) sum[i] += img.data[i];
+      if (which == 0) {
+        HostTensor m({H, W, 3});
+        for (int64_t c = 0; c < 3; ++c)
+          for (int64_t p = 0; p < pix; ++p) m.data[static_cast<size_t>(p * 3 + c)] = img.data[static_cast<size_t>(c * pix + p)];
+        r.member_incident.push_back(std::move(m));
+      }
+    }
+  }
+  for (int64_t p = 0; p < pix; ++p) {
+    double d = 0;
+    for (int64_t c = 0; c < 3; ++c) {
+      r.incident.data[static_cast<size_t>(p * 3 + c)] = static_cast<float>(inc_sum[static_cast<size_t>(c * pix + p)] / E);
+      d += static_cast<float>(dep_sum[static_cast<size_t>(c * pix + p)] / E);
+    }
+    r.depth.data[static_cast<size_t>(p)] = static_cast<float>(d / 3);
+  }
+  r.decode_ms = ms_since(t0);
+  return r;
+}
+
+}  // namespace diffcalib::diffusion

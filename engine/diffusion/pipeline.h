@@ -1,0 +1,82 @@
+// The DiffCalib inference loop (REFERENCE.md "Inference"): VAE-encode the image,
+// denoise the incident (and depth) latents of every ensemble member with DDIM,
+// decode each member, average. Image in, incident map and depth out; the solver
+// lives in calib/.
+#pragma once
+#include <map>
+#include <memory>
+#include <optional>
+#include <string>
+#include <vector>
+
+#include "engine/diffusion/ddim.h"
+#include "engine/graph/executor.h"
+#include "engine/models/unet.h"
+#include "engine/models/vae.h"
+#include "engine/runtime.h"
+
+namespace diffcalib::diffusion {
+
+// diffcalib.json: how the U-Net's inputs and outputs are laid out.
+struct Manifest {
+  std::vector<std::string> unet_input_order{"rgb", "depth", "incident"};
+  std::string depth_latent_init = "image_latent";  // or "noise"
+  std::vector<std::string> unet_output_order{"incident", "depth"};
+  int processing_res = 768;
+  static Manifest load(const std::string& path);  // defaults when the file does not exist
+  bool depth_from_noise() const { return depth_latent_init == "noise"; }
+  // Channels of --noise per member: 4 per latent that starts from noise.
+  int noise_channels() const { return depth_from_noise() ? 8 : 4; }
+};
+
+struct RunOptions {
+  int steps = 10;
+  int ensemble = 10;
+  uint64_t seed = 42;
+  std::optional<HostTensor> noise;  // [E, noise_channels, h, w], replaces the generator
+  int max_batch = 0;                // members per U-Net batch; 0: all at once
+};
+
+struct RunResult {
+  HostTensor incident;                   // [H, W, 3], mean of the members' clipped maps
+  HostTensor depth;                      // [H, W], members' clipped depth averaged, then over channels
+  std::vector<HostTensor> member_incident;  // [H, W, 3] per member
+  double encode_ms = 0, denoise_ms = 0, decode_ms = 0;
+};
+
+class Pipeline {
+ public:
+  // folder: unet/ vae/ scheduler/ empty_text_embed.* diffcalib.json (DESIGN.md).
+  // manifest_path overrides folder/diffcalib.json.
+  Pipeline(Runtime& rt, const std::string& folder, DType precision, const std::string& manifest_path = "");
+  ~Pipeline();
+  // image: [3, H, W] in [-1, 1] at the processing size (a multiple of the VAE factor).
+  RunResult run(const HostTensor& image, const RunOptions& o);
+  const Manifest& manifest() const { return manifest_; }
+  const models::VaeConfig& vae_config() const { return vae_cfg_; }
+
+ private:
+  Executor& encoder(int64_t H, int64_t W);
+  Executor& decoder(int64_t h, int64_t w);
+  Executor& unet(int64_t batch, int64_t h, int64_t w);
+
+  Runtime& rt_;
+  std::string folder_;
+  DType precision_;
+  Manifest manifest_;
+  models::UNetConfig unet_cfg_;
+  models::VaeConfig vae_cfg_;
+  DdimScheduler scheduler_;
+  HostTensor empty_embed_;  // [1, T, D]
+  std::unique_ptr<io::TensorFile> unet_file_, vae_file_;
+  struct Built {
+    std::unique_ptr<Graph> graph;
+    std::unique_ptr<Executor> exec;
+  };
+  std::map<std::tuple<char, int64_t, int64_t, int64_t>, Built> cache_;
+};
+
+// Loads the empty-prompt embedding from empty_text_embed.pt / .safetensors / .npy.
+HostTensor load_empty_text_embedding(const std::string& folder);
+
+}  // namespace diffcalib::diffusion

@@ -1,0 +1,28 @@
+// Images in and out through OpenImageIO: any format it reads (JPEG, PNG, TIFF,
+// EXR, PNM; 8/16-bit/float; grey or RGB; alpha dropped), EXIF orientation
+// applied, refused above a pixel limit before any pixel is decoded.
+#pragma once
+#include <cstdint>
+#include <string>
+
+#include "engine/graph/tensor.h"
+
+namespace diffcalib::io {
+
+struct LoadedImage {
+  HostTensor rgb;            // [3, H, W] in [0, 1], as displayed (orientation applied)
+  int64_t width = 0, height = 0;
+  int orientation = 1;       // the EXIF orientation that was applied (1 = none)
+  // EXIF focal data when present (0 otherwise)
+  double focal_length_mm = 0, focal_length_35mm = 0;
+  double focal_plane_x_res = 0, focal_plane_y_res = 0;  // pixels per focal_plane_unit_mm
+  double focal_plane_unit_mm = 0;
+};
+
+LoadedImage load_image(const std::string& path, uint64_t max_pixels);
+// Antialiased resize of [3, H, W] to [3, out_h, out_w] (Catmull-Rom filter, widened when shrinking).
+HostTensor resize_image(const HostTensor& rgb, int64_t out_w, int64_t out_h);
+// Writes [H, W, C] floats (C = 1 or 3): EXR as float, PNG as 8 bits (values in [0, 1]).
+void write_image(const std::string& path, const HostTensor& hwc);
+
+}  // namespace diffcalib::io

@@ -1,0 +1,120 @@
+// DDIM against diffusers' DDIMScheduler, and the whole DiffCalib loop against the
+// reference steps run with diffusers components (tools/golden/make_golden.py).
+#include <gtest/gtest.h>
+
+#include <filesystem>
+
+#include "engine/diffusion/ddim.h"
+#include "engine/diffusion/noise.h"
+#include "engine/diffusion/pipeline.h"
+#include "engine/error.h"
+#include "engine/io/image.h"
+#include "engine/io/npy.h"
+#include "tests/testing.h"
+
+using namespace diffcalib;
+using namespace diffcalib::testing;
+
+namespace {
+const std::string kGolden = std::string(DIFFCALIB_SOURCE_DIR) + "/tests/golden/";
+HostTensor golden(const std::string& name) { return io::read_npy(kGolden + name + ".npy"); }
+
+diffusion::DdimScheduler sd21_scheduler() {
+  return diffusion::DdimScheduler::from_config(io::Config::load(kGolden + "scheduler/scheduler_config.json"));
+}
+
+HostTensor pipeline_image() {
+  io::LoadedImage img = io::load_image(kGolden + "pipeline_image.ppm", 100000000);
+  for (float& v : img.rgb.data) v = v * 2.0f - 1.0f;  // x/255*2-1
+  return img.rgb;
+}
+
+class PipelineTest : public VulkanTest {};
+}  // namespace
+
+TEST(Ddim, TimestepsAndAlphasMatchDiffusers) {
+  auto s = sd21_scheduler();
+  nlohmann::json ref = io::read_json(kGolden + "ddim.json");
+  EXPECT_EQ(s.timesteps(10), ref["timesteps"].get<std::vector<int>>());
+  auto alphas = ref["alphas_cumprod"].get<std::vector<double>>();
+  ASSERT_EQ(alphas.size(), 1000u);
+  for (int t = 0; t < 1000; ++t) EXPECT_EQ(s.alpha_cumprod(t), static_cast<float>(alphas[t])) << "t=" << t;
+  EXPECT_EQ(s.final_alpha_cumprod(), static_cast<float>(ref["final_alpha_cumprod"].get<double>()));
+}
+
+TEST(Ddim, StepMatchesDiffusersBitForBit) {
+  auto s = sd21_scheduler();
+  HostTensor x = golden("ddim_x"), v = golden("ddim_v");
+  for (int t : {901, 1}) {
+    std::vector<float> got = x.data;
+    s.step(v.data, t, 10, got);
+    HostTensor want = golden("ddim_x_prev_" + std::to_string(t));
+    expect_close(HostTensor(x.shape, got), want, 0, 1e-7, "ddim step t=" + std::to_string(t));
+  }
+}
+
+TEST(Ddim, SpacingsAsDiffusers) {
+  nlohmann::json j = io::read_json(kGolden + "scheduler/scheduler_config.json");
+  j["timestep_spacing"] = "trailing";
+  EXPECT_EQ(diffusion::DdimScheduler::from_config(io::Config(j, "t")).timesteps(10),
+            (std::vector<int>{999, 899, 799, 699, 599, 499, 399, 299, 199, 99}));
+  j["timestep_spacing"] = "linspace";
+  EXPECT_EQ(diffusion::DdimScheduler::from_config(io::Config(j, "l")).timesteps(10),
+            (std::vector<int>{999, 888, 777, 666, 555, 444, 333, 222, 111, 0}));
+  EXPECT_THROW(sd21_scheduler().timesteps(0), Error);
+}
+
+TEST(Noise, SeededGeneratorIsStandardNormalAndReproducible) {
+  diffusion::NormalGenerator a(42), b(42), c(43);
+  std::vector<float> x = a.take(200000), y = b.take(200000), z = c.take(10);
+  EXPECT_EQ(x, y);
+  EXPECT_NE(std::vector<float>(x.begin(), x.begin() + 10), z);
+  double m = 0, v = 0;
+  for (float f : x) m += f;
+  m /= x.size();
+  for (float f : x) v += (f - m) * (f - m);
+  v /= x.size();
+  EXPECT_NEAR(m, 0.0, 0.01);
+  EXPECT_NEAR(v, 1.0, 0.01);
+}
+
+TEST_F(PipelineTest, BothManifestVariantsMatchTheReferenceAtANonSquareSize) {
+  HostTensor image = pipeline_image();
+  ASSERT_EQ(image.shape, (Shape{3, 48, 64}));
+  for (const char* variant : {"best", "pcd"}) {
+    const std::string manifest = std::string(variant) == "best" ? "" : kGolden + "diffcalib_pcd.json";
+    diffusion::Pipeline p(runtime(), kGolden, DType::f32, manifest);
+    diffusion::RunOptions o;
+    o.ensemble = 3;
+    o.steps = 4;
+    o.noise = golden(std::string("pipeline_") + variant + "_noise");
+    diffusion::RunResult r = p.run(image, o);
+    expect_close(r.incident, golden(std::string("pipeline_") + variant + "_incident"), 0, 1e-4,
+                 std::string(variant) + " incident");
+    expect_close(r.depth, golden(std::string("pipeline_") + variant + "_depth"), 0, 1e-4, std::string(variant) + " depth");
+    EXPECT_EQ(r.member_incident.size(), 3u);
+
+    // members in chunks of 2 give the same bits as one batch of 3
+    o.max_batch = 2;
+    diffusion::RunResult chunked = p.run(image, o);
+    EXPECT_EQ(chunked.incident.data, r.incident.data) << variant;
+    EXPECT_EQ(chunked.depth.data, r.depth.data) << variant;
+  }
+}
+
+TEST_F(PipelineTest, BadNoiseAndSizesAreClearErrors) {
+  diffusion::Pipeline p(runtime(), kGolden, DType::f32);
+  diffusion::RunOptions o;
+  o.ensemble = 3;
+  o.steps = 2;
+  o.noise = HostTensor({3, 8, 6, 8});  // the "best" manifest takes 4 channels
+  try {
+    p.run(pipeline_image(), o);
+    FAIL();
+  } catch (const Error& e) {
+    EXPECT_NE(std::string(e.what()).find("--noise must be float32 [3, 4, 6, 8]"), std::string::npos) << e.what();
+  }
+  o.noise.reset();
+  EXPECT_THROW(p.run(HostTensor({3, 50, 64}), o), Error);  // not a multiple of 8
+  EXPECT_THROW(diffusion::Pipeline(runtime(), kGolden + "no-such-folder", DType::f32), Error);
+}
