@@ -33,10 +33,10 @@ diffcalib_embed_shaders(diffcalib_shaders ${CMAKE_CURRENT_SOURCE_DIR}/shaders)
 
 file(GLOB ENGINE_SOURCES CONFIGURE_DEPENDS
   engine/*.cpp engine/vk/*.cpp engine/graph/*.cpp engine/ops/*.cpp
-  engine/io/*.cpp engine/models/*.cpp engine/diffusion/*.cpp)
+  engine/io/*.cpp engine/models/*.cpp engine/diffusion/*.cpp calib/*.cpp)
 add_library(diffcalib_engine STATIC ${ENGINE_SOURCES})
 target_include_directories(diffcalib_engine PUBLIC ${CMAKE_CURRENT_SOURCE_DIR})
-target_link_libraries(diffcalib_engine PUBLIC Vulkan::Vulkan Threads::Threads PRIVATE diffcalib_shaders PkgConfig::OIIO)
+target_link_libraries(diffcalib_engine PUBLIC Vulkan::Vulkan Threads::Threads PRIVATE diffcalib_shaders PkgConfig::OIIO Eigen3::Eigen)
 
 find_package(BLAS)
 add_executable(diffcalib apps/diffcalib.cpp apps/bench.cpp apps/info.cpp)
