@@ -89,6 +89,17 @@ HostTensor resize_image(const HostTensor& rgb, int64_t out_w, int64_t out_h) {
   return out;
 }
 
+HostTensor read_image_data(const std::string& path) {
+  auto in = OIIO::ImageInput::open(path);
+  check(in != nullptr, path, ": cannot read (", OIIO::geterror().substr(0, 200), ")");
+  const OIIO::ImageSpec& spec = in->spec();
+  check(spec.width > 0 && spec.height > 0 && static_cast<uint64_t>(spec.width) * spec.height <= (1ull << 28), path,
+        ": unsupported size");
+  HostTensor t({spec.height, spec.width, spec.nchannels});
+  check(in->read_image(0, 0, 0, spec.nchannels, OIIO::TypeDesc::FLOAT, t.data.data()), path, ": damaged image");
+  return t;
+}
+
 void write_image(const std::string& path, const HostTensor& hwc) {
   check(hwc.shape.size() == 3 && (hwc.shape[2] == 1 || hwc.shape[2] == 3), "write_image: [H, W, 1|3] expected");
   const int H = static_cast<int>(hwc.shape[0]), W = static_cast<int>(hwc.shape[1]), C = static_cast<int>(hwc.shape[2]);

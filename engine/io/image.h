@@ -22,6 +22,8 @@ struct LoadedImage {
 LoadedImage load_image(const std::string& path, uint64_t max_pixels);
 // Antialiased resize of [3, H, W] to [3, out_h, out_w] (Catmull-Rom filter, widened when shrinking).
 HostTensor resize_image(const HostTensor& rgb, int64_t out_w, int64_t out_h);
+// Reads the raw float channels [H, W, C] of a data image (EXR incident maps): no clamping, no orientation.
+HostTensor read_image_data(const std::string& path);
 // Writes [H, W, C] floats (C = 1 or 3): EXR as float, PNG as 8 bits (values in [0, 1]).
 void write_image(const std::string& path, const HostTensor& hwc);
 

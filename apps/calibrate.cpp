@@ -1,0 +1,247 @@
+// `diffcalib calibrate IMAGE...` (the main job) and `diffcalib solve INCIDENT`.
+#include <fcntl.h>
+#include <unistd.h>
+
+#include <cmath>
+#include <cstdio>
+#include <filesystem>
+#include <iostream>
+
+#include "apps/commands.h"
+#include "calib/outputs.h"
+#include "calib/solver.h"
+#include "engine/diffusion/pipeline.h"
+#include "engine/error.h"
+#include "engine/io/image.h"
+#include "engine/io/npy.h"
+
+namespace diffcalib::app {
+
+namespace fs = std::filesystem;
+
+namespace {
+
+struct CalibrateOptions {
+  std::vector<std::string> images;
+  std::string model, out = "diffcalib-out", noise, processing_res, precision = "fp32", solver = "4dof", device;
+  int steps = 10, ensemble = 10, batch = 0;
+  uint64_t seed = 42;
+  double max_pixels = 100e6;
+  bool json = false, quiet = false, reference_quirks = false;
+};
+
+std::pair<int64_t, int64_t> parse_size(const std::string& s, int64_t fallback, const char* option) {
+  if (s.empty()) return {fallback, fallback};
+  size_t x = s.find('x');
+  try {
+    size_t used = 0;
+    if (x == std::string::npos) {
+      long v = std::stol(s, &used);
+      if (used == s.size() && v > 0) return {v, v};
+    } else {
+      long w = std::stol(s.substr(0, x), &used);
+      size_t used2 = 0;
+      long h = std::stol(s.substr(x + 1), &used2);
+      if (used == x && used2 == s.size() - x - 1 && w > 0 && h > 0) return {w, h};
+    }
+  } catch (...) {
+  }
+  fail(option, " must be N or WxH, not '", s, "'");
+}
+
+std::string default_model() {
+  if (const char* env = std::getenv("DIFFCALIB_MODEL")) return env;
+  std::error_code ec;
+  fs::path exe = fs::read_symlink("/proc/self/exe", ec);
+  for (const fs::path& p : {exe.parent_path().parent_path() / "models" / "diffcalib-default",  // build tree
+                            exe.parent_path().parent_path() / "share" / "diffcalib" / "models" / "diffcalib-default"})
+    if (fs::exists(p / "unet" / "config.json")) return p.string();
+  fail("no --model given and no default model found (set DIFFCALIB_MODEL or pass --model DIR)");
+}
+
+calib::SolverOptions solver_options(bool quirks, double aspect) {
+  calib::SolverOptions o;
+  if (quirks) {  // the reference: 8-bit map, fixed 4/3 aspect, no refinement
+    o.quantize_8bit = true;
+    o.refine = false;
+    o.aspect = 4.0 / 3.0;
+  } else {
+    o.aspect = aspect;
+  }
+  return o;
+}
+
+nlohmann::json intrinsics_json(const calib::Intrinsics& k) {
+  return {{"fx", k.fx}, {"fy", k.fy}, {"cx", k.cx}, {"cy", k.cy}, {"width", k.width}, {"height", k.height},
+          {"fov_x_deg", k.fov_x_deg()}, {"fov_y_deg", k.fov_y_deg()}};
+}
+
+// Image codecs (libpng, libjpeg) print their own complaints on stderr; the command
+// line reports one line per failure, so their output is held back while decoding.
+class QuietStderr {
+ public:
+  QuietStderr() {
+    std::fflush(stderr);
+    saved_ = ::dup(2);
+    int null = ::open("/dev/null", O_WRONLY | O_CLOEXEC);
+    if (saved_ >= 0 && null >= 0) ::dup2(null, 2);
+    if (null >= 0) ::close(null);
+  }
+  ~QuietStderr() {
+    std::fflush(stderr);
+    if (saved_ >= 0) ::dup2(saved_, 2), ::close(saved_);
+  }
+
+ private:
+  int saved_ = -1;
+};
+
+void calibrate_one(diffusion::Pipeline& pipe, const CalibrateOptions& o, const std::string& image_path,
+                   const std::string& out_dir) {
+  io::LoadedImage img = [&] {
+    QuietStderr quiet;
+    return io::load_image(image_path, static_cast<uint64_t>(o.max_pixels));
+  }();
+  auto [W, H] = parse_size(o.processing_res, pipe.manifest().processing_res, "--processing-res");
+  const int64_t f = pipe.vae_config().downscale();
+  check(W % f == 0 && H % f == 0, "--processing-res ", W, "x", H, " must be a multiple of ", f);
+  HostTensor rgb = io::resize_image(img.rgb, W, H);
+  for (float& v : rgb.data) v = v * 2.0f - 1.0f;
+  diffusion::RunOptions ro;
+  ro.steps = o.steps;
+  ro.ensemble = o.ensemble;
+  ro.seed = o.seed;
+  ro.max_batch = o.batch;
+  if (!o.noise.empty()) ro.noise = io::read_npy(o.noise);
+  if (!o.quiet) std::fprintf(stderr, "%s: %lldx%lld -> %lldx%lld, %d members x %d steps\n", image_path.c_str(),
+                             static_cast<long long>(img.width), static_cast<long long>(img.height),
+                             static_cast<long long>(W), static_cast<long long>(H), o.ensemble, o.steps);
+  diffusion::RunResult run = pipe.run(rgb, ro);
+
+  // the aspect fy/fx a square-pixel camera has after the resize
+  const double aspect = (static_cast<double>(H) / img.height) / (static_cast<double>(W) / img.width);
+  calib::SolverOptions so = solver_options(o.reference_quirks, aspect);
+  auto solve = o.solver == "1dof" ? calib::solve_1dof : calib::solve_4dof;
+  calib::Solution s = solve(run.incident, so);
+  // spread over the members: each member's map solved alone
+  double sx = 0, sxx = 0, sy = 0, syy = 0;
+  for (const HostTensor& m : run.member_incident) {
+    calib::Solution ms = solve(m, so);
+    calib::Intrinsics mk = ms.k.rescaled(img.width, img.height);
+    sx += mk.fx, sxx += mk.fx * mk.fx, sy += mk.fy, syy += mk.fy * mk.fy;
+  }
+  const double n = static_cast<double>(run.member_incident.size());
+  auto stdev = [n](double s1, double s2) { return n > 1 ? std::sqrt(std::max(0.0, s2 / n - (s1 / n) * (s1 / n))) : 0.0; };
+
+  calib::CalibrationResult r;
+  r.k = s.k.rescaled(img.width, img.height);
+  r.incident = run.incident;
+  r.depth = run.depth;
+  nlohmann::json j = intrinsics_json(r.k);
+  j["solver"] = o.solver;
+  j["inlier_ratio_x"] = s.inlier_ratio_x;
+  j["inlier_ratio_y"] = s.inlier_ratio_y;
+  nlohmann::json proc = intrinsics_json(s.k);
+  j["processing"] = proc;
+  j["ensemble"] = {{"members", o.ensemble}, {"fx_std", stdev(sx, sxx)}, {"fy_std", stdev(sy, syy)}};
+  j["steps"] = o.steps;
+  j["seed"] = o.noise.empty() ? nlohmann::json(o.seed) : nlohmann::json(nullptr);
+  j["reference_quirks"] = o.reference_quirks;
+  j["image"] = {{"path", image_path}, {"width", img.width}, {"height", img.height}, {"exif_orientation", img.orientation}};
+  // the focal the EXIF implies, beside the estimate
+  double exif_fx = 0;
+  if (img.focal_length_35mm > 0) exif_fx = img.focal_length_35mm / 36.0 * std::max(img.width, img.height);
+  else if (img.focal_length_mm > 0 && img.focal_plane_x_res > 0 && img.focal_plane_unit_mm > 0)
+    exif_fx = img.focal_length_mm * img.focal_plane_x_res / img.focal_plane_unit_mm;
+  if (exif_fx > 0) j["exif_focal_px"] = exif_fx;
+  r.intrinsics = j;
+  calib::write_outputs(out_dir, r);
+  if (o.json) std::cout << j.dump(2) << std::endl;
+  else if (!o.quiet)
+    std::printf("%s: fx %.2f fy %.2f cx %.2f cy %.2f (%lldx%lld, fov %.1f x %.1f deg) -> %s\n", image_path.c_str(),
+                r.k.fx, r.k.fy, r.k.cx, r.k.cy, static_cast<long long>(r.k.width), static_cast<long long>(r.k.height),
+                r.k.fov_x_deg(), r.k.fov_y_deg(), out_dir.c_str());
+}
+
+void run_calibrate(const CalibrateOptions& o) {
+  check(o.precision == "fp16" || o.precision == "fp32", "--precision must be fp16 or fp32");
+  check(o.solver == "4dof" || o.solver == "1dof", "--solver must be 4dof or 1dof");
+  check(o.steps >= 1 && o.ensemble >= 1, "--steps and --ensemble must be at least 1");
+  check(o.noise.empty() || o.images.size() == 1, "--noise applies to one image");
+  for (const auto& img : o.images) check(fs::exists(img), img, ": no such file");
+  RuntimeOptions ro;
+  ro.context.device = o.device;
+  Runtime rt(ro);
+  diffusion::Pipeline pipe(rt, o.model.empty() ? default_model() : o.model,
+                           o.precision == "fp16" ? DType::f16 : DType::f32);
+  for (const auto& img : o.images) {
+    std::string dir = o.images.size() == 1 ? o.out : (fs::path(o.out) / fs::path(img).stem()).string();
+    calibrate_one(pipe, o, img, dir);
+  }
+}
+
+struct SolveOptions {
+  std::string incident, solver = "4dof", image_size;
+  bool json = false, reference_quirks = false;
+};
+
+void run_solve(const SolveOptions& o) {
+  check(o.solver == "4dof" || o.solver == "1dof", "--solver must be 4dof or 1dof");
+  HostTensor map;
+  const std::string ext = fs::path(o.incident).extension().string();
+  if (ext == ".npy") {
+    map = io::read_npy(o.incident);
+  } else {
+    map = io::read_image_data(o.incident);  // EXR: values are rays, not colours
+  }
+  check(map.shape.size() == 3 && map.shape[2] == 3, o.incident, ": an incident map is [H, W, 3], not ", map.shape);
+  const int64_t H = map.shape[0], W = map.shape[1];
+  auto [iw, ih] = o.image_size.empty() ? std::pair<int64_t, int64_t>{W, H} : parse_size(o.image_size, 0, "--image-size");
+  const double aspect = (static_cast<double>(H) / ih) / (static_cast<double>(W) / iw);
+  calib::SolverOptions so = solver_options(o.reference_quirks, aspect);
+  calib::Solution s = o.solver == "1dof" ? calib::solve_1dof(map, so) : calib::solve_4dof(map, so);
+  calib::Intrinsics k = s.k.rescaled(iw, ih);
+  nlohmann::json j = intrinsics_json(k);
+  j["solver"] = o.solver;
+  j["inlier_ratio_x"] = s.inlier_ratio_x;
+  j["inlier_ratio_y"] = s.inlier_ratio_y;
+  j["processing"] = intrinsics_json(s.k);
+  if (o.json) std::cout << j.dump(2) << std::endl;
+  else std::printf("fx %.3f fy %.3f cx %.3f cy %.3f (%lldx%lld)\n", k.fx, k.fy, k.cx, k.cy,
+                   static_cast<long long>(k.width), static_cast<long long>(k.height));
+}
+
+}  // namespace
+
+void add_calibrate_command(CLI::App& app) {
+  auto o = std::make_shared<CalibrateOptions>();
+  CLI::App* c = app.add_subcommand("calibrate", "estimate intrinsics, incident map and depth of photos");
+  c->add_option("IMAGE", o->images, "input images")->required();
+  c->add_option("--model", o->model, "DiffCalib model folder (default: the shipped model)");
+  c->add_option("--out", o->out, "output folder (several images: one subfolder per image)");
+  c->add_option("--steps", o->steps, "DDIM steps (10)");
+  c->add_option("--ensemble", o->ensemble, "ensemble members (10)");
+  c->add_option("--seed", o->seed, "seed of the initial noise (42)");
+  c->add_option("--noise", o->noise, "float32 [E, C, h, w] initial latents instead of the generator");
+  c->add_option("--processing-res", o->processing_res, "N or WxH (default: the model's diffcalib.json)");
+  c->add_option("--precision", o->precision, "fp16 | fp32 (fp32)");
+  c->add_option("--solver", o->solver, "4dof | 1dof (4dof)");
+  c->add_option("--device", o->device, "Vulkan device index or name substring");
+  c->add_option("--batch", o->batch, "ensemble members per U-Net batch (default: all)");
+  c->add_option("--max-pixels", o->max_pixels, "refuse larger images before decoding (100e6)");
+  c->add_flag("--reference-quirks", o->reference_quirks, "reproduce the reference solver (8-bit map, 4/3, no refinement)");
+  c->add_flag("--json", o->json, "print intrinsics.json on stdout");
+  c->add_flag("--quiet", o->quiet, "no progress on stderr");
+  c->callback([o] { run_calibrate(*o); });
+
+  auto s = std::make_shared<SolveOptions>();
+  CLI::App* v = app.add_subcommand("solve", "intrinsics from an incident map [H, W, 3] (.npy)");
+  v->add_option("INCIDENT", s->incident, "incident map")->required();
+  v->add_option("--solver", s->solver, "4dof | 1dof");
+  v->add_option("--image-size", s->image_size, "WxH to rescale the result to");
+  v->add_flag("--reference-quirks", s->reference_quirks, "reproduce the reference solver");
+  v->add_flag("--json", s->json, "print JSON");
+  v->callback([s] { run_solve(*s); });
+}
+
+}  // namespace diffcalib::app

@@ -1,0 +1,81 @@
+#include "calib/outputs.h"
+
+#include <unistd.h>
+
+#include <algorithm>
+#include <cmath>
+#include <filesystem>
+#include <fstream>
+#include <sstream>
+
+#include "engine/error.h"
+#include "engine/io/image.h"
+#include "engine/io/npy.h"
+
+namespace diffcalib::calib {
+
+namespace fs = std::filesystem;
+
+std::string colmap_cameras(const Intrinsics& k) {
+  std::ostringstream s;
+  s.precision(10);
+  s << "# Camera list with one line of data per camera:\n"
+    << "#   CAMERA_ID, MODEL, WIDTH, HEIGHT, PARAMS[]\n"
+    << "# Number of cameras: 1\n"
+    << "1 PINHOLE " << k.width << " " << k.height << " " << k.fx << " " << k.fy << " " << k.cx << " " << k.cy << "\n";
+  return s.str();
+}
+
+namespace {
+
+void write_text(const fs::path& p, const std::string& text) {
+  std::ofstream f(p, std::ios::binary | std::ios::trunc);
+  f << text;
+  check(static_cast<bool>(f), p.string(), ": write failed");
+}
+
+// A perceptual colour ramp (dark blue -> cyan -> yellow -> dark red) for depth previews.
+void colour(float t, float* rgb) {
+  static const float stops[5][3] = {{0.19f, 0.07f, 0.23f}, {0.12f, 0.56f, 0.95f}, {0.47f, 0.98f, 0.42f},
+                                    {0.98f, 0.73f, 0.21f}, {0.48f, 0.02f, 0.01f}};
+  t = std::clamp(t, 0.0f, 1.0f) * 4.0f;
+  int i = std::min(static_cast<int>(t), 3);
+  float f = t - static_cast<float>(i);
+  for (int c = 0; c < 3; ++c) rgb[c] = stops[i][c] * (1 - f) + stops[i + 1][c] * f;
+}
+
+}  // namespace
+
+void write_outputs(const std::string& dir, const CalibrationResult& r) {
+  fs::create_directories(dir);
+  const fs::path stage = fs::path(dir) / (".diffcalib-partial-" + std::to_string(::getpid()));
+  fs::remove_all(stage);
+  fs::create_directories(stage);
+  try {
+    const int64_t H = r.incident.shape[0], W = r.incident.shape[1];
+    io::write_npy((stage / "incident.npy").string(), r.incident);
+    io::write_npy((stage / "depth.npy").string(), r.depth);
+    io::write_image((stage / "incident.exr").string(), r.incident);
+    io::write_image((stage / "depth.exr").string(), HostTensor({H, W, 1}, r.depth.data));
+    HostTensor preview({H, W, 3});
+    for (size_t i = 0; i < preview.data.size(); ++i) preview.data[i] = (r.incident.data[i] + 1.0f) / 2.0f;
+    io::write_image((stage / "incident.png").string(), preview);
+    auto [lo, hi] = std::minmax_element(r.depth.data.begin(), r.depth.data.end());
+    const float range = std::max(*hi - *lo, 1e-6f);
+    for (int64_t p = 0; p < H * W; ++p) colour((r.depth.data[p] - *lo) / range, &preview.data[p * 3]);
+    io::write_image((stage / "depth.png").string(), preview);
+    write_text(stage / "cameras.txt", colmap_cameras(r.k));
+    write_text(stage / "intrinsics.json", r.intrinsics.dump(2) + "\n");
+    // move into place, intrinsics.json last
+    for (const char* name : {"incident.npy", "depth.npy", "incident.exr", "depth.exr", "incident.png", "depth.png",
+                             "cameras.txt", "intrinsics.json"})
+      fs::rename(stage / name, fs::path(dir) / name);
+    fs::remove_all(stage);
+  } catch (...) {
+    std::error_code ec;
+    fs::remove_all(stage, ec);
+    throw;
+  }
+}
+
+}  // namespace diffcalib::calib

@@ -1,0 +1,25 @@
+// The files `diffcalib calibrate` writes (DESIGN.md "Command line"): everything
+// goes to a hidden staging folder first and is renamed into place at the end,
+// intrinsics.json last, so a failed run leaves no partial result.
+#pragma once
+#include <nlohmann/json.hpp>
+
+#include <string>
+
+#include "calib/intrinsics.h"
+#include "engine/graph/tensor.h"
+
+namespace diffcalib::calib {
+
+struct CalibrationResult {
+  nlohmann::json intrinsics;  // the intrinsics.json object
+  Intrinsics k;               // at the input image's size
+  HostTensor incident;        // [H, W, 3] at processing size
+  HostTensor depth;           // [H, W] at processing size
+};
+
+void write_outputs(const std::string& dir, const CalibrationResult& r);
+// COLMAP cameras.txt with one PINHOLE camera.
+std::string colmap_cameras(const Intrinsics& k);
+
+}  // namespace diffcalib::calib

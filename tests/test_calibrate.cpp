@@ -1,0 +1,223 @@
+// `diffcalib calibrate` and `solve` as a user runs them: the reference's outputs
+// through the command line, every output file read back, and bad input ending
+// with one clear line, a non-zero exit and no intrinsics.json.
+#include <gtest/gtest.h>
+#include <OpenImageIO/imageio.h>
+#include <nlohmann/json.hpp>
+
+#include <array>
+#include <cstdio>
+#include <filesystem>
+#include <fstream>
+
+#include "engine/io/image.h"
+#include "engine/io/npy.h"
+#include "tests/testing.h"
+
+using namespace diffcalib;
+using namespace diffcalib::testing;
+namespace fs = std::filesystem;
+
+namespace {
+
+const std::string kSrc = DIFFCALIB_SOURCE_DIR;
+const std::string kGolden = kSrc + "/tests/golden/";
+
+struct CliRun {
+  int code;
+  std::string out, err;
+};
+
+CliRun run_cli(const std::string& args) {
+  const fs::path err = fs::temp_directory_path() / ("diffcalib-cli-" + std::to_string(::getpid()) + ".err");
+  std::string cmd = std::string(DIFFCALIB_BINARY) + " " + args + " 2>" + err.string();
+  FILE* p = popen(cmd.c_str(), "r");
+  std::string out;
+  std::array<char, 4096> buf;
+  while (size_t n = fread(buf.data(), 1, buf.size(), p)) out.append(buf.data(), n);
+  int status = pclose(p);
+  std::ifstream f(err);
+  std::string e((std::istreambuf_iterator<char>(f)), {});
+  fs::remove(err);
+  return {WEXITSTATUS(status), out, e};
+}
+
+class CalibrateCli : public ::testing::Test {
+ protected:
+  void SetUp() override {
+    dir_ = fs::temp_directory_path() / ("diffcalib-cal-" + std::to_string(::getpid()) + "-" +
+                                        ::testing::UnitTest::GetInstance()->current_test_info()->name());
+    fs::remove_all(dir_);
+    fs::create_directories(dir_);
+  }
+  void TearDown() override { fs::remove_all(dir_); }
+  std::string golden_args(const std::string& model, const std::string& variant, const fs::path& out) {
+    return "calibrate " + kGolden + "pipeline_image.ppm --model " + model + " --processing-res 64x48 --ensemble 3 --steps 4 --noise " +
+           kGolden + "pipeline_" + variant + "_noise.npy --precision fp32 --quiet --out " + out.string();
+  }
+  // Bad input: non-zero exit, one line on stderr containing `want`, no intrinsics.json.
+  void expect_refused(const std::string& args, const std::string& want) {
+    fs::path out = dir_ / "refused";
+    CliRun r = run_cli(args + (args.rfind("solve", 0) == 0 ? "" : " --out " + out.string()));
+    EXPECT_NE(r.code, 0) << args;
+    EXPECT_EQ(std::count(r.err.begin(), r.err.end(), '\n'), 1) << r.err;
+    EXPECT_NE(r.err.find(want), std::string::npos) << "stderr: " << r.err;
+    EXPECT_FALSE(fs::exists(out / "intrinsics.json"));
+    if (fs::exists(out)) {
+      for (auto& e : fs::directory_iterator(out)) ADD_FAILURE() << "left behind: " << e.path();
+    }
+  }
+  fs::path dir_;
+};
+
+}  // namespace
+
+TEST_F(CalibrateCli, ReproducesTheReferenceForBothConventions) {
+  // the pcd convention: the same weights with its own manifest
+  fs::path pcd = dir_ / "pcd-model";
+  fs::create_directories(pcd);
+  for (const char* sub : {"unet", "vae", "scheduler"}) fs::create_directory_symlink(kGolden + sub, pcd / sub);
+  fs::copy_file(kGolden + "empty_text_embed.pt", pcd / "empty_text_embed.pt");
+  fs::copy_file(kGolden + "diffcalib_pcd.json", pcd / "diffcalib.json");
+  for (auto [variant, model] : {std::pair<std::string, std::string>{"best", kGolden}, {"pcd", pcd.string()}}) {
+    fs::path out = dir_ / variant;
+    CliRun r = run_cli(golden_args(model, variant, out));
+    ASSERT_EQ(r.code, 0) << r.err;
+    expect_close(io::read_npy((out / "incident.npy").string()), io::read_npy(kGolden + "pipeline_" + variant + "_incident.npy"),
+                 0, 1e-4, variant + " incident.npy");
+    expect_close(io::read_npy((out / "depth.npy").string()), io::read_npy(kGolden + "pipeline_" + variant + "_depth.npy"), 0,
+                 1e-4, variant + " depth.npy");
+  }
+}
+
+TEST_F(CalibrateCli, EveryOutputFileReadsBack) {
+  fs::path out = dir_ / "out";
+  CliRun r = run_cli(golden_args(kGolden, "best", out) + " --json");
+  ASSERT_EQ(r.code, 0) << r.err;
+  nlohmann::json j = nlohmann::json::parse(r.out);  // --json prints intrinsics.json
+  std::ifstream f(out / "intrinsics.json");
+  nlohmann::json file = nlohmann::json::parse(f);
+  EXPECT_EQ(j, file);
+  for (const char* key : {"fx", "fy", "cx", "cy", "width", "height", "fov_x_deg", "fov_y_deg", "solver",
+                          "inlier_ratio_x", "inlier_ratio_y", "processing"})
+    EXPECT_TRUE(j.contains(key)) << key;
+  EXPECT_EQ(j["width"], 64);
+  EXPECT_EQ(j["processing"]["height"], 48);
+  HostTensor incident = io::read_npy((out / "incident.npy").string());
+  ASSERT_EQ(incident.shape, (Shape{48, 64, 3}));
+  HostTensor exr = io::read_image_data((out / "incident.exr").string());
+  EXPECT_EQ(exr.data, incident.data) << "incident.exr holds the same floats";
+  HostTensor depth = io::read_npy((out / "depth.npy").string());
+  EXPECT_EQ(depth.shape, (Shape{48, 64}));
+  EXPECT_EQ(io::read_image_data((out / "depth.exr").string()).data, depth.data);
+  for (const char* png : {"incident.png", "depth.png"}) {
+    auto in = OIIO::ImageInput::open((out / png).string());
+    ASSERT_TRUE(in) << png;
+    EXPECT_EQ(in->spec().width, 64);
+    EXPECT_EQ(in->spec().nchannels, 3);
+    EXPECT_EQ(in->spec().format, OIIO::TypeDesc::UINT8);
+  }
+  std::ifstream cams(out / "cameras.txt");
+  std::string line, last;
+  while (std::getline(cams, line))
+    if (!line.empty() && line[0] != '#') last = line;
+  std::istringstream ls(last);
+  std::string id, model;
+  double w, h, fx, fy, cx, cy;
+  ls >> id >> model >> w >> h >> fx >> fy >> cx >> cy;
+  EXPECT_EQ(model, "PINHOLE");
+  EXPECT_NEAR(fx, j["fx"].get<double>(), 1e-6 * std::abs(fx));
+  EXPECT_NEAR(cy, j["cy"].get<double>(), 1e-6 * (1 + std::abs(cy)));
+  // solve on the written map gives what calibrate reported
+  CliRun s = run_cli("solve " + (out / "incident.npy").string() + " --json");
+  ASSERT_EQ(s.code, 0) << s.err;
+  EXPECT_NEAR(nlohmann::json::parse(s.out)["fx"].get<double>(), j["fx"].get<double>(), 1e-9);
+  CliRun se = run_cli("solve " + (out / "incident.exr").string() + " --json");
+  EXPECT_NEAR(nlohmann::json::parse(se.out)["fx"].get<double>(), j["fx"].get<double>(), 1e-9);
+}
+
+TEST_F(CalibrateCli, BadInputEndsCleanly) {
+  const std::string model = " --model " + kGolden + " --processing-res 64x48 --ensemble 2 --steps 2 --quiet";
+  auto write = [&](const std::string& name, const std::string& bytes) {
+    std::ofstream((dir_ / name).string(), std::ios::binary) << bytes;
+    return (dir_ / name).string();
+  };
+  expect_refused("calibrate " + (dir_ / "missing.png").string() + model, "no such file");
+  expect_refused("calibrate " + write("empty.png", "") + model, "cannot read the image");
+  expect_refused("calibrate " + write("random.jpg", std::string(3000, '\x5a')) + model, "cannot read the image");
+  expect_refused("calibrate " + write("broken.png", std::string("\x89PNG\r\n\x1a\n", 8) + std::string(200, '\x07')) + model,
+                 "cannot read the image");
+  std::ifstream ppm(kGolden + "pipeline_image.ppm", std::ios::binary);
+  std::string bytes((std::istreambuf_iterator<char>(ppm)), {});
+  expect_refused("calibrate " + write("cut.ppm", bytes.substr(0, bytes.size() / 2)) + model, "damaged or truncated");
+  // a valid PNG header claiming 100000 x 100000 pixels is refused before decoding
+  auto chunk = [](const std::string& type_and_data) {
+    uint32_t crc = 0xffffffffu;  // CRC-32 of the chunk type and data
+    for (unsigned char ch : type_and_data) {
+      crc ^= ch;
+      for (int k = 0; k < 8; ++k) crc = (crc >> 1) ^ (0xedb88320u & (0u - (crc & 1u)));
+    }
+    crc ^= 0xffffffffu;
+    uint32_t len = static_cast<uint32_t>(type_and_data.size() - 4);
+    std::string c;
+    for (int k = 3; k >= 0; --k) c += static_cast<char>((len >> (8 * k)) & 0xff);
+    c += type_and_data;
+    for (int k = 3; k >= 0; --k) c += static_cast<char>((crc >> (8 * k)) & 0xff);
+    return c;
+  };
+  std::string png = std::string("\x89PNG\r\n\x1a\n", 8) +
+                    chunk(std::string("IHDR\0\x01\x86\xa0\0\x01\x86\xa0\x08\x02\0\0\0", 17)) +
+                    chunk(std::string("IDAT\x78\x9c\x03\0\0\0\0\x01", 12)) + chunk("IEND");
+  expect_refused("calibrate " + write("huge.png", png) + model, "above the limit");
+  expect_refused("calibrate " + kGolden + "pipeline_image.ppm" + model + " --noise " + kGolden + "pipeline_pcd_noise.npy",
+                 "--noise must be float32 [2, 4, 6, 8]");
+  expect_refused("calibrate " + kGolden + "pipeline_image.ppm" + model + " --solver 3dof", "--solver must be 4dof or 1dof");
+  expect_refused("calibrate " + kGolden + "pipeline_image.ppm --model " + (dir_ / "nomodel").string(), "model folder not found");
+  expect_refused("solve " + write("bad.npy", "garbage"), "not a .npy file");
+}
+
+// A U-Net whose conv_out bias is NaN: the run must stop with a clear error.
+TEST_F(CalibrateCli, NonFiniteNetworkOutputIsAnError) {
+  fs::path model = dir_ / "nan-model";
+  fs::create_directories(model / "unet");
+  for (const char* sub : {"vae", "scheduler"}) fs::create_directory_symlink(kGolden + sub, model / sub);
+  fs::copy_file(kGolden + "empty_text_embed.pt", model / "empty_text_embed.pt");
+  fs::copy_file(kGolden + "unet/config.json", model / "unet/config.json");
+  fs::path st = model / "unet/diffusion_pytorch_model.safetensors";
+  fs::copy_file(kGolden + "unet/diffusion_pytorch_model.safetensors", st);
+  std::fstream f(st, std::ios::in | std::ios::out | std::ios::binary);
+  uint64_t len = 0;
+  f.read(reinterpret_cast<char*>(&len), 8);
+  std::string header(len, '\0');
+  f.read(header.data(), static_cast<std::streamsize>(len));
+  uint64_t begin = nlohmann::json::parse(header)["conv_out.bias"]["data_offsets"][0];
+  f.seekp(static_cast<std::streamoff>(8 + len + begin));
+  f.write("\x00\x7e", 2);  // fp16 NaN
+  f.close();
+  expect_refused("calibrate " + kGolden + "pipeline_image.ppm --model " + model.string() +
+                     " --processing-res 64x48 --ensemble 2 --steps 2 --quiet",
+                 "non-finite values in the U-Net");
+}
+
+TEST(ImageLoading, ExifOrientationIsApplied) {
+  // a 6x4 image whose EXIF says "rotate 90 clockwise to display" (orientation 6)
+  const fs::path p = fs::temp_directory_path() / ("diffcalib-exif-" + std::to_string(::getpid()) + ".tif");
+  std::vector<float> px(6 * 4 * 3);
+  for (int y = 0; y < 4; ++y)
+    for (int x = 0; x < 6; ++x) px[(y * 6 + x) * 3] = (x + 10 * y) / 100.0f;
+  auto out = OIIO::ImageOutput::create(p.string());
+  OIIO::ImageSpec spec(6, 4, 3, OIIO::TypeDesc::FLOAT);
+  spec.attribute("Orientation", 6);
+  ASSERT_TRUE(out->open(p.string(), spec));
+  ASSERT_TRUE(out->write_image(OIIO::TypeDesc::FLOAT, px.data()));
+  out->close();
+  io::LoadedImage img = io::load_image(p.string(), 1000);
+  fs::remove(p);
+  EXPECT_EQ(img.orientation, 6);
+  ASSERT_EQ(img.width, 4);   // displayed: 4 wide, 6 tall
+  ASSERT_EQ(img.height, 6);
+  // displayed top-left is the stored bottom-left (x = 0, y = 3)
+  EXPECT_FLOAT_EQ(img.rgb.data[0], 0.30f);
+  // displayed top-right is the stored top-left
+  EXPECT_FLOAT_EQ(img.rgb.data[3], 0.0f);
+}
