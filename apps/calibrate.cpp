@@ -9,6 +9,7 @@
 
 #include "apps/commands.h"
 #include "calib/outputs.h"
+#include "calib/pointcloud.h"
 #include "calib/solver.h"
 #include "engine/diffusion/pipeline.h"
 #include "engine/error.h"
@@ -137,6 +138,9 @@ void calibrate_one(diffusion::Pipeline& pipe, const CalibrateOptions& o, const s
   r.k = s.k.rescaled(img.width, img.height);
   r.incident = run.incident;
   r.depth = run.depth;
+  r.processing_k = s.k;
+  r.colour = rgb;
+  for (float& v : r.colour.data) v = (v + 1.0f) / 2.0f;
   nlohmann::json j = intrinsics_json(r.k);
   j["solver"] = o.solver;
   j["inlier_ratio_x"] = s.inlier_ratio_x;
@@ -147,6 +151,9 @@ void calibrate_one(diffusion::Pipeline& pipe, const CalibrateOptions& o, const s
   j["steps"] = o.steps;
   j["seed"] = o.noise.empty() ? nlohmann::json(o.seed) : nlohmann::json(nullptr);
   j["reference_quirks"] = o.reference_quirks;
+  calib::DepthToPoints dp;
+  j["depth_to_points"] = {{"method", "affine: z = near + (far - near) * min-max normalised depth"}, {"near", dp.near},
+                          {"far", dp.far}, {"units", "relative"}, {"frame", "processing size, OpenCV camera axes"}};
   j["image"] = {{"path", image_path}, {"width", img.width}, {"height", img.height}, {"exif_orientation", img.orientation}};
   // the focal the EXIF implies, beside the estimate
   double exif_fx = 0;

@@ -11,6 +11,7 @@
 #include "engine/error.h"
 #include "engine/io/image.h"
 #include "engine/io/npy.h"
+#include "calib/pointcloud.h"
 
 namespace diffcalib::calib {
 
@@ -65,10 +66,13 @@ void write_outputs(const std::string& dir, const CalibrationResult& r) {
     for (int64_t p = 0; p < H * W; ++p) colour((r.depth.data[p] - *lo) / range, &preview.data[p * 3]);
     io::write_image((stage / "depth.png").string(), preview);
     write_text(stage / "cameras.txt", colmap_cameras(r.k));
+    PointCloud pc = make_point_cloud(r.depth, r.colour, r.processing_k);
+    write_ply((stage / "points.ply").string(), pc);
+    write_glb((stage / "scene.glb").string(), pc, r.processing_k);
     write_text(stage / "intrinsics.json", r.intrinsics.dump(2) + "\n");
     // move into place, intrinsics.json last
     for (const char* name : {"incident.npy", "depth.npy", "incident.exr", "depth.exr", "incident.png", "depth.png",
-                             "cameras.txt", "intrinsics.json"})
+                             "cameras.txt", "points.ply", "scene.glb", "intrinsics.json"})
       fs::rename(stage / name, fs::path(dir) / name);
     fs::remove_all(stage);
   } catch (...) {

@@ -16,6 +16,8 @@ struct CalibrationResult {
   Intrinsics k;               // at the input image's size
   HostTensor incident;        // [H, W, 3] at processing size
   HostTensor depth;           // [H, W] at processing size
+  HostTensor colour;          // [3, H, W] in [0, 1] at processing size (point colours)
+  Intrinsics processing_k;    // at processing size (the point cloud's camera)
 };
 
 void write_outputs(const std::string& dir, const CalibrationResult& r);

@@ -6,9 +6,17 @@
 #include <nlohmann/json.hpp>
 
 #include <array>
+#include <cmath>
+#include <cstring>
 #include <cstdio>
 #include <filesystem>
 #include <fstream>
+
+// the same configuration as calib/pointcloud.cpp, which holds the implementation
+#define TINYGLTF_NO_STB_IMAGE
+#define TINYGLTF_NO_STB_IMAGE_WRITE
+#define TINYGLTF_NO_EXTERNAL_IMAGE
+#include <tiny_gltf.h>
 
 #include "engine/io/image.h"
 #include "engine/io/npy.h"
@@ -128,6 +136,37 @@ TEST_F(CalibrateCli, EveryOutputFileReadsBack) {
   EXPECT_EQ(model, "PINHOLE");
   EXPECT_NEAR(fx, j["fx"].get<double>(), 1e-6 * std::abs(fx));
   EXPECT_NEAR(cy, j["cy"].get<double>(), 1e-6 * (1 + std::abs(cy)));
+  // points.ply: binary, float xyz + uchar rgb, one point per processing pixel
+  std::ifstream ply(out / "points.ply", std::ios::binary);
+  std::string ply_bytes((std::istreambuf_iterator<char>(ply)), {});
+  const std::string end = "end_header\n";
+  size_t body = ply_bytes.find(end);
+  ASSERT_NE(body, std::string::npos);
+  const std::string header = ply_bytes.substr(0, body);
+  EXPECT_NE(header.find("format binary_little_endian 1.0"), std::string::npos);
+  EXPECT_NE(header.find("element vertex 3072"), std::string::npos) << header;
+  EXPECT_NE(header.find("property float x"), std::string::npos);
+  EXPECT_NE(header.find("property uchar red"), std::string::npos);
+  EXPECT_EQ(ply_bytes.size() - body - end.size(), 3072u * 15u);
+  float first[3];
+  std::memcpy(first, ply_bytes.data() + body + end.size(), 12);
+  EXPECT_GE(first[2], 1.0f);  // z = near + (far - near) * d
+  EXPECT_LE(first[2], 4.0f);
+  // scene.glb: a POINTS mesh with COLOR_0 and the estimated camera
+  tinygltf::Model m;
+  tinygltf::TinyGLTF loader;
+  std::string gerr, gwarn;
+  ASSERT_TRUE(loader.LoadBinaryFromFile(&m, &gerr, &gwarn, (out / "scene.glb").string())) << gerr;
+  ASSERT_EQ(m.meshes.size(), 1u);
+  const auto& prim = m.meshes[0].primitives[0];
+  EXPECT_EQ(prim.mode, TINYGLTF_MODE_POINTS);
+  ASSERT_TRUE(prim.attributes.count("COLOR_0"));
+  EXPECT_EQ(m.accessors[prim.attributes.at("POSITION")].count, 3072u);
+  ASSERT_EQ(m.cameras.size(), 1u);
+  const double fy_p = j["processing"]["fy"], fx_p = j["processing"]["fx"];
+  EXPECT_NEAR(m.cameras[0].perspective.yfov, 2 * std::atan(48 / (2 * fy_p)), 1e-9);
+  EXPECT_NEAR(m.cameras[0].perspective.aspectRatio, (64 * fy_p) / (48 * fx_p), 1e-9);
+  EXPECT_TRUE(j.contains("depth_to_points"));
   // solve on the written map gives what calibrate reported
   CliRun s = run_cli("solve " + (out / "incident.npy").string() + " --json");
   ASSERT_EQ(s.code, 0) << s.err;
