@@ -28,7 +28,7 @@ struct CalibrateOptions {
   int steps = 10, ensemble = 10, batch = 0;
   uint64_t seed = 42;
   double max_pixels = 100e6;
-  bool json = false, quiet = false, reference_quirks = false;
+  bool json = false, quiet = false, reference_quirks = false, shared = false;
 };
 
 std::pair<int64_t, int64_t> parse_size(const std::string& s, int64_t fallback, const char* option) {
@@ -97,56 +97,71 @@ class QuietStderr {
   int saved_ = -1;
 };
 
-void calibrate_one(diffusion::Pipeline& pipe, const CalibrateOptions& o, const std::string& image_path,
-                   const std::string& out_dir) {
-  io::LoadedImage img = [&] {
+struct ImageRun {
+  std::string path, out_dir;
+  io::LoadedImage img;
+  HostTensor rgb;  // [3, H, W] in [-1, 1] at the processing size
+  diffusion::RunResult run;
+  double aspect = 1;  // fy / fx that a square-pixel camera has after the resize
+};
+
+ImageRun infer(diffusion::Pipeline& pipe, const CalibrateOptions& o, const std::string& path, const std::string& out_dir) {
+  ImageRun r;
+  r.path = path;
+  r.out_dir = out_dir;
+  {
     QuietStderr quiet;
-    return io::load_image(image_path, static_cast<uint64_t>(o.max_pixels));
-  }();
+    r.img = io::load_image(path, static_cast<uint64_t>(o.max_pixels));
+  }
   auto [W, H] = parse_size(o.processing_res, pipe.manifest().processing_res, "--processing-res");
   const int64_t f = pipe.vae_config().downscale();
   check(W % f == 0 && H % f == 0, "--processing-res ", W, "x", H, " must be a multiple of ", f);
-  HostTensor rgb = io::resize_image(img.rgb, W, H);
-  for (float& v : rgb.data) v = v * 2.0f - 1.0f;
+  r.rgb = io::resize_image(r.img.rgb, W, H);
+  for (float& v : r.rgb.data) v = v * 2.0f - 1.0f;
   diffusion::RunOptions ro;
   ro.steps = o.steps;
   ro.ensemble = o.ensemble;
   ro.seed = o.seed;
   ro.max_batch = o.batch;
   if (!o.noise.empty()) ro.noise = io::read_npy(o.noise);
-  if (!o.quiet) std::fprintf(stderr, "%s: %lldx%lld -> %lldx%lld, %d members x %d steps\n", image_path.c_str(),
-                             static_cast<long long>(img.width), static_cast<long long>(img.height),
-                             static_cast<long long>(W), static_cast<long long>(H), o.ensemble, o.steps);
-  diffusion::RunResult run = pipe.run(rgb, ro);
+  if (!o.quiet)
+    std::fprintf(stderr, "%s: %lldx%lld -> %lldx%lld, %d members x %d steps\n", path.c_str(),
+                 static_cast<long long>(r.img.width), static_cast<long long>(r.img.height), static_cast<long long>(W),
+                 static_cast<long long>(H), o.ensemble, o.steps);
+  r.run = pipe.run(r.rgb, ro);
+  r.aspect = (static_cast<double>(H) / r.img.height) / (static_cast<double>(W) / r.img.width);
+  return r;
+}
 
-  // the aspect fy/fx a square-pixel camera has after the resize
-  const double aspect = (static_cast<double>(H) / img.height) / (static_cast<double>(W) / img.width);
+calib::Solution solve_maps(const CalibrateOptions& o, const std::vector<HostTensor>& maps, double aspect) {
   calib::SolverOptions so = solver_options(o.reference_quirks, aspect);
-  auto solve = o.solver == "1dof" ? calib::solve_1dof : calib::solve_4dof;
-  calib::Solution s = solve(run.incident, so);
+  return o.solver == "1dof" ? calib::solve_1dof(maps, so) : calib::solve_4dof(maps, so);
+}
+
+void write_result(const CalibrateOptions& o, const ImageRun& ir, const calib::Solution& s, bool shared) {
+  const io::LoadedImage& img = ir.img;
   // spread over the members: each member's map solved alone
   double sx = 0, sxx = 0, sy = 0, syy = 0;
-  for (const HostTensor& m : run.member_incident) {
-    calib::Solution ms = solve(m, so);
-    calib::Intrinsics mk = ms.k.rescaled(img.width, img.height);
+  for (const HostTensor& m : ir.run.member_incident) {
+    calib::Intrinsics mk = solve_maps(o, {m}, ir.aspect).k.rescaled(img.width, img.height);
     sx += mk.fx, sxx += mk.fx * mk.fx, sy += mk.fy, syy += mk.fy * mk.fy;
   }
-  const double n = static_cast<double>(run.member_incident.size());
+  const double n = static_cast<double>(ir.run.member_incident.size());
   auto stdev = [n](double s1, double s2) { return n > 1 ? std::sqrt(std::max(0.0, s2 / n - (s1 / n) * (s1 / n))) : 0.0; };
 
   calib::CalibrationResult r;
   r.k = s.k.rescaled(img.width, img.height);
-  r.incident = run.incident;
-  r.depth = run.depth;
+  r.incident = ir.run.incident;
+  r.depth = ir.run.depth;
   r.processing_k = s.k;
-  r.colour = rgb;
+  r.colour = ir.rgb;
   for (float& v : r.colour.data) v = (v + 1.0f) / 2.0f;
   nlohmann::json j = intrinsics_json(r.k);
   j["solver"] = o.solver;
+  j["shared"] = shared;
   j["inlier_ratio_x"] = s.inlier_ratio_x;
   j["inlier_ratio_y"] = s.inlier_ratio_y;
-  nlohmann::json proc = intrinsics_json(s.k);
-  j["processing"] = proc;
+  j["processing"] = intrinsics_json(s.k);
   j["ensemble"] = {{"members", o.ensemble}, {"fx_std", stdev(sx, sxx)}, {"fy_std", stdev(sy, syy)}};
   j["steps"] = o.steps;
   j["seed"] = o.noise.empty() ? nlohmann::json(o.seed) : nlohmann::json(nullptr);
@@ -154,7 +169,7 @@ void calibrate_one(diffusion::Pipeline& pipe, const CalibrateOptions& o, const s
   calib::DepthToPoints dp;
   j["depth_to_points"] = {{"method", "affine: z = near + (far - near) * min-max normalised depth"}, {"near", dp.near},
                           {"far", dp.far}, {"units", "relative"}, {"frame", "processing size, OpenCV camera axes"}};
-  j["image"] = {{"path", image_path}, {"width", img.width}, {"height", img.height}, {"exif_orientation", img.orientation}};
+  j["image"] = {{"path", ir.path}, {"width", img.width}, {"height", img.height}, {"exif_orientation", img.orientation}};
   // the focal the EXIF implies, beside the estimate
   double exif_fx = 0;
   if (img.focal_length_35mm > 0) exif_fx = img.focal_length_35mm / 36.0 * std::max(img.width, img.height);
@@ -162,12 +177,12 @@ void calibrate_one(diffusion::Pipeline& pipe, const CalibrateOptions& o, const s
     exif_fx = img.focal_length_mm * img.focal_plane_x_res / img.focal_plane_unit_mm;
   if (exif_fx > 0) j["exif_focal_px"] = exif_fx;
   r.intrinsics = j;
-  calib::write_outputs(out_dir, r);
+  calib::write_outputs(ir.out_dir, r);
   if (o.json) std::cout << j.dump(2) << std::endl;
   else if (!o.quiet)
-    std::printf("%s: fx %.2f fy %.2f cx %.2f cy %.2f (%lldx%lld, fov %.1f x %.1f deg) -> %s\n", image_path.c_str(),
-                r.k.fx, r.k.fy, r.k.cx, r.k.cy, static_cast<long long>(r.k.width), static_cast<long long>(r.k.height),
-                r.k.fov_x_deg(), r.k.fov_y_deg(), out_dir.c_str());
+    std::printf("%s: fx %.2f fy %.2f cx %.2f cy %.2f (%lldx%lld, fov %.1f x %.1f deg) -> %s\n", ir.path.c_str(), r.k.fx,
+                r.k.fy, r.k.cx, r.k.cy, static_cast<long long>(r.k.width), static_cast<long long>(r.k.height),
+                r.k.fov_x_deg(), r.k.fov_y_deg(), ir.out_dir.c_str());
 }
 
 void run_calibrate(const CalibrateOptions& o) {
@@ -181,10 +196,28 @@ void run_calibrate(const CalibrateOptions& o) {
   Runtime rt(ro);
   diffusion::Pipeline pipe(rt, o.model.empty() ? default_model() : o.model,
                            o.precision == "fp16" ? DType::f16 : DType::f32);
-  for (const auto& img : o.images) {
-    std::string dir = o.images.size() == 1 ? o.out : (fs::path(o.out) / fs::path(img).stem()).string();
-    calibrate_one(pipe, o, img, dir);
+  auto out_dir = [&](const std::string& img) {
+    return o.images.size() == 1 ? o.out : (fs::path(o.out) / fs::path(img).stem()).string();
+  };
+  if (!o.shared) {
+    for (const auto& img : o.images) {
+      ImageRun r = infer(pipe, o, img, out_dir(img));
+      write_result(o, r, solve_maps(o, {r.run.incident}, r.aspect), false);
+    }
+    return;
   }
+  // --shared: one camera for all images, solved from all their maps at once
+  std::vector<ImageRun> runs;
+  std::vector<HostTensor> maps;
+  for (const auto& img : o.images) {
+    runs.push_back(infer(pipe, o, img, out_dir(img)));
+    check(runs.back().img.width == runs[0].img.width && runs.back().img.height == runs[0].img.height, "--shared: ", img,
+          " is ", runs.back().img.width, "x", runs.back().img.height, " but ", runs[0].path, " is ", runs[0].img.width,
+          "x", runs[0].img.height, " (one camera means one image size)");
+    maps.push_back(runs.back().run.incident);
+  }
+  calib::Solution s = solve_maps(o, maps, runs[0].aspect);
+  for (const auto& r : runs) write_result(o, r, s, true);
 }
 
 struct SolveOptions {
@@ -237,6 +270,7 @@ void add_calibrate_command(CLI::App& app) {
   c->add_option("--batch", o->batch, "ensemble members per U-Net batch (default: all)");
   c->add_option("--max-pixels", o->max_pixels, "refuse larger images before decoding (100e6)");
   c->add_flag("--reference-quirks", o->reference_quirks, "reproduce the reference solver (8-bit map, 4/3, no refinement)");
+  c->add_flag("--shared", o->shared, "one camera for all images: pool their incident maps into one solve");
   c->add_flag("--json", o->json, "print intrinsics.json on stdout");
   c->add_flag("--quiet", o->quiet, "no progress on stderr");
   c->callback([o] { run_calibrate(*o); });

@@ -40,11 +40,11 @@ class Rng {  // xoshiro256** through SplitMix64, as engine/diffusion/noise.h, fo
   uint64_t s_[4];
 };
 
-void samples(const HostTensor& map, const SolverOptions& o, Samples& x, Samples& y) {
+void samples(const HostTensor& map, const SolverOptions& o, uint64_t seed, int64_t budget, Samples& x, Samples& y) {
   check(map.shape.size() == 3 && map.shape[2] == 3, "incident map must be [H, W, 3], not ", map.shape);
-  const int64_t H = map.shape[0], W = map.shape[1], n = H * W;
-  Rng rng(o.seed);
-  const int64_t count = std::min<int64_t>(o.samples, n);
+  const int64_t W = map.shape[1], n = map.shape[0] * W;
+  Rng rng(seed);
+  const int64_t count = std::min<int64_t>(budget, n);
   for (int64_t s = 0; s < count; ++s) {
     const int64_t p = count == n ? s : static_cast<int64_t>(rng.below(static_cast<uint64_t>(n)));
     const float* v = &map.data[static_cast<size_t>(p * 3)];
@@ -52,6 +52,16 @@ void samples(const HostTensor& map, const SolverOptions& o, Samples& x, Samples&
     const double u = p % W + 0.5, w = p / W + 0.5;
     x.coord.push_back(u), x.tangent.push_back(v[0] / v[2]);
     y.coord.push_back(w), y.tangent.push_back(v[1] / v[2]);
+  }
+  (void)o;
+}
+
+// The samples of every map (the sample budget split between them).
+void pooled_samples(const std::vector<HostTensor>& maps, const SolverOptions& o, Samples& x, Samples& y) {
+  check(!maps.empty(), "no incident map to solve");
+  for (size_t i = 0; i < maps.size(); ++i) {
+    check(maps[i].shape == maps[0].shape, "pooled incident maps differ in size: ", maps[i].shape, " vs ", maps[0].shape);
+    samples(maps[i], o, o.seed + 1000003 * i, o.samples / static_cast<int64_t>(maps.size()), x, y);
   }
   check(x.coord.size() >= 2, "the incident map has no usable rays (z <= 0 everywhere)");
 }
@@ -136,11 +146,15 @@ HostTensor prepared(const HostTensor& input, const SolverOptions& o) {
 }
 }  // namespace
 
-Solution solve_4dof(const HostTensor& input, const SolverOptions& o) {
-  const HostTensor map = prepared(input, o);
-  const int64_t H = map.shape[0], W = map.shape[1];
+Solution solve_4dof(const HostTensor& map, const SolverOptions& o) { return solve_4dof(std::vector<HostTensor>{map}, o); }
+Solution solve_1dof(const HostTensor& map, const SolverOptions& o) { return solve_1dof(std::vector<HostTensor>{map}, o); }
+
+Solution solve_4dof(const std::vector<HostTensor>& inputs, const SolverOptions& o) {
+  std::vector<HostTensor> maps;
+  for (const auto& m : inputs) maps.push_back(prepared(m, o));
+  const int64_t H = maps[0].shape[0], W = maps[0].shape[1];
   Samples x, y;
-  samples(map, o, x, y);
+  pooled_samples(maps, o, x, y);
   Line lx = ransac_line_fit(x, W, o, o.seed + 1), ly = ransac_line_fit(y, H, o, o.seed + 2);
   check(lx.inliers > 0 && ly.inliers > 0, "the solver found no camera consistent with the incident map");
   Solution s;
@@ -151,11 +165,12 @@ Solution solve_4dof(const HostTensor& input, const SolverOptions& o) {
   return s;
 }
 
-Solution solve_1dof(const HostTensor& input, const SolverOptions& o) {
-  const HostTensor map = prepared(input, o);
-  const int64_t H = map.shape[0], W = map.shape[1];
+Solution solve_1dof(const std::vector<HostTensor>& inputs, const SolverOptions& o) {
+  std::vector<HostTensor> maps;
+  for (const auto& m : inputs) maps.push_back(prepared(m, o));
+  const int64_t H = maps[0].shape[0], W = maps[0].shape[1];
   Samples x, y;
-  samples(map, o, x, y);
+  pooled_samples(maps, o, x, y);
   const double cx = W / 2.0, cy = H / 2.0;
   // the reference's search: f in linspace(100, 4096, 2048) px at the processing size
   double best_f = 0;

@@ -36,6 +36,10 @@ struct Solution {
 // map: [H, W, 3] at the processing size.
 Solution solve_4dof(const HostTensor& map, const SolverOptions& o = {});
 Solution solve_1dof(const HostTensor& map, const SolverOptions& o = {});
+// Several maps of one camera (same size) pooled into one solve: the samples of
+// every map feed the same line fits (--shared).
+Solution solve_4dof(const std::vector<HostTensor>& maps, const SolverOptions& o = {});
+Solution solve_1dof(const std::vector<HostTensor>& maps, const SolverOptions& o = {});
 
 // The reference's 8-bit truncation of an incident map (REFERENCE.md step 6 quirk).
 HostTensor quantize_8bit(const HostTensor& map);

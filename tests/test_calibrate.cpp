@@ -175,6 +175,19 @@ TEST_F(CalibrateCli, EveryOutputFileReadsBack) {
   EXPECT_NEAR(nlohmann::json::parse(se.out)["fx"].get<double>(), j["fx"].get<double>(), 1e-9);
 }
 
+TEST_F(CalibrateCli, SharedCameraGivesOneIntrinsicsForAllImages) {
+  fs::copy_file(kGolden + "pipeline_image.ppm", dir_ / "a.ppm");
+  fs::copy_file(kGolden + "pipeline_image.ppm", dir_ / "b.ppm");
+  CliRun r = run_cli("calibrate " + (dir_ / "a.ppm").string() + " " + (dir_ / "b.ppm").string() + " --model " + kGolden +
+                     " --processing-res 64x48 --ensemble 2 --steps 2 --quiet --shared --seed 7 --out " + (dir_ / "out").string());
+  ASSERT_EQ(r.code, 0) << r.err;
+  std::ifstream fa(dir_ / "out/a/intrinsics.json"), fb(dir_ / "out/b/intrinsics.json");
+  nlohmann::json a = nlohmann::json::parse(fa), b = nlohmann::json::parse(fb);
+  EXPECT_EQ(a["fx"], b["fx"]);
+  EXPECT_EQ(a["cy"], b["cy"]);
+  EXPECT_TRUE(a["shared"].get<bool>());
+}
+
 TEST_F(CalibrateCli, BadInputEndsCleanly) {
   const std::string model = " --model " + kGolden + " --processing-res 64x48 --ensemble 2 --steps 2 --quiet";
   auto write = [&](const std::string& name, const std::string& bytes) {

@@ -128,3 +128,17 @@ TEST(Solver, MapWithoutForwardRaysIsAnError) {
   HostTensor m({4, 4, 3}, 0.0f);
   EXPECT_ANY_THROW(solve_4dof(m));
 }
+
+TEST(Solver4Dof, SharedCameraPoolsMaps) {
+  Intrinsics k{300, 340, 140, 90, 256, 192};
+  std::vector<HostTensor> maps;
+  double single = 0;
+  for (uint32_t seed = 1; seed <= 4; ++seed) {
+    maps.push_back(corrupt(incident_map(k), 0.03, 0.3, seed));
+    single += e_f(solve_4dof(maps.back()).k, k) / 4;
+  }
+  Solution pooled = solve_4dof(maps);
+  std::printf("heavy noise: mean single-map e_f %.5f, pooled over 4 maps %.5f\n", single, e_f(pooled.k, k));
+  EXPECT_LT(e_f(pooled.k, k), single);
+  EXPECT_ANY_THROW(solve_4dof(std::vector<HostTensor>{maps[0], incident_map(Intrinsics{100, 100, 32, 32, 64, 64})}));
+}
