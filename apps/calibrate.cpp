@@ -138,7 +138,7 @@ calib::Solution solve_maps(const CalibrateOptions& o, const std::vector<HostTens
   return o.solver == "1dof" ? calib::solve_1dof(maps, so) : calib::solve_4dof(maps, so);
 }
 
-void write_result(const CalibrateOptions& o, const ImageRun& ir, const calib::Solution& s, bool shared) {
+void write_result(const CalibrateOptions& o, const ImageRun& ir, const calib::Solution& s, bool shared, bool pcd_model) {
   const io::LoadedImage& img = ir.img;
   // spread over the members: each member's map solved alone
   double sx = 0, sxx = 0, sy = 0, syy = 0;
@@ -153,6 +153,8 @@ void write_result(const CalibrateOptions& o, const ImageRun& ir, const calib::So
   r.k = s.k.rescaled(img.width, img.height);
   r.incident = ir.run.incident;
   r.depth = ir.run.depth;
+  // the pcd convention's point cloud uses the aligned, median-reduced depth (REFERENCE.md step 7)
+  r.points_depth = pcd_model ? ir.run.depth_aligned : ir.run.depth;
   r.processing_k = s.k;
   r.colour = ir.rgb;
   for (float& v : r.colour.data) v = (v + 1.0f) / 2.0f;
@@ -167,7 +169,9 @@ void write_result(const CalibrateOptions& o, const ImageRun& ir, const calib::So
   j["seed"] = o.noise.empty() ? nlohmann::json(o.seed) : nlohmann::json(nullptr);
   j["reference_quirks"] = o.reference_quirks;
   calib::DepthToPoints dp;
-  j["depth_to_points"] = {{"method", "affine: z = near + (far - near) * min-max normalised depth"}, {"near", dp.near},
+  j["depth_to_points"] = {{"method", "affine: z = near + (far - near) * min-max normalised depth"},
+                          {"depth", pcd_model ? "members aligned (scale, shift) and median-reduced" : "depth.npy"},
+                          {"near", dp.near},
                           {"far", dp.far}, {"units", "relative"}, {"frame", "processing size, OpenCV camera axes"}};
   j["image"] = {{"path", ir.path}, {"width", img.width}, {"height", img.height}, {"exif_orientation", img.orientation}};
   // the focal the EXIF implies, beside the estimate
@@ -202,7 +206,7 @@ void run_calibrate(const CalibrateOptions& o) {
   if (!o.shared) {
     for (const auto& img : o.images) {
       ImageRun r = infer(pipe, o, img, out_dir(img));
-      write_result(o, r, solve_maps(o, {r.run.incident}, r.aspect), false);
+      write_result(o, r, solve_maps(o, {r.run.incident}, r.aspect), false, pipe.manifest().depth_from_noise());
     }
     return;
   }
@@ -217,7 +221,7 @@ void run_calibrate(const CalibrateOptions& o) {
     maps.push_back(runs.back().run.incident);
   }
   calib::Solution s = solve_maps(o, maps, runs[0].aspect);
-  for (const auto& r : runs) write_result(o, r, s, true);
+  for (const auto& r : runs) write_result(o, r, s, true, pipe.manifest().depth_from_noise());
 }
 
 struct SolveOptions {

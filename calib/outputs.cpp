@@ -66,7 +66,7 @@ void write_outputs(const std::string& dir, const CalibrationResult& r) {
     for (int64_t p = 0; p < H * W; ++p) colour((r.depth.data[p] - *lo) / range, &preview.data[p * 3]);
     io::write_image((stage / "depth.png").string(), preview);
     write_text(stage / "cameras.txt", colmap_cameras(r.k));
-    PointCloud pc = make_point_cloud(r.depth, r.colour, r.processing_k);
+    PointCloud pc = make_point_cloud(r.points_depth.data.empty() ? r.depth : r.points_depth, r.colour, r.processing_k);
     write_ply((stage / "points.ply").string(), pc);
     write_glb((stage / "scene.glb").string(), pc, r.processing_k);
     write_text(stage / "intrinsics.json", r.intrinsics.dump(2) + "\n");

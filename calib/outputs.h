@@ -15,7 +15,8 @@ struct CalibrationResult {
   nlohmann::json intrinsics;  // the intrinsics.json object
   Intrinsics k;               // at the input image's size
   HostTensor incident;        // [H, W, 3] at processing size
-  HostTensor depth;           // [H, W] at processing size
+  HostTensor depth;           // [H, W] at processing size (depth.npy)
+  HostTensor points_depth;    // [H, W]: the depth the point cloud is made from
   HostTensor colour;          // [3, H, W] in [0, 1] at processing size (point colours)
   Intrinsics processing_k;    // at processing size (the point cloud's camera)
 };

@@ -102,6 +102,26 @@ TEST_F(PipelineTest, BothManifestVariantsMatchTheReferenceAtANonSquareSize) {
   }
 }
 
+TEST(DepthEnsemble, AffineCopiesAlignToOneMapAndOutliersLoseTheMedian) {
+  const int64_t H = 4, W = 5;
+  std::vector<float> base(H * W);
+  for (size_t i = 0; i < base.size(); ++i) base[i] = 0.1f + 0.04f * static_cast<float>(i);
+  std::vector<std::vector<float>> members;
+  for (auto [s, t] : std::vector<std::pair<float, float>>{{1, 0}, {0.5f, 0.2f}, {2, -0.1f}}) {
+    std::vector<float> m(base.size());
+    for (size_t i = 0; i < m.size(); ++i) m[i] = s * base[i] + t;
+    members.push_back(m);
+  }
+  HostTensor d = diffusion::ensemble_depth(members, H, W);
+  for (size_t i = 0; i < base.size(); ++i) EXPECT_NEAR(d.data[i], static_cast<float>(i) / (base.size() - 1), 1e-5);
+  members.push_back(std::vector<float>(base.size(), 0.5f));  // a flat outlier
+  members.push_back(members[0]);
+  d = diffusion::ensemble_depth(members, H, W);
+  EXPECT_NEAR(d.data.front(), 0.0, 1e-6);
+  EXPECT_NEAR(d.data.back(), 1.0, 1e-6);
+  EXPECT_LT(d.data[3], d.data[4]);  // order survives
+}
+
 TEST_F(PipelineTest, BadNoiseAndSizesAreClearErrors) {
   diffusion::Pipeline p(runtime(), kGolden, DType::f32);
   diffusion::RunOptions o;

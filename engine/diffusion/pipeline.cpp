@@ -34,6 +34,35 @@ void check_finite(const std::vector<float>& v, const char* stage) {
 
 }  // namespace
 
+HostTensor ensemble_depth(const std::vector<std::vector<float>>& members, int64_t H, int64_t W) {
+  const size_t n = static_cast<size_t>(H * W), E = members.size();
+  std::vector<double> mean(n, 0.0);
+  for (const auto& m : members)
+    for (size_t p = 0; p < n; ++p) mean[p] += m[p] / static_cast<double>(E);
+  std::vector<std::vector<float>> aligned;
+  for (const auto& m : members) {
+    // least squares: s * m + t ~ mean
+    double sx = 0, sy = 0, sxx = 0, sxy = 0;
+    for (size_t p = 0; p < n; ++p) sx += m[p], sy += mean[p], sxx += double(m[p]) * m[p], sxy += m[p] * mean[p];
+    const double det = n * sxx - sx * sx;
+    const double s = det > 1e-12 ? (n * sxy - sx * sy) / det : 1.0, t = (sy - s * sx) / static_cast<double>(n);
+    std::vector<float> a(n);
+    for (size_t p = 0; p < n; ++p) a[p] = static_cast<float>(s * m[p] + t);
+    aligned.push_back(std::move(a));
+  }
+  HostTensor out({H, W});
+  std::vector<float> v(E);
+  for (size_t p = 0; p < n; ++p) {
+    for (size_t e = 0; e < E; ++e) v[e] = aligned[e][p];
+    std::sort(v.begin(), v.end());
+    out.data[p] = E % 2 ? v[E / 2] : 0.5f * (v[E / 2 - 1] + v[E / 2]);
+  }
+  auto [lo, hi] = std::minmax_element(out.data.begin(), out.data.end());
+  const float lo_v = *lo, range = std::max(*hi - *lo, 1e-9f);
+  for (float& x : out.data) x = (x - lo_v) / range;
+  return out;
+}
+
 Manifest Manifest::load(const std::string& path) {
   Manifest m;
   if (!fs::exists(path)) return m;
@@ -236,6 +265,7 @@ RunResult Pipeline::run(const HostTensor& image, const RunOptions& o) {
   r.incident = HostTensor({H, W, 3});
   r.depth = HostTensor({H, W});
   std::vector<double> inc_sum(static_cast<size_t>(3 * pix), 0.0), dep_sum(static_cast<size_t>(3 * pix), 0.0);
+  std::vector<std::vector<float>> member_depth;
   for (int64_t e = 0; e < E; ++e) {
     for (int which = 0; which < 2; ++which) {
       std::vector<float> z = rows(HostTensor({E, L, h, w}, which == 0 ? incident : depth), e, 1);
@@ -247,6 +277,13 @@ RunResult Pipeline::run(const HostTensor& image, const RunOptions& o) {
       for (float& v : img.data) v = std::clamp(v, -1.0f, 1.0f);
       auto& sum = which == 0 ? inc_sum : dep_sum;
       for (size_t i = 0; i < img.data.size(); ++i) sum[i] += img.data[i];
+      if (which == 1) {
+        std::vector<float> d(static_cast<size_t>(pix));
+        for (int64_t p = 0; p < pix; ++p)
+          d[static_cast<size_t>(p)] = ((img.data[static_cast<size_t>(p)] + img.data[static_cast<size_t>(pix + p)] +
+                                        img.data[static_cast<size_t>(2 * pix + p)]) / 3.0f + 1.0f) / 2.0f;
+        member_depth.push_back(std::move(d));
+      }
       if (which == 0) {
         HostTensor m({H, W, 3});
         for (int64_t c = 0; c < 3; ++c)
@@ -263,6 +300,7 @@ RunResult Pipeline::run(const HostTensor& image, const RunOptions& o) {
     }
     r.depth.data[static_cast<size_t>(p)] = static_cast<float>(d / 3);
   }
+  r.depth_aligned = ensemble_depth(member_depth, H, W);
   r.decode_ms = ms_since(t0);
   return r;
 }

@@ -41,6 +41,12 @@ struct RunResult {
   HostTensor incident;                   // [H, W, 3], mean of the members' clipped maps
   HostTensor depth;                      // [H, W], members' clipped depth averaged, then over channels
   std::vector<HostTensor> member_incident;  // [H, W, 3] per member
+  // The point-cloud depth of the reference's pcd variant, in [0, 1]: each member's
+  // depth (channel mean of the clipped decode, mapped to [0, 1]) aligned to the
+  // members' mean by least-squares scale and shift, the per-pixel median, then
+  // min-max normalised. (Marigold aligns the members jointly; aligning each to
+  // their mean is the closed-form version of the same idea.)
+  HostTensor depth_aligned;
   double encode_ms = 0, denoise_ms = 0, decode_ms = 0;
 };
 
@@ -75,6 +81,9 @@ class Pipeline {
   };
   std::map<std::tuple<char, int64_t, int64_t, int64_t>, Built> cache_;
 };
+
+// Members' depth maps ([0, 1], H*W each) aligned and reduced as RunResult::depth_aligned.
+HostTensor ensemble_depth(const std::vector<std::vector<float>>& members, int64_t H, int64_t W);
 
 // Loads the empty-prompt embedding from empty_text_embed.pt / .safetensors / .npy.
 HostTensor load_empty_text_embedding(const std::string& folder);
