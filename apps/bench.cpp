@@ -157,7 +157,14 @@ void run_bench(const BenchOptions& o) {
   check(o.precision == "fp32" || o.precision == "fp16", "--precision must be fp16 or fp32");
   check(o.reps >= 1, "--reps must be at least 1");
   check(!o.op.empty() || o.shape.empty(), "--shape needs --op");
-  std::vector<Case> cases = o.shape.empty() ? default_cases(o.op) : std::vector<Case>{{o.op, parse_shape(o.shape)}};
+  std::vector<Case> cases;
+  if (o.shape.empty()) {
+    cases = default_cases(o.op);
+  } else {
+    // (parsed before the Case is built: GCC 12's ASan misreports unwinding out of an initializer list)
+    std::vector<int64_t> shape = parse_shape(o.shape);
+    cases.push_back({o.op, std::move(shape)});
+  }
   check(!cases.empty(), "--op must be gemm, conv, attention or groupnorm, not '", o.op, "'");
   RuntimeOptions ro;
   ro.context.device = o.device;
@@ -178,8 +185,10 @@ void run_bench(const BenchOptions& o) {
                   rt.context().info().name.c_str(), o.precision.c_str(), c.op.c_str(), shape.c_str(), r.ms, r.gflop,
                   rate, r.bytes > 0 ? r.bytes / (r.ms * 1e6) : 0.0, r.blas_ms, blas_rate);
     } else {
+      std::string bandwidth;
+      if (r.bytes > 0) bandwidth = "  (" + std::to_string(r.bytes / (r.ms * 1e6)) + " GB/s)";
       std::printf("%-10s %-26s %10.2f %10.2f %12.2f %12.2f%s\n", c.op.c_str(), shape.c_str(), r.ms, rate, r.blas_ms,
-                  blas_rate, r.bytes > 0 ? ("  (" + std::to_string(r.bytes / (r.ms * 1e6)) + " GB/s)").c_str() : "");
+                  blas_rate, bandwidth.c_str());
     }
     std::fflush(stdout);
   }
