@@ -9,9 +9,13 @@
 #include <sstream>
 
 #include "apps/commands.h"
+#include "apps/options.h"
 #include "engine/error.h"
 #include "engine/graph/executor.h"
 #include "engine/ops/ops.h"
+#include "calib/solver.h"
+#include "engine/diffusion/pipeline.h"
+#include <nlohmann/json.hpp>
 
 #ifdef DIFFCALIB_HAVE_BLAS
 extern "C" void sgemm_(const char* ta, const char* tb, const int* m, const int* n, const int* k, const float* alpha,
@@ -24,6 +28,9 @@ namespace diffcalib::app {
 namespace {
 
 struct BenchOptions {
+  std::string model, processing_res;
+  int ensemble = 1, steps = 2;
+  double max_device_memory_gib = 0;
   std::string op;
   std::string shape;
   std::string precision = "fp32";
@@ -153,7 +160,50 @@ Result run_case(Runtime& rt, const Case& c, DType dt, int reps) {
   return r;
 }
 
+// The real pipeline on a model folder (random weights are fine): one JSON object.
+void run_model_bench(const BenchOptions& o) {
+  check(o.precision == "fp32" || o.precision == "fp16", "--precision must be fp16 or fp32");
+  RuntimeOptions ro;
+  ro.context.device = o.device;
+  ro.max_device_memory = static_cast<uint64_t>(o.max_device_memory_gib * (1ull << 30));
+  Runtime rt(ro);
+  const DType dt = o.precision == "fp16" ? DType::f16 : DType::f32;
+  auto t_setup = std::chrono::steady_clock::now();
+  diffusion::Pipeline pipe(rt, o.model, dt);
+  auto [W, H] = parse_size(o.processing_res, pipe.manifest().processing_res, "--processing-res");
+  HostTensor image({3, H, W});
+  std::mt19937 rng(3);
+  std::uniform_real_distribution<float> u(-1, 1);
+  for (float& v : image.data) v = u(rng);
+  diffusion::RunOptions run;
+  run.ensemble = o.ensemble;
+  run.steps = o.steps;
+  const int64_t f = pipe.vae_config().downscale();
+  const double gflop = pipe.unet_flops(o.ensemble, H / f, W / f) * 1e-9;
+  const double setup_ms = std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t_setup).count();
+  auto t0 = std::chrono::steady_clock::now();
+  diffusion::RunResult r = pipe.run(image, run);
+  auto t1 = std::chrono::steady_clock::now();
+  calib::Solution s = calib::solve_4dof(r.incident);
+  auto t2 = std::chrono::steady_clock::now();
+  (void)s;
+  std::vector<double> steps = r.step_ms;
+  std::sort(steps.begin(), steps.end());
+  const double step = steps[steps.size() / 2];
+  nlohmann::json j = {{"device", rt.context().info().name}, {"precision", o.precision},
+                      {"processing_res", std::to_string(W) + "x" + std::to_string(H)}, {"ensemble", o.ensemble},
+                      {"steps", o.steps}, {"setup_ms", setup_ms}, {"vae_encode_ms", r.encode_ms},
+                      {"unet_step_ms", step}, {"unet_steps_ms", r.step_ms}, {"vae_decode_ms", r.decode_ms},
+                      {"solve_ms", std::chrono::duration<double, std::milli>(t2 - t1).count()},
+                      {"total_ms", std::chrono::duration<double, std::milli>(t2 - t0).count()},
+                      {"peak_device_bytes", rt.allocator().stats().peak},
+                      {"reserved_device_bytes", rt.allocator().stats().reserved}, {"unet_gflop", gflop},
+                      {"unet_gflops_per_s", gflop / (step * 1e-3)}};
+  std::printf("%s\n", o.json ? j.dump().c_str() : j.dump(2).c_str());
+}
+
 void run_bench(const BenchOptions& o) {
+  if (!o.model.empty()) return run_model_bench(o);
   check(o.precision == "fp32" || o.precision == "fp16", "--precision must be fp16 or fp32");
   check(o.reps >= 1, "--reps must be at least 1");
   check(!o.op.empty() || o.shape.empty(), "--shape needs --op");
@@ -199,6 +249,11 @@ void run_bench(const BenchOptions& o) {
 void add_bench_command(CLI::App& app) {
   auto o = std::make_shared<BenchOptions>();
   CLI::App* cmd = app.add_subcommand("bench", "time kernels (GPU timestamps) beside OpenBLAS sgemm");
+  cmd->add_option("--model", o->model, "time the whole pipeline on this model folder (random weights are fine)");
+  cmd->add_option("--processing-res", o->processing_res, "with --model: N or WxH (default: the folder's)");
+  cmd->add_option("--ensemble", o->ensemble, "with --model: members in the U-Net batch (1)");
+  cmd->add_option("--steps", o->steps, "with --model: DDIM steps (2)");
+  cmd->add_option("--max-device-memory", o->max_device_memory_gib, "GiB the allocator may reserve (default: the device heap)");
   cmd->add_option("--op", o->op, "gemm | conv | attention | groupnorm (default: all SD-2.1 768x768 shapes)");
   cmd->add_option("--shape", o->shape,
                   "gemm M,N,K | conv B,Ci,H,W,Co,k | attention B,Nq,Nk,heads,D | groupnorm B,C,H,W");

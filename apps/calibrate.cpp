@@ -8,6 +8,7 @@
 #include <iostream>
 
 #include "apps/commands.h"
+#include "apps/options.h"
 #include "calib/outputs.h"
 #include "calib/pointcloud.h"
 #include "calib/solver.h"
@@ -30,25 +31,6 @@ struct CalibrateOptions {
   double max_pixels = 100e6;
   bool json = false, quiet = false, reference_quirks = false, shared = false;
 };
-
-std::pair<int64_t, int64_t> parse_size(const std::string& s, int64_t fallback, const char* option) {
-  if (s.empty()) return {fallback, fallback};
-  size_t x = s.find('x');
-  try {
-    size_t used = 0;
-    if (x == std::string::npos) {
-      long v = std::stol(s, &used);
-      if (used == s.size() && v > 0) return {v, v};
-    } else {
-      long w = std::stol(s.substr(0, x), &used);
-      size_t used2 = 0;
-      long h = std::stol(s.substr(x + 1), &used2);
-      if (used == x && used2 == s.size() - x - 1 && w > 0 && h > 0) return {w, h};
-    }
-  } catch (...) {
-  }
-  fail(option, " must be N or WxH, not '", s, "'");
-}
 
 std::string default_model() {
   if (const char* env = std::getenv("DIFFCALIB_MODEL")) return env;

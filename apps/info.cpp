@@ -5,6 +5,7 @@
 #include <filesystem>
 
 #include "apps/commands.h"
+#include "apps/options.h"
 #include "engine/error.h"
 #include "engine/graph/planner.h"
 #include "engine/io/config.h"
@@ -68,26 +69,6 @@ void print_devices(const InfoOptions& o) {
                                                    : "GPU variants (shared-memory tiles)");
 }
 
-std::pair<int64_t, int64_t> parse_res(const std::string& s, int64_t fallback) {
-  if (s.empty()) return {fallback, fallback};
-  size_t x = s.find('x');
-  try {
-    size_t used = 0;
-    if (x == std::string::npos) {
-      long v = std::stol(s, &used);
-      check(used == s.size() && v > 0, "");
-      return {v, v};
-    }
-    long w = std::stol(s.substr(0, x), &used);
-    check(used == x, "");
-    long h = std::stol(s.substr(x + 1), &used);
-    check(used == s.size() - x - 1 && w > 0 && h > 0, "");
-    return {w, h};
-  } catch (...) {
-    fail("--processing-res must be N or WxH, not '", s, "'");
-  }
-}
-
 // Parameter and activation bytes of a graph built with shape-only weights.
 struct Measured {
   uint64_t parameters = 0, parameter_bytes = 0, activation_bytes = 0, io_bytes = 0;
@@ -121,7 +102,7 @@ void print_model(const InfoOptions& o) {
   int64_t default_res = 768;
   if (fs::exists(dir / "diffcalib.json"))
     default_res = io::Config::load((dir / "diffcalib.json").string()).integer("processing_res", 768);
-  auto [W, H] = parse_res(o.processing_res, default_res);
+  auto [W, H] = parse_size(o.processing_res, default_res, "--processing-res");
   const int64_t f = vcfg.downscale();
   check(W % f == 0 && H % f == 0, "processing size ", W, "x", H, " must be a multiple of the VAE's factor ", f);
 

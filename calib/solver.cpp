@@ -16,29 +16,7 @@ struct Samples {
   std::vector<double> coord, tangent;
 };
 
-class Rng {  // xoshiro256** through SplitMix64, as engine/diffusion/noise.h, for indices
- public:
-  explicit Rng(uint64_t seed) {
-    uint64_t x = seed;
-    for (auto& s : s_) {
-      x += 0x9e3779b97f4a7c15ull;
-      uint64_t z = x;
-      z = (z ^ (z >> 30)) * 0xbf58476d1ce4e5b9ull;
-      z = (z ^ (z >> 27)) * 0x94d049bb133111ebull;
-      s = z ^ (z >> 31);
-    }
-  }
-  uint64_t below(uint64_t n) { return next() % n; }
-
- private:
-  uint64_t next() {
-    auto rotl = [](uint64_t v, int k) { return (v << k) | (v >> (64 - k)); };
-    const uint64_t r = rotl(s_[1] * 5, 7) * 9, t = s_[1] << 17;
-    s_[2] ^= s_[0], s_[3] ^= s_[1], s_[1] ^= s_[2], s_[0] ^= s_[3], s_[2] ^= t, s_[3] = rotl(s_[3], 45);
-    return r;
-  }
-  uint64_t s_[4];
-};
+using Rng = diffusion::Xoshiro256;  // the project's seeded generator
 
 void samples(const HostTensor& map, const SolverOptions& o, uint64_t seed, int64_t budget, Samples& x, Samples& y) {
   check(map.shape.size() == 3 && map.shape[2] == 3, "incident map must be [H, W, 3], not ", map.shape);

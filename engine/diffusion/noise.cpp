@@ -4,7 +4,7 @@
 
 namespace diffcalib::diffusion {
 
-NormalGenerator::NormalGenerator(uint64_t seed) {
+Xoshiro256::Xoshiro256(uint64_t seed) {
   uint64_t x = seed;
   for (auto& s : s_) {  // SplitMix64
     x += 0x9e3779b97f4a7c15ull;
@@ -15,7 +15,7 @@ NormalGenerator::NormalGenerator(uint64_t seed) {
   }
 }
 
-uint64_t NormalGenerator::next_u64() {  // xoshiro256**
+uint64_t Xoshiro256::next() {
   auto rotl = [](uint64_t v, int k) { return (v << k) | (v >> (64 - k)); };
   const uint64_t result = rotl(s_[1] * 5, 7) * 9;
   const uint64_t t = s_[1] << 17;
@@ -34,8 +34,8 @@ float NormalGenerator::next() {
     return static_cast<float>(spare_);
   }
   // u1 in (0, 1], u2 in [0, 1): 53-bit uniforms
-  const double u1 = (static_cast<double>(next_u64() >> 11) + 1.0) * 0x1.0p-53;
-  const double u2 = static_cast<double>(next_u64() >> 11) * 0x1.0p-53;
+  const double u1 = (static_cast<double>(bits_.next() >> 11) + 1.0) * 0x1.0p-53;
+  const double u2 = static_cast<double>(bits_.next() >> 11) * 0x1.0p-53;
   const double r = std::sqrt(-2.0 * std::log(u1));
   const double a = 2.0 * M_PI * u2;
   spare_ = r * std::sin(a);

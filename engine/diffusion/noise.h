@@ -10,15 +10,25 @@
 
 namespace diffcalib::diffusion {
 
+// xoshiro256** (Blackman and Vigna), seeded through SplitMix64.
+class Xoshiro256 {
+ public:
+  explicit Xoshiro256(uint64_t seed);
+  uint64_t next();
+  uint64_t below(uint64_t n) { return next() % n; }
+
+ private:
+  uint64_t s_[4];
+};
+
 class NormalGenerator {
  public:
-  explicit NormalGenerator(uint64_t seed);
+  explicit NormalGenerator(uint64_t seed) : bits_(seed) {}
   float next();
   std::vector<float> take(size_t n);
 
  private:
-  uint64_t next_u64();
-  uint64_t s_[4];
+  Xoshiro256 bits_;
   bool have_spare_ = false;
   double spare_ = 0;
 };

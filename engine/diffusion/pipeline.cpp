@@ -243,7 +243,9 @@ RunResult Pipeline::run(const HostTensor& image, const RunOptions& o) {
       }
       net.set_input("sample", x);
       net.set_input("t", std::vector<float>(static_cast<size_t>(nb), static_cast<float>(t)));
+      const auto step_start = std::chrono::steady_clock::now();
       net.run();
+      r.step_ms.push_back(ms_since(step_start));
       HostTensor pred = net.read("out");
       check_finite(pred.data, "U-Net");
       for (int64_t i = 0; i < nb; ++i) {

@@ -48,6 +48,7 @@ struct RunResult {
   // their mean is the closed-form version of the same idea.)
   HostTensor depth_aligned;
   double encode_ms = 0, denoise_ms = 0, decode_ms = 0;
+  std::vector<double> step_ms;  // wall time of each U-Net call (whole batch), in order
 };
 
 class Pipeline {
@@ -60,6 +61,8 @@ class Pipeline {
   RunResult run(const HostTensor& image, const RunOptions& o);
   const Manifest& manifest() const { return manifest_; }
   const models::VaeConfig& vae_config() const { return vae_cfg_; }
+  // Floating-point operations of one U-Net call at this batch and latent size (builds it if needed).
+  double unet_flops(int64_t batch, int64_t h, int64_t w) { return unet(batch, h, w).flops(); }
 
  private:
   Executor& encoder(int64_t H, int64_t W);

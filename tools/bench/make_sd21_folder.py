@@ -51,6 +51,7 @@ def main():
     with open(os.path.join(a.out, "diffcalib.json"), "w") as f:
         json.dump(MANIFEST, f, indent=2)
     if a.weights == "random":
+        import safetensors.torch  # noqa: F401  (diffusers 0.25 expects it imported)
         import torch
         from diffusers import AutoencoderKL, UNet2DConditionModel
         for sub, cls in [("unet", UNet2DConditionModel), ("vae", AutoencoderKL)]:

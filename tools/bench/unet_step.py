@@ -1,0 +1,65 @@
+#!/usr/bin/env python3
+"""One DiffCalib U-Net step, this engine against PyTorch/diffusers, same folder,
+size, batch and precision, in one run on one machine.
+
+    python tools/bench/make_sd21_folder.py /tmp/sd21 --weights random   # once
+    .venv/bin/python tools/bench/unet_step.py /tmp/sd21 --res 256 --batch 1 --precision fp32
+
+Prints the engine's `diffcalib bench --model` JSON, PyTorch's median step time,
+and the ratio (PyTorch ms / engine ms: above 1 means the engine is faster).
+PyTorch runs with torch.get_num_threads() threads (all cores by default).
+"""
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import time
+
+
+def torch_step_ms(folder, res, batch, precision, reps, device):
+    import torch
+    from diffusers import UNet2DConditionModel
+    dtype = torch.float16 if precision == "fp16" else torch.float32
+    unet = UNet2DConditionModel.from_pretrained(os.path.join(folder, "unet"), torch_dtype=dtype).to(device).eval()
+    h = w = res // 8
+    x = torch.randn(batch, unet.config.in_channels, h, w, dtype=dtype, device=device)
+    ctx = torch.randn(batch, 2, unet.config.cross_attention_dim, dtype=dtype, device=device)
+    t = torch.tensor(501, device=device)
+    times = []
+    with torch.no_grad():
+        for i in range(reps + 1):
+            if device == "cuda":
+                torch.cuda.synchronize()
+            t0 = time.perf_counter()
+            unet(x, t, encoder_hidden_states=ctx)
+            if device == "cuda":
+                torch.cuda.synchronize()
+            if i:  # the first call warms up
+                times.append((time.perf_counter() - t0) * 1e3)
+    return statistics.median(times), torch.get_num_threads()
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("folder")
+    ap.add_argument("--res", type=int, default=256)
+    ap.add_argument("--batch", type=int, default=1)
+    ap.add_argument("--precision", choices=["fp32", "fp16"], default="fp32")
+    ap.add_argument("--reps", type=int, default=3)
+    ap.add_argument("--engine", default=os.path.join(os.path.dirname(__file__), "..", "..", "build", "diffcalib"))
+    ap.add_argument("--torch-device", default="cpu")
+    ap.add_argument("--max-device-memory", default="0")
+    a = ap.parse_args()
+    cmd = [a.engine, "bench", "--model", a.folder, "--processing-res", str(a.res), "--ensemble", str(a.batch),
+           "--steps", str(a.reps + 1), "--precision", a.precision, "--max-device-memory", a.max_device_memory, "--json"]
+    engine = json.loads(subprocess.run(cmd, check=True, capture_output=True, text=True).stdout)
+    torch_ms, threads = torch_step_ms(a.folder, a.res, a.batch, a.precision, a.reps, a.torch_device)
+    out = {"engine": engine, "torch_step_ms": torch_ms, "torch_threads": threads, "torch_device": a.torch_device,
+           "engine_step_ms": engine["unet_step_ms"], "ratio_torch_over_engine": torch_ms / engine["unet_step_ms"]}
+    print(json.dumps(out, indent=2))
+
+
+if __name__ == "__main__":
+    sys.exit(main())
