@@ -19,6 +19,7 @@ import time
 
 
 def torch_step_ms(folder, res, batch, precision, reps, device):
+    import safetensors.torch  # noqa: F401  (diffusers 0.25 expects it imported)
     import torch
     from diffusers import UNet2DConditionModel
     dtype = torch.float16 if precision == "fp16" else torch.float32
