@@ -184,9 +184,8 @@ void run_model_bench(const BenchOptions& o) {
   auto t0 = std::chrono::steady_clock::now();
   diffusion::RunResult r = pipe.run(image, run);
   auto t1 = std::chrono::steady_clock::now();
-  calib::Solution s = calib::solve_4dof(r.incident);
+  calib::solve_4dof(r.incident);  // timed, result unused
   auto t2 = std::chrono::steady_clock::now();
-  (void)s;
   std::vector<double> steps = r.step_ms;
   std::sort(steps.begin(), steps.end());
   const double step = steps[steps.size() / 2];

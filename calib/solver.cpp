@@ -18,7 +18,7 @@ struct Samples {
 
 using Rng = diffusion::Xoshiro256;  // the project's seeded generator
 
-void samples(const HostTensor& map, const SolverOptions& o, uint64_t seed, int64_t budget, Samples& x, Samples& y) {
+void samples(const HostTensor& map, uint64_t seed, int64_t budget, Samples& x, Samples& y) {
   check(map.shape.size() == 3 && map.shape[2] == 3, "incident map must be [H, W, 3], not ", map.shape);
   const int64_t W = map.shape[1], n = map.shape[0] * W;
   Rng rng(seed);
@@ -31,7 +31,6 @@ void samples(const HostTensor& map, const SolverOptions& o, uint64_t seed, int64
     x.coord.push_back(u), x.tangent.push_back(v[0] / v[2]);
     y.coord.push_back(w), y.tangent.push_back(v[1] / v[2]);
   }
-  (void)o;
 }
 
 // The samples of every map (the sample budget split between them).
@@ -39,7 +38,7 @@ void pooled_samples(const std::vector<HostTensor>& maps, const SolverOptions& o,
   check(!maps.empty(), "no incident map to solve");
   for (size_t i = 0; i < maps.size(); ++i) {
     check(maps[i].shape == maps[0].shape, "pooled incident maps differ in size: ", maps[i].shape, " vs ", maps[0].shape);
-    samples(maps[i], o, o.seed + 1000003 * i, o.samples / static_cast<int64_t>(maps.size()), x, y);
+    samples(maps[i], o.seed + 1000003 * i, o.samples / static_cast<int64_t>(maps.size()), x, y);
   }
   check(x.coord.size() >= 2, "the incident map has no usable rays (z <= 0 everywhere)");
 }

@@ -63,7 +63,7 @@ Value attention(const Scope& s, Value x, Value context, int heads, int64_t inner
 }  // namespace
 
 Value transformer_2d(const Scope& s, Value x, Value context, const TransformerConfig& c) {
-  const int64_t B = x.dim(0), C = x.dim(1), H = x.dim(2), W = x.dim(3), inner = c.heads * c.head_dim;
+  const int64_t C = x.dim(1), H = x.dim(2), W = x.dim(3), inner = c.heads * c.head_dim;
   Value h = group_norm(s / "norm", x, c.groups, 1e-6f, false);
   auto proj_weight = [&](const Scope& p, int64_t out, int64_t in) {
     // use_linear_projection=False checkpoints hold 1x1 conv weights: the same matrix
@@ -84,12 +84,11 @@ Value transformer_2d(const Scope& s, Value x, Value context, const TransformerCo
     Value ff = ops::geglu(linear(b / "ff" / "net" / 0 / "proj", n, 8 * inner));
     h = linear(b / "ff" / "net" / 2, ff, inner, true, h);
   }
-  (void)B;
   return ops::linear_to_channels(h, proj_weight(s / "proj_out", C, inner), (s / "proj_out").param("bias", {C}), x, H, W);
 }
 
 Value vae_attention(const Scope& s, Value x, int groups, float eps) {
-  const int64_t B = x.dim(0), C = x.dim(1), H = x.dim(2), W = x.dim(3);
+  const int64_t C = x.dim(1), H = x.dim(2), W = x.dim(3);
   const bool old_names = !s.w.has(s.key("to_q.weight")) && s.w.has(s.key("query.weight"));
   const char* q_name = old_names ? "query" : "to_q";
   const char* k_name = old_names ? "key" : "to_k";
@@ -105,7 +104,6 @@ Value vae_attention(const Scope& s, Value x, int groups, float eps) {
   Value k = ops::linear_from_channels(h, proj(k_name), bias(k_name));
   Value v = ops::linear_from_channels(h, proj(v_name), bias(v_name));
   Value a = ops::attention(q, k, v, 1);
-  (void)B;
   return ops::linear_to_channels(a, proj(o_name), bias(o_name), x, H, W);
 }
 
