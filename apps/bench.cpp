@@ -225,7 +225,10 @@ void run_bench(const BenchOptions& o) {
   for (const Case& c : cases) {
     Result r = run_case(rt, c, dt, o.reps);
     std::string shape;
-    for (size_t i = 0; i < c.shape.size(); ++i) shape += (i ? "," : "") + std::to_string(c.shape[i]);
+    for (size_t i = 0; i < c.shape.size(); ++i) {
+      if (i) shape += ',';
+      shape += std::to_string(c.shape[i]);
+    }
     double rate = r.gflop > 0 ? r.gflop / (r.ms * 1e-3) : 0;
     double blas_rate = r.blas_ms > 0 ? r.gflop / (r.blas_ms * 1e-3) : 0;
     if (o.json) {
