@@ -163,6 +163,9 @@ TEST_P(OpTest, Conv2dAnyKernelStridePadding) {
       {{3, 12, 6, 6}, 33, 3, {1, 1, 1, 1}, true, true},   // batch 3, 12 input channels like DiffCalib's conv_in
       {{1, 3, 4, 4}, 2, 2, {1, 1, 0, 0}, true, false},    // even kernel, no padding
       {{2, 5, 9, 8}, 6, 3, {2, 2, 0, 0, 1, 1}, true, false},  // the VAE encoder's (0, 1, 0, 1) pad, stride 2
+      {{2, 6, 5, 16}, 8, 3, {1, 1, 1, 1}, true, true},    // vec4 3x3 kernel: rows of 8-pixel tiles, residual
+      {{1, 12, 3, 8}, 16, 3, {1, 1, 1, 1}, false, false}, // vec4 3x3 kernel, no bias, 3 rows (top/bottom padding)
+      {{3, 4, 8, 24}, 24, 3, {1, 1, 1, 1}, true, false},  // vec4 3x3 kernel, batch 3, left/right tiles
   };
   for (const C& c : cases) {
     reset();

@@ -1,6 +1,7 @@
 // 2-D convolution: implicit GEMM in shaders/conv2d.comp (kernel size as
 // specialization constants: the 3x3 loops unroll), 1x1 stride-1 through the GEMM.
 #include <algorithm>
+#include <optional>
 
 #include "engine/ops/op_util.h"
 #include "engine/ops/ops.h"
@@ -80,6 +81,73 @@ class Conv2dNode : public Op {
   float output_scale_;
 };
 
+// 3x3 / stride 1 / pad 1 over rows of whole vec4 texels (shaders/conv3x3_vec4.comp),
+// with the weights transposed once to [Ci*9, Co].
+class Conv3x3Vec4Node : public Op {
+ public:
+  Conv3x3Vec4Node(bool bias, bool residual, float output_scale)
+      : bias_(bias), residual_(residual), output_scale_(output_scale) {}
+  std::string name() const override { return "conv2d_3x3"; }
+  double flops(std::span<const TensorRef> in, const TensorRef& out) const override {
+    return 2.0 * static_cast<double>(out.numel()) * static_cast<double>(in[1].shape[0]);
+  }
+  void record(Dispatcher& d, std::span<const TensorRef> in, const TensorRef& out) const override {
+    const TensorRef &x = in[0], &wt = in[1];
+    const TensorRef& bias = bias_ ? in[2] : in[0];
+    const TensorRef& res = residual_ ? in[bias_ ? 3 : 2] : in[0];
+    const int64_t B = x.shape[0], Ci = x.shape[1], H = x.shape[2], W = x.shape[3], Co = out.shape[1];
+    const uint64_t x_per = static_cast<uint64_t>(Ci * H * W), y_per = static_cast<uint64_t>(Co * H * W);
+    // a binding counts vec4 texels for x and the weights, elements for the output
+    const uint64_t limit = d.max_binding_elements() - 64;
+    check(x_per / 4 <= limit && y_per <= limit && static_cast<uint64_t>(wt.numel()) / 4 <= limit,
+          "conv2d_3x3: one sample of ", x.shape, " -> ", out.shape, " exceeds the device's binding limit");
+    const int64_t batch_chunk = std::max<int64_t>(1, std::min<int64_t>(B, static_cast<int64_t>(
+                                                         std::min(limit * 4 / x_per, limit / y_per))));
+    const uint32_t wg_x = 8, wg_y = 4;
+    for (int64_t b0 = 0; b0 < B; b0 += batch_chunk) {
+      const int64_t nb = std::min(batch_chunk, B - b0);
+      auto wx = d.window_vec4(x, static_cast<uint64_t>(b0) * x_per, static_cast<uint64_t>(nb) * x_per);
+      auto ww = d.window_vec4(wt, 0, static_cast<uint64_t>(wt.numel()));
+      check(wx && ww, "conv2d_3x3: operands are not texel-aligned (internal error)");
+      Window wy = d.window(out, static_cast<uint64_t>(b0) * y_per, static_cast<uint64_t>(nb) * y_per);
+      Window wb = bias_ ? d.whole(bias) : d.window(bias, 0, 1);
+      Window wr = residual_ ? d.window(res, static_cast<uint64_t>(b0) * y_per, static_cast<uint64_t>(nb) * y_per)
+                            : d.window(res, 0, 1);
+      struct {
+        int32_t Ci, H, Wd, Co;
+        int32_t x_off4, x_sb4, w_off4;
+        int32_t bias_off, r_off, y_off, y_sb;
+        float div;
+      } push{i32(Ci), i32(H), i32(W), i32(Co), i32(wx->shift / 4), i32(x_per / 4), i32(ww->shift / 4),
+             i32(wb.shift), i32(wr.shift), i32(wy.shift), i32(y_per), output_scale_};
+      const uint64_t tiles = static_cast<uint64_t>(H * W / 8);
+      std::array<uint32_t, 3> groups{ceil_div(tiles, wg_x), ceil_div(Co / 8, wg_y), static_cast<uint32_t>(nb)};
+      d.dispatch("conv3x3_vec4", {wg_x, wg_y, bias_ ? 1u : 0u, residual_ ? 1u : 0u}, {*wx, *ww, wb, wr}, wy, push,
+                 groups, name());
+    }
+  }
+
+ private:
+  bool bias_, residual_;
+  float output_scale_;
+};
+
+// The weights of a parameter as [Ci*KH*KW, Co] (once per parameter); nullopt when
+// the weight is not a parameter.
+std::optional<Value> conv_weight_transposed(Value w) {
+  Graph& g = *w.graph();
+  const ValueInfo& info = g.value(g.storage_of(w.id()));
+  if (info.kind != ValueKind::param) return std::nullopt;
+  const std::string name = info.name + "^KxCo";
+  if (int id = g.find(name); id >= 0) return Value(&g, id);
+  const int64_t Co = w.dim(0), K = numel(w.shape()) / Co;
+  if (info.shape_only) return g.shape_only_param(name, {K, Co}, info.dtype);
+  std::vector<float> t(static_cast<size_t>(K * Co));
+  for (int64_t co = 0; co < Co; ++co)
+    for (int64_t k = 0; k < K; ++k) t[static_cast<size_t>(k * Co + co)] = info.data[static_cast<size_t>(co * K + k)];
+  return g.param(name, {K, Co}, std::move(t), info.dtype);
+}
+
 }  // namespace
 
 Value conv2d(Value x, Value weight, Value bias, const Conv2dParams& p, Value residual, float output_scale) {
@@ -101,9 +169,13 @@ Value conv2d(Value x, Value weight, Value bias, const Conv2dParams& p, Value res
   if (weight.dim(2) == 1 && weight.dim(3) == 1 && p.stride_h == 1 && p.stride_w == 1 && p.pad_h == 0 && p.pad_w == 0 &&
       p.bottom() == 0 && p.right() == 0)
     return conv1x1_as_gemm(x, weight, bias, residual, output_scale);
-  std::vector<Value> inputs{x, weight};
+  const bool fast = weight.dim(2) == 3 && weight.dim(3) == 3 && p.stride_h == 1 && p.stride_w == 1 && p.pad_h == 1 &&
+                    p.pad_w == 1 && p.bottom() == 1 && p.right() == 1 && x.dim(3) % 8 == 0 && weight.dim(0) % 8 == 0;
+  std::optional<Value> wt = fast ? conv_weight_transposed(weight) : std::nullopt;
+  std::vector<Value> inputs{x, wt ? *wt : weight};
   if (bias) inputs.push_back(bias);
   if (residual) inputs.push_back(residual);
+  if (wt) return add_node<Conv3x3Vec4Node>(g, inputs, out, static_cast<bool>(bias), static_cast<bool>(residual), output_scale);
   return add_node<Conv2dNode>(g, inputs, out, p, static_cast<bool>(bias), static_cast<bool>(residual), output_scale);
 }
 
