@@ -1,5 +1,6 @@
 // Multi-head attention, fused (shaders/attention.comp): QK^T, online softmax and
 // the product with V in one kernel; the scores are never stored.
+#include <algorithm>
 #include <cmath>
 
 #include "engine/ops/op_util.h"
@@ -33,7 +34,9 @@ class AttentionNode : public Op {
         float scale;
       } push{i32(Nq), i32(Nk), heads_, i32(wq.shift), i32(q_per), i32(HD), i32(wk.shift), i32(k_per), i32(HD),
              i32(wv.shift), i32(k_per), i32(HD), i32(wo.shift), i32(q_per), i32(HD), scale_};
-      d.dispatch("attention", {static_cast<uint32_t>(D), 16u}, {wq, wk, wv}, wo, push,
+      // keys per online-softmax block: 16, or all of them when fewer (cross attention on 2 tokens)
+      const uint32_t kb = static_cast<uint32_t>(std::min<int64_t>(16, Nk));
+      d.dispatch("attention", {static_cast<uint32_t>(D), kb}, {wq, wk, wv}, wo, push,
                  {ceil_div(Nq, 64), static_cast<uint32_t>(heads_), static_cast<uint32_t>(n)}, name());
     });
   }

@@ -33,7 +33,11 @@ class Conv2dNode : public Op {
     const int64_t Co = w.shape[0], KH = w.shape[2], KW = w.shape[3];
     const int64_t OH = out.shape[2], OW = out.shape[3], npix = OH * OW;
     const int64_t ksize = Ci * KH * KW;
-    const uint32_t wg_x = 8, wg_y = 8, tm = d.cpu_device() ? 8 : 4, tn = d.cpu_device() ? 8 : 4;
+    const uint32_t tm = d.cpu_device() ? 8 : 4, tn = d.cpu_device() ? 8 : 4;
+    // 64 invocations per workgroup; small images (the 4x4 level) put them on channels, not idle pixels
+    uint32_t wg_x = 8;
+    while (wg_x > 1 && static_cast<uint64_t>(wg_x / 2) * tn >= static_cast<uint64_t>(npix)) wg_x /= 2;
+    const uint32_t wg_y = 64 / wg_x;
 
     // Chunks: several samples per dispatch when they fit, else one sample split by output channels.
     const uint64_t limit = d.max_binding_elements() - 64;
