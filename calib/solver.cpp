@@ -126,12 +126,27 @@ HostTensor prepared(const HostTensor& input, const SolverOptions& o) {
 Solution solve_4dof(const HostTensor& map, const SolverOptions& o) { return solve_4dof(std::vector<HostTensor>{map}, o); }
 Solution solve_1dof(const HostTensor& map, const SolverOptions& o) { return solve_1dof(std::vector<HostTensor>{map}, o); }
 
-Solution solve_4dof(const std::vector<HostTensor>& inputs, const SolverOptions& o) {
+namespace {
+// The (u, a) and (v, b) samples of every map after the options' preparation; the maps' size.
+struct Pooled {
+  Samples x, y;
+  int64_t H = 0, W = 0;
+};
+Pooled pool(const std::vector<HostTensor>& inputs, const SolverOptions& o) {
+  check(!inputs.empty(), "no incident map to solve");
   std::vector<HostTensor> maps;
   for (const auto& m : inputs) maps.push_back(prepared(m, o));
-  const int64_t H = maps[0].shape[0], W = maps[0].shape[1];
-  Samples x, y;
-  pooled_samples(maps, o, x, y);
+  Pooled p;
+  pooled_samples(maps, o, p.x, p.y);
+  p.H = maps[0].shape[0], p.W = maps[0].shape[1];
+  return p;
+}
+}  // namespace
+
+Solution solve_4dof(const std::vector<HostTensor>& inputs, const SolverOptions& o) {
+  Pooled p = pool(inputs, o);
+  const Samples &x = p.x, &y = p.y;
+  const int64_t H = p.H, W = p.W;
   Line lx = ransac_line_fit(x, W, o, o.seed + 1), ly = ransac_line_fit(y, H, o, o.seed + 2);
   check(lx.inliers > 0 && ly.inliers > 0, "the solver found no camera consistent with the incident map");
   Solution s;
@@ -143,11 +158,9 @@ Solution solve_4dof(const std::vector<HostTensor>& inputs, const SolverOptions& 
 }
 
 Solution solve_1dof(const std::vector<HostTensor>& inputs, const SolverOptions& o) {
-  std::vector<HostTensor> maps;
-  for (const auto& m : inputs) maps.push_back(prepared(m, o));
-  const int64_t H = maps[0].shape[0], W = maps[0].shape[1];
-  Samples x, y;
-  pooled_samples(maps, o, x, y);
+  Pooled p = pool(inputs, o);
+  const Samples &x = p.x, &y = p.y;
+  const int64_t H = p.H, W = p.W;
   const double cx = W / 2.0, cy = H / 2.0;
   // the reference's search: f in linspace(100, 4096, 2048) px at the processing size
   double best_f = 0;

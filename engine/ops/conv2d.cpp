@@ -136,22 +136,6 @@ class Conv3x3Vec4Node : public Op {
   float output_scale_;
 };
 
-// The weights of a parameter as [Ci*KH*KW, Co] (once per parameter); nullopt when
-// the weight is not a parameter.
-std::optional<Value> conv_weight_transposed(Value w) {
-  Graph& g = *w.graph();
-  const ValueInfo& info = g.value(g.storage_of(w.id()));
-  if (info.kind != ValueKind::param) return std::nullopt;
-  const std::string name = info.name + "^KxCo";
-  if (int id = g.find(name); id >= 0) return Value(&g, id);
-  const int64_t Co = w.dim(0), K = numel(w.shape()) / Co;
-  if (info.shape_only) return g.shape_only_param(name, {K, Co}, info.dtype);
-  std::vector<float> t(static_cast<size_t>(K * Co));
-  for (int64_t co = 0; co < Co; ++co)
-    for (int64_t k = 0; k < K; ++k) t[static_cast<size_t>(k * Co + co)] = info.data[static_cast<size_t>(co * K + k)];
-  return g.param(name, {K, Co}, std::move(t), info.dtype);
-}
-
 }  // namespace
 
 Value conv2d(Value x, Value weight, Value bias, const Conv2dParams& p, Value residual, float output_scale) {
@@ -175,7 +159,7 @@ Value conv2d(Value x, Value weight, Value bias, const Conv2dParams& p, Value res
     return conv1x1_as_gemm(x, weight, bias, residual, output_scale);
   const bool fast = weight.dim(2) == 3 && weight.dim(3) == 3 && p.stride_h == 1 && p.stride_w == 1 && p.pad_h == 1 &&
                     p.pad_w == 1 && p.bottom() == 1 && p.right() == 1 && x.dim(3) % 8 == 0 && weight.dim(0) % 8 == 0;
-  std::optional<Value> wt = fast ? conv_weight_transposed(weight) : std::nullopt;
+  std::optional<Value> wt = fast ? transposed_param(weight) : std::nullopt;
   std::vector<Value> inputs{x, wt ? *wt : weight};
   if (bias) inputs.push_back(bias);
   if (residual) inputs.push_back(residual);

@@ -148,23 +148,6 @@ Value make_gemm(const char* name, const GemmSpec& s, Value a, Value b, Value bia
   return add_node<GemmNode>(g, inputs, out, name, s);
 }
 
-// Linear weights W [N, K] as W^T [K, N] (contiguous along N, what the vec4 kernel
-// reads), transposed once on the host when W is a parameter; nullopt otherwise.
-std::optional<Value> transposed_weight(Value w) {
-  Graph& g = *w.graph();
-  const ValueInfo& info = g.value(g.storage_of(w.id()));
-  if (info.kind != ValueKind::param) return std::nullopt;
-  const std::string name = info.name + "^T";
-  if (int id = g.find(name); id >= 0) return Value(&g, id);
-  const int64_t N = w.dim(0), K = w.dim(1);
-  if (info.shape_only) return g.shape_only_param(name, {K, N}, info.dtype);
-  std::vector<float> t(static_cast<size_t>(N * K));
-  for (int64_t n = 0; n < N; ++n)
-    for (int64_t k = 0; k < K; ++k) t[static_cast<size_t>(k * N + n)] = info.data[static_cast<size_t>(n * K + k)];
-  DType dtype = info.dtype;
-  return g.param(name, {K, N}, std::move(t), dtype);
-}
-
 void check_weight(const char* name, Value w, Value bias, int64_t K) {
   check(w.rank() == 2, name, ": weight must be [N, K], got ", w.shape());
   check(w.dim(1) == K, name, ": input has ", K, " features but weight is ", w.shape());
@@ -174,6 +157,21 @@ void check_weight(const char* name, Value w, Value bias, int64_t K) {
 }  // namespace
 
 namespace detail {
+
+std::optional<Value> transposed_param(Value w) {
+  Graph& g = *w.graph();
+  const ValueInfo& info = g.value(g.storage_of(w.id()));
+  if (info.kind != ValueKind::param) return std::nullopt;
+  const std::string name = info.name + "^T";
+  if (int id = g.find(name); id >= 0) return Value(&g, id);
+  const int64_t rows = w.dim(0), cols = numel(w.shape()) / rows;
+  if (info.shape_only) return g.shape_only_param(name, {cols, rows}, info.dtype);
+  std::vector<float> t(static_cast<size_t>(rows * cols));
+  for (int64_t r = 0; r < rows; ++r)
+    for (int64_t c = 0; c < cols; ++c) t[static_cast<size_t>(c * rows + r)] = info.data[static_cast<size_t>(r * cols + c)];
+  return g.param(name, {cols, rows}, std::move(t), info.dtype);
+}
+
 // A 1x1, stride-1, unpadded convolution is a GEMM per sample: W [Co, Ci] x X [Ci, HW].
 Value conv1x1_as_gemm(Value x, Value weight, Value bias, Value residual, float output_scale) {
   const int64_t B = x.dim(0), Ci = x.dim(1), HW = x.dim(2) * x.dim(3), Co = weight.dim(0);
@@ -204,7 +202,7 @@ Value linear(Value x, Value weight, Value bias, Value residual) {
   s.residual = static_cast<bool>(residual);
   Shape out = x.shape();
   out.back() = N;
-  if (auto wt = transposed_weight(weight)) {
+  if (auto wt = transposed_param(weight)) {
     s.bm = {0, N, 1};
     return make_gemm("linear", s, x, *wt, bias, residual, out);
   }
@@ -240,7 +238,7 @@ Value linear_to_channels(Value x, Value weight, Value bias, Value residual, int6
   s.c = {N * HW, 1, HW};  // token m, channel n of NCHW
   s.bias = bias ? 1 : 0;
   s.residual = static_cast<bool>(residual);
-  if (auto wt = transposed_weight(weight)) {
+  if (auto wt = transposed_param(weight)) {
     s.bm = {0, N, 1};
     return make_gemm("linear_to_channels", s, x, *wt, bias, residual, {B, N, height, width});
   }
