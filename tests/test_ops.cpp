@@ -166,6 +166,8 @@ TEST_P(OpTest, Conv2dAnyKernelStridePadding) {
       {{2, 6, 5, 16}, 8, 3, {1, 1, 1, 1}, true, true},    // vec4 3x3 kernel: rows of 8-pixel tiles, residual
       {{1, 12, 3, 8}, 16, 3, {1, 1, 1, 1}, false, false}, // vec4 3x3 kernel, no bias, 3 rows (top/bottom padding)
       {{3, 4, 8, 24}, 24, 3, {1, 1, 1, 1}, true, false},  // vec4 3x3 kernel, batch 3, left/right tiles
+      {{2, 5, 4, 4}, 8, 3, {1, 1, 1, 1}, true, true},     // vec4 3x3 kernel with 4-pixel tiles (the 4x4 level)
+      {{1, 3, 5, 12}, 16, 3, {1, 1, 1, 1}, true, false},  // 4-pixel tiles, 3 per row
   };
   for (const C& c : cases) {
     reset();

@@ -85,7 +85,7 @@ class Conv2dNode : public Op {
   float output_scale_;
 };
 
-// 3x3 / stride 1 / pad 1 over rows of whole vec4 texels (shaders/conv3x3_vec4.comp),
+// 3x3 / stride 1 / pad 1 over rows of whole vec4 texels (W % 4 == 0; shaders/conv3x3_vec4.comp),
 // with the weights transposed once to [Ci*9, Co].
 class Conv3x3Vec4Node : public Op {
  public:
@@ -107,7 +107,12 @@ class Conv3x3Vec4Node : public Op {
           "conv2d_3x3: one sample of ", x.shape, " -> ", out.shape, " exceeds the device's binding limit");
     const int64_t batch_chunk = std::max<int64_t>(1, std::min<int64_t>(B, static_cast<int64_t>(
                                                          std::min(limit * 4 / x_per, limit / y_per))));
-    const uint32_t wg_x = 8, wg_y = 4;
+    const uint32_t tn = W % 8 == 0 ? 8 : 4;
+    // 32 invocations per workgroup, on channels rather than idle pixel tiles for small images
+    const uint64_t tiles_per_image = static_cast<uint64_t>(H * W) / tn;
+    uint32_t wg_x = 8;
+    while (wg_x > 1 && wg_x / 2 >= tiles_per_image) wg_x /= 2;
+    const uint32_t wg_y = 32 / wg_x;
     for (int64_t b0 = 0; b0 < B; b0 += batch_chunk) {
       const int64_t nb = std::min(batch_chunk, B - b0);
       auto wx = d.window_vec4(x, static_cast<uint64_t>(b0) * x_per, static_cast<uint64_t>(nb) * x_per);
@@ -124,9 +129,9 @@ class Conv3x3Vec4Node : public Op {
         float div;
       } push{i32(Ci), i32(H), i32(W), i32(Co), i32(wx->shift / 4), i32(x_per / 4), i32(ww->shift / 4),
              i32(wb.shift), i32(wr.shift), i32(wy.shift), i32(y_per), output_scale_};
-      const uint64_t tiles = static_cast<uint64_t>(H * W / 8);
+      const uint64_t tiles = static_cast<uint64_t>(H * W) / tn;
       std::array<uint32_t, 3> groups{ceil_div(tiles, wg_x), ceil_div(Co / 8, wg_y), static_cast<uint32_t>(nb)};
-      d.dispatch("conv3x3_vec4", {wg_x, wg_y, bias_ ? 1u : 0u, residual_ ? 1u : 0u}, {*wx, *ww, wb, wr}, wy, push,
+      d.dispatch("conv3x3_vec4", {wg_x, wg_y, bias_ ? 1u : 0u, residual_ ? 1u : 0u, tn}, {*wx, *ww, wb, wr}, wy, push,
                  groups, name());
     }
   }
@@ -158,7 +163,7 @@ Value conv2d(Value x, Value weight, Value bias, const Conv2dParams& p, Value res
       p.bottom() == 0 && p.right() == 0)
     return conv1x1_as_gemm(x, weight, bias, residual, output_scale);
   const bool fast = weight.dim(2) == 3 && weight.dim(3) == 3 && p.stride_h == 1 && p.stride_w == 1 && p.pad_h == 1 &&
-                    p.pad_w == 1 && p.bottom() == 1 && p.right() == 1 && x.dim(3) % 8 == 0 && weight.dim(0) % 8 == 0;
+                    p.pad_w == 1 && p.bottom() == 1 && p.right() == 1 && x.dim(3) % 4 == 0 && weight.dim(0) % 8 == 0;
   std::optional<Value> wt = fast ? transposed_param(weight) : std::nullopt;
   std::vector<Value> inputs{x, wt ? *wt : weight};
   if (bias) inputs.push_back(bias);
