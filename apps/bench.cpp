@@ -255,7 +255,7 @@ void add_bench_command(CLI::App& app) {
   cmd->add_option("--processing-res", o->processing_res, "with --model: N or WxH (default: the folder's)");
   cmd->add_option("--ensemble", o->ensemble, "with --model: members in the U-Net batch (1)");
   cmd->add_option("--steps", o->steps, "with --model: DDIM steps (2)");
-  cmd->add_option("--max-device-memory", o->max_device_memory_gib, "GiB the allocator may reserve (default: the device heap)");
+  cmd->add_option("--max-device-memory", o->max_device_memory_gib, "GiB the allocator may reserve (default: the device heap; 3/4 of RAM on CPU devices)");
   cmd->add_option("--op", o->op, "gemm | conv | attention | groupnorm (default: all SD-2.1 768x768 shapes)");
   cmd->add_option("--shape", o->shape,
                   "gemm M,N,K | conv B,Ci,H,W,Co,k | attention B,Nq,Nk,heads,D | groupnorm B,C,H,W");

@@ -29,6 +29,7 @@ struct CalibrateOptions {
   int steps = 10, ensemble = 10, batch = 0;
   uint64_t seed = 42;
   double max_pixels = 100e6;
+  double max_device_memory_gib = 0;
   bool json = false, quiet = false, reference_quirks = false, shared = false;
 };
 
@@ -177,8 +178,10 @@ void run_calibrate(const CalibrateOptions& o) {
   check(o.steps >= 1 && o.ensemble >= 1, "--steps and --ensemble must be at least 1");
   check(o.noise.empty() || o.images.size() == 1, "--noise applies to one image");
   for (const auto& img : o.images) check(fs::exists(img), img, ": no such file");
+  check(o.max_device_memory_gib >= 0, "--max-device-memory must not be negative");
   RuntimeOptions ro;
   ro.context.device = o.device;
+  ro.max_device_memory = static_cast<uint64_t>(o.max_device_memory_gib * (1ull << 30));
   Runtime rt(ro);
   diffusion::Pipeline pipe(rt, o.model.empty() ? default_model() : o.model,
                            o.precision == "fp16" ? DType::f16 : DType::f32);
@@ -255,6 +258,8 @@ void add_calibrate_command(CLI::App& app) {
   c->add_option("--device", o->device, "Vulkan device index or name substring");
   c->add_option("--batch", o->batch, "ensemble members per U-Net batch (default: all)");
   c->add_option("--max-pixels", o->max_pixels, "refuse larger images before decoding (100e6)");
+  c->add_option("--max-device-memory", o->max_device_memory_gib,
+                "GiB of device memory to use at most (default: the device heap; 3/4 of RAM on CPU devices)");
   c->add_flag("--reference-quirks", o->reference_quirks, "reproduce the reference solver (8-bit map, 4/3, no refinement)");
   c->add_flag("--shared", o->shared, "one camera for all images: pool their incident maps into one solve");
   c->add_flag("--json", o->json, "print intrinsics.json on stdout");

@@ -1,5 +1,7 @@
 #include "engine/vk/memory.h"
 
+#include <unistd.h>
+
 #include <algorithm>
 
 #include "engine/error.h"
@@ -50,6 +52,12 @@ Allocator::Allocator(Context& ctx, uint64_t budget, bool never_map) : ctx_(ctx) 
   host_type_ = static_cast<uint32_t>(host_type);
 
   uint64_t heap = props.memoryHeaps[props.memoryTypes[device_type_].heapIndex].size;
+  // CPU devices report a nominal heap (lavapipe: 2 GiB) but allocate from system
+  // memory: let them use up to 3/4 of it by default.
+  if (ctx.info().type == VK_PHYSICAL_DEVICE_TYPE_CPU) {
+    const long pages = ::sysconf(_SC_PHYS_PAGES), page = ::sysconf(_SC_PAGESIZE);
+    if (pages > 0 && page > 0) heap = std::max<uint64_t>(heap, static_cast<uint64_t>(pages) * page / 4 * 3);
+  }
   budget_ = budget ? budget : heap;
   block_size_ = std::min<VkDeviceSize>(256ull << 20, ctx.limits().max_allocation_size);
 }
