@@ -50,15 +50,8 @@ CliRun run_cli(const std::string& args) {
   return {WEXITSTATUS(status), out, e};
 }
 
-class CalibrateCli : public ::testing::Test {
+class CalibrateCli : public TempDirTest {
  protected:
-  void SetUp() override {
-    dir_ = fs::temp_directory_path() / ("diffcalib-cal-" + std::to_string(::getpid()) + "-" +
-                                        ::testing::UnitTest::GetInstance()->current_test_info()->name());
-    fs::remove_all(dir_);
-    fs::create_directories(dir_);
-  }
-  void TearDown() override { fs::remove_all(dir_); }
   std::string golden_args(const std::string& model, const std::string& variant, const fs::path& out) {
     return "calibrate " + kGolden + "pipeline_image.ppm --model " + model + " --processing-res 64x48 --ensemble 3 --steps 4 --noise " +
            kGolden + "pipeline_" + variant + "_noise.npy --precision fp32 --quiet --out " + out.string();
@@ -75,7 +68,6 @@ class CalibrateCli : public ::testing::Test {
       for (auto& e : fs::directory_iterator(out)) ADD_FAILURE() << "left behind: " << e.path();
     }
   }
-  fs::path dir_;
 };
 
 }  // namespace

@@ -9,6 +9,7 @@
 #include "engine/io/config.h"
 #include "engine/io/npy.h"
 #include "engine/io/tensor_file.h"
+#include "tests/testing.h"
 
 using namespace diffcalib;
 namespace fs = std::filesystem;
@@ -17,14 +18,8 @@ namespace {
 
 const std::string kGolden = std::string(DIFFCALIB_SOURCE_DIR) + "/tests/golden/";
 
-class IoTest : public ::testing::Test {
+class IoTest : public diffcalib::testing::TempDirTest {
  protected:
-  void SetUp() override {
-    dir_ = fs::temp_directory_path() / ("diffcalib-io-" + std::to_string(::getpid()) + "-" +
-                                        ::testing::UnitTest::GetInstance()->current_test_info()->name());
-    fs::create_directories(dir_);
-  }
-  void TearDown() override { fs::remove_all(dir_); }
   std::string write(const std::string& name, const std::string& bytes) {
     std::string p = (dir_ / name).string();
     std::ofstream(p, std::ios::binary).write(bytes.data(), static_cast<std::streamsize>(bytes.size()));
@@ -45,7 +40,6 @@ class IoTest : public ::testing::Test {
       EXPECT_NE(std::string(e.what()).find(fragment), std::string::npos) << e.what();
     }
   }
-  fs::path dir_;
 };
 
 std::string read_all(const std::string& p) {

@@ -79,7 +79,7 @@ TEST_P(ModelTest, VaeEncodeMeanAndDecodeMatchDiffusers) {
 }
 
 INSTANTIATE_TEST_SUITE_P(Precision, ModelTest, ::testing::Values(DType::f32, DType::f16),
-                         [](const auto& info) { return std::string(dtype_name(info.param)); });
+                         [](const auto& param_info) { return std::string(dtype_name(param_info.param)); });
 
 TEST(Checkpoints, BinAndSafetensorsHoldTheSameTensors) {
   auto st = io::open_safetensors(kGolden + "vae/diffusion_pytorch_model.safetensors");

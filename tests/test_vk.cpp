@@ -30,13 +30,13 @@ TEST(Vk, UnknownDeviceNameIsAClearError) {
 TEST(Vk, SelectsDeviceByIndexAndName) {
   auto devices = vk::Context::list_devices();
   vk::ContextOptions by_index;
-  by_index.device = "0";
-  by_index.cache_dir = "-";
+  by_index.device.assign(1, '0');  // (assign: GCC 12 misreports literal assignment here as -Wrestrict)
+  by_index.cache_dir.assign(1, '-');
   vk::Context a(by_index);
   EXPECT_EQ(a.info().index, 0u);
   vk::ContextOptions by_name;
-  by_name.device = devices[0].name.substr(0, 4);
-  by_name.cache_dir = "-";
+  by_name.device.assign(devices[0].name, 0, 4);
+  by_name.cache_dir.assign(1, '-');
   vk::Context b(by_name);
   EXPECT_NE(b.info().name.find(by_name.device), std::string::npos);
 }

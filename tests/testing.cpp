@@ -2,6 +2,7 @@
 
 #include <cmath>
 #include <cstdlib>
+#include <unistd.h>
 #include <memory>
 
 namespace diffcalib::testing {
@@ -65,6 +66,21 @@ void VulkanTest::TearDown() {
   auto messages = take_all_validation_messages();
   for (const auto& m : messages) ADD_FAILURE() << "validation: " << m;
 }
+
+void TempDirTest::SetUp() {
+  const auto* info = ::testing::UnitTest::GetInstance()->current_test_info();
+  std::string name = "diffcalib-";
+  name += std::to_string(::getpid());
+  name += '-';
+  name += info->test_suite_name();
+  name += '-';
+  name += info->name();
+  dir_ = std::filesystem::temp_directory_path() / name;
+  std::filesystem::remove_all(dir_);
+  std::filesystem::create_directories(dir_);
+}
+
+void TempDirTest::TearDown() { std::filesystem::remove_all(dir_); }
 
 HostTensor random_tensor(const Shape& s, std::mt19937& rng, float lo, float hi) {
   std::uniform_real_distribution<float> u(lo, hi);

@@ -4,6 +4,7 @@
 #pragma once
 #include <gtest/gtest.h>
 
+#include <filesystem>
 #include <map>
 #include <random>
 #include <string>
@@ -29,6 +30,14 @@ class VulkanTest : public ::testing::Test {
 };
 // Collects (and clears) validation messages of every runtime the tests made.
 std::vector<std::string> take_all_validation_messages();
+
+// A fresh folder per test (named after it), removed afterwards.
+class TempDirTest : public ::testing::Test {
+ protected:
+  void SetUp() override;
+  void TearDown() override;
+  std::filesystem::path dir_;
+};
 
 HostTensor random_tensor(const Shape& s, std::mt19937& rng, float lo = -1.0f, float hi = 1.0f);
 HostTensor rounded_to_half(const HostTensor& t);

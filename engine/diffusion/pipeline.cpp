@@ -20,12 +20,6 @@ double ms_since(std::chrono::steady_clock::time_point t0) {
   return std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count();
 }
 
-// Rows [first, first + count) of the leading dimension of a [N, ...] tensor.
-std::vector<float> rows(const HostTensor& t, int64_t first, int64_t count) {
-  const int64_t per = t.numel() / t.shape[0];
-  return {t.data.begin() + first * per, t.data.begin() + (first + count) * per};
-}
-
 void check_finite(const std::vector<float>& v, const char* stage) {
   for (float x : v)
     check(std::isfinite(x), "the network produced non-finite values in the ", stage,
@@ -270,7 +264,8 @@ RunResult Pipeline::run(const HostTensor& image, const RunOptions& o) {
   std::vector<std::vector<float>> member_depth;
   for (int64_t e = 0; e < E; ++e) {
     for (int which = 0; which < 2; ++which) {
-      std::vector<float> z = rows(HostTensor({E, L, h, w}, which == 0 ? incident : depth), e, 1);
+      const std::vector<float>& lat = which == 0 ? incident : depth;
+      std::vector<float> z(lat.begin() + e * plane, lat.begin() + (e + 1) * plane);  // member e only
       for (float& v : z) v /= scale;
       dec.set_input("latent", z);
       dec.run();
