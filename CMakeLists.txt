@@ -27,6 +27,7 @@ find_program(GLSLANG_VALIDATOR glslangValidator REQUIRED)
 # Debian 12's OpenImageIO CMake package references files it does not ship; pkg-config works.
 find_package(PkgConfig REQUIRED)
 pkg_check_modules(OIIO REQUIRED IMPORTED_TARGET OpenImageIO)
+pkg_check_modules(HDF5 REQUIRED IMPORTED_TARGET hdf5)
 find_package(Eigen3 REQUIRED NO_MODULE)
 
 include(cmake/shaders.cmake)
@@ -37,16 +38,22 @@ file(GLOB ENGINE_SOURCES CONFIGURE_DEPENDS
   engine/io/*.cpp engine/models/*.cpp engine/diffusion/*.cpp calib/*.cpp)
 add_library(diffcalib_engine STATIC ${ENGINE_SOURCES})
 target_include_directories(diffcalib_engine PUBLIC ${CMAKE_CURRENT_SOURCE_DIR})
-target_link_libraries(diffcalib_engine PUBLIC Vulkan::Vulkan Threads::Threads PRIVATE diffcalib_shaders PkgConfig::OIIO Eigen3::Eigen)
+target_link_libraries(diffcalib_engine PUBLIC Vulkan::Vulkan Threads::Threads PRIVATE diffcalib_shaders PkgConfig::OIIO PkgConfig::HDF5 Eigen3::Eigen)
 
 find_package(BLAS)
-add_executable(diffcalib apps/diffcalib.cpp apps/bench.cpp apps/info.cpp apps/calibrate.cpp)
+add_executable(diffcalib apps/diffcalib.cpp apps/bench.cpp apps/info.cpp apps/calibrate.cpp apps/eval.cpp)
 target_link_libraries(diffcalib PRIVATE diffcalib_engine Eigen3::Eigen)
 if(BLAS_FOUND)
   target_link_libraries(diffcalib PRIVATE ${BLAS_LIBRARIES})
   target_compile_definitions(diffcalib PRIVATE DIFFCALIB_HAVE_BLAS=1)
 endif()
 install(TARGETS diffcalib RUNTIME DESTINATION bin)
+
+# Procedural scenes with exact cameras (training and evaluation data).
+add_library(diffcalib_synth STATIC synth/scene.cpp)
+target_include_directories(diffcalib_synth PUBLIC ${CMAKE_CURRENT_SOURCE_DIR})
+add_executable(diffcalib-synth synth/main.cpp)
+target_link_libraries(diffcalib-synth PRIVATE diffcalib_synth diffcalib_engine)
 
 if(DIFFCALIB_BUILD_TESTS)
   enable_testing()

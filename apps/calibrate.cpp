@@ -21,6 +21,18 @@ namespace diffcalib::app {
 
 namespace fs = std::filesystem;
 
+// The shipped model: DIFFCALIB_MODEL, else models/diffcalib-default beside the build
+// tree or the install prefix of the executable.
+std::string default_model() {
+  if (const char* env = std::getenv("DIFFCALIB_MODEL")) return env;
+  std::error_code ec;
+  fs::path exe = fs::read_symlink("/proc/self/exe", ec);
+  for (const fs::path& p : {exe.parent_path().parent_path() / "models" / "diffcalib-default",  // build tree
+                            exe.parent_path().parent_path() / "share" / "diffcalib" / "models" / "diffcalib-default"})
+    if (fs::exists(p / "unet" / "config.json")) return p.string();
+  fail("no --model given and no default model found (set DIFFCALIB_MODEL or pass --model DIR)");
+}
+
 namespace {
 
 struct CalibrateOptions {
@@ -32,16 +44,6 @@ struct CalibrateOptions {
   double max_device_memory_gib = 0;
   bool json = false, quiet = false, reference_quirks = false, shared = false;
 };
-
-std::string default_model() {
-  if (const char* env = std::getenv("DIFFCALIB_MODEL")) return env;
-  std::error_code ec;
-  fs::path exe = fs::read_symlink("/proc/self/exe", ec);
-  for (const fs::path& p : {exe.parent_path().parent_path() / "models" / "diffcalib-default",  // build tree
-                            exe.parent_path().parent_path() / "share" / "diffcalib" / "models" / "diffcalib-default"})
-    if (fs::exists(p / "unet" / "config.json")) return p.string();
-  fail("no --model given and no default model found (set DIFFCALIB_MODEL or pass --model DIR)");
-}
 
 calib::SolverOptions solver_options(bool quirks, double aspect) {
   calib::SolverOptions o;

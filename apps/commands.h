@@ -1,9 +1,13 @@
 // One function per subcommand; each registers its options and its callback.
 #pragma once
 #include <CLI/CLI.hpp>
+#include <string>
 
 namespace diffcalib::app {
 void add_info_command(CLI::App& app);
 void add_bench_command(CLI::App& app);
 void add_calibrate_command(CLI::App& app);  // calibrate and solve
+void add_eval_command(CLI::App& app);
+// The model `calibrate` and `eval` use without --model (throws when there is none).
+std::string default_model();
 }  // namespace diffcalib::app

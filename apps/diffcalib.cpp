@@ -11,6 +11,7 @@ int main(int argc, char** argv) {
   app.require_subcommand(1);
   app.set_version_flag("--version", "diffcalib 0.1.0");
   diffcalib::app::add_calibrate_command(app);
+  diffcalib::app::add_eval_command(app);
   diffcalib::app::add_info_command(app);
   diffcalib::app::add_bench_command(app);
   try {

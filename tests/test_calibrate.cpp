@@ -31,24 +31,7 @@ namespace {
 const std::string kSrc = DIFFCALIB_SOURCE_DIR;
 const std::string kGolden = kSrc + "/tests/golden/";
 
-struct CliRun {
-  int code;
-  std::string out, err;
-};
-
-CliRun run_cli(const std::string& args) {
-  const fs::path err = fs::temp_directory_path() / ("diffcalib-cli-" + std::to_string(::getpid()) + ".err");
-  std::string cmd = std::string(DIFFCALIB_BINARY) + " " + args + " 2>" + err.string();
-  FILE* p = popen(cmd.c_str(), "r");
-  std::string out;
-  std::array<char, 4096> buf;
-  while (size_t n = fread(buf.data(), 1, buf.size(), p)) out.append(buf.data(), n);
-  int status = pclose(p);
-  std::ifstream f(err);
-  std::string e((std::istreambuf_iterator<char>(f)), {});
-  fs::remove(err);
-  return {WEXITSTATUS(status), out, e};
-}
+CliRun run_cli(const std::string& args) { return run_command(std::string(DIFFCALIB_BINARY) + " " + args); }
 
 class CalibrateCli : public TempDirTest {
  protected:

@@ -1,6 +1,11 @@
 #include "tests/testing.h"
 
+#include <array>
 #include <cmath>
+#include <cstdio>
+#include <filesystem>
+#include <fstream>
+#include <sys/wait.h>
 #include <cstdlib>
 #include <unistd.h>
 #include <memory>
@@ -121,6 +126,21 @@ std::map<std::string, HostTensor> run(Runtime& rt, const Graph& g, const std::ma
   std::map<std::string, HostTensor> out;
   for (const auto& name : outputs) out[name] = ex.read(name);
   return out;
+}
+
+CliRun run_command(const std::string& command_line) {
+  namespace fs = std::filesystem;
+  const fs::path err = fs::temp_directory_path() / ("diffcalib-cli-" + std::to_string(::getpid()) + ".err");
+  const std::string cmd = command_line + " 2>" + err.string();
+  FILE* p = popen(cmd.c_str(), "r");
+  std::string out;
+  std::array<char, 4096> buf;
+  while (size_t n = fread(buf.data(), 1, buf.size(), p)) out.append(buf.data(), n);
+  const int status = pclose(p);
+  std::ifstream f(err);
+  std::string e((std::istreambuf_iterator<char>(f)), {});
+  fs::remove(err);
+  return {WEXITSTATUS(status), out, e};
 }
 
 }  // namespace diffcalib::testing

@@ -32,6 +32,13 @@ class VulkanTest : public ::testing::Test {
 std::vector<std::string> take_all_validation_messages();
 
 // A fresh folder per test (named after it), removed afterwards.
+// Runs a shell command line, capturing stdout and stderr and the exit code.
+struct CliRun {
+  int code;
+  std::string out, err;
+};
+CliRun run_command(const std::string& command_line);
+
 class TempDirTest : public ::testing::Test {
  protected:
   void SetUp() override;

@@ -1,0 +1,355 @@
+#!/usr/bin/env python3
+"""Trains a small DiffCalib (AutoencoderKL + 12-in/8-out UNet2DConditionModel)
+on a diffcalib-synth dataset and writes a diffusers model folder the engine
+loads. The recipe follows the paper (see ../shared/seed) at small scale:
+
+  vae     AutoencoderKL trained on images, incident maps and depth replicated
+          to 3 channels (L1 reconstruction + a small KL term).
+  encode  freezes the VAE and caches latents of (image, incident, depth) for
+          several intrinsic augmentations of every sample: random enlarge up
+          to 2x and crop (DiffCalib / CtRL-Ctrl), then the square resize to the
+          processing size, with the incident map computed from the resulting K.
+  unet    v-prediction, DDPM 1000 steps with SD's scaled-linear betas,
+          multi-resolution (pyramid) noise, joint incident + depth loss, the
+          U-Net input = concat(image, incident, depth) latents ("pcd" order).
+  export  writes DIR/{vae,unet,scheduler}, empty_text_embed.safetensors and
+          diffcalib.json, fp16 weights.
+
+Every stage checkpoints to --work and resumes from its last checkpoint, so an
+interrupted run continues where it stopped:
+
+  python tools/train/train.py all --data DATA --work WORK --out models/diffcalib-default
+"""
+import argparse
+import json
+import math
+import os
+import shutil
+import sys
+import time
+
+import numpy as np
+import safetensors.torch  # noqa: F401  (must load before diffusers on Debian's torch 1.13)
+import torch
+import torch.nn.functional as F
+from PIL import Image
+
+from diffusers import AutoencoderKL, DDIMScheduler, UNet2DConditionModel
+
+PROCESSING_RES = 128
+VAE_CONFIG = dict(in_channels=3, out_channels=3, down_block_types=["DownEncoderBlock2D"] * 4,
+                  up_block_types=["UpDecoderBlock2D"] * 4, block_out_channels=[16, 32, 64, 128],
+                  layers_per_block=1, latent_channels=4, norm_num_groups=16, sample_size=PROCESSING_RES,
+                  scaling_factor=0.18215)
+UNET_CONFIG = dict(sample_size=PROCESSING_RES // 8, in_channels=12, out_channels=8,
+                   down_block_types=["CrossAttnDownBlock2D", "CrossAttnDownBlock2D", "DownBlock2D"],
+                   up_block_types=["UpBlock2D", "CrossAttnUpBlock2D", "CrossAttnUpBlock2D"],
+                   block_out_channels=[64, 128, 192], layers_per_block=1, attention_head_dim=[2, 4, 6],
+                   cross_attention_dim=64, use_linear_projection=True, norm_num_groups=32,
+                   flip_sin_to_cos=True, freq_shift=0, upcast_attention=True)
+SCHEDULER_CONFIG = dict(_class_name="DDIMScheduler", num_train_timesteps=1000, beta_start=0.00085, beta_end=0.012,
+                        beta_schedule="scaled_linear", prediction_type="v_prediction", set_alpha_to_one=False,
+                        steps_offset=1, timestep_spacing="leading", clip_sample=False)
+LATENT_SCALE = 0.18215
+
+
+def log(*args):
+    print(time.strftime("%H:%M:%S"), *args, flush=True)
+
+
+# ---------------------------------------------------------------- data
+
+class Dataset:
+    """A diffcalib-synth folder: NNNNNN.png, NNNNNN.depth.npy, cameras.json."""
+
+    def __init__(self, folder):
+        with open(os.path.join(folder, "cameras.json")) as f:
+            cameras = json.load(f)
+        self.folder = folder
+        self.names = sorted(cameras)
+        self.cameras = [cameras[n] for n in self.names]
+
+    def __len__(self):
+        return len(self.names)
+
+    def load(self, i):
+        image = np.asarray(Image.open(os.path.join(self.folder, self.names[i])).convert("RGB"), dtype=np.float32) / 255.0
+        depth = np.load(os.path.join(self.folder, self.cameras[i]["depth"])).astype(np.float32)
+        return image, depth, self.cameras[i]
+
+
+def incident_map(fx, fy, cx, cy, width, height):
+    """normalize(K^-1 [u, v, 1]) at pixel centres, [3, H, W]."""
+    u = (torch.arange(width, dtype=torch.float64) + 0.5 - cx) / fx
+    v = (torch.arange(height, dtype=torch.float64) + 0.5 - cy) / fy
+    x = u[None, :].expand(height, width)
+    y = v[:, None].expand(height, width)
+    ray = torch.stack([x, y, torch.ones_like(x)])
+    return (ray / ray.norm(dim=0, keepdim=True)).float()
+
+
+def normalise_depth(depth):
+    """Affine-invariant depth in [-1, 1] from the 2nd and 98th percentiles, as Marigold trains."""
+    lo, hi = torch.quantile(depth.flatten(), torch.tensor([0.02, 0.98], dtype=depth.dtype))
+    return ((depth - lo) / (hi - lo).clamp_min(1e-6) * 2 - 1).clamp(-1, 1)
+
+
+def augment(image, depth, cam, rng, enlarge_probability, res=PROCESSING_RES):
+    """Intrinsic augmentation then the square resize to res x res.
+
+    Enlarge by s in [1, 2] and crop back to the original size, the crop placed
+    so the principal point stays within 8% of the centre (the generator's own
+    range); then resample to res x res as the engine does. Returns image in
+    [-1, 1] [3, res, res], incident [3, res, res], depth [3, res, res] and K."""
+    h, w = depth.shape
+    s = rng.uniform(1.0, 2.0) if rng.random() < enlarge_probability else 1.0
+    fx, fy, cx, cy = cam["fx"] * s, cam["fy"] * s, cam["cx"] * s, cam["cy"] * s
+    ox_lo, ox_hi = max(0.0, cx - 0.58 * w), min(w * s - w, cx - 0.42 * w)
+    oy_lo, oy_hi = max(0.0, cy - 0.58 * h), min(h * s - h, cy - 0.42 * h)
+    ox = rng.uniform(ox_lo, ox_hi) if ox_hi > ox_lo else 0.0
+    oy = rng.uniform(oy_lo, oy_hi) if oy_hi > oy_lo else 0.0
+    cx, cy = cx - ox, cy - oy
+    # target pixel centre (i + 0.5) * w / res in the crop -> (x + ox) / s in the original
+    xs = ((torch.arange(res, dtype=torch.float32) + 0.5) * w / res + ox) / s
+    ys = ((torch.arange(res, dtype=torch.float32) + 0.5) * h / res + oy) / s
+    grid = torch.stack(torch.meshgrid(2 * xs / w - 1, 2 * ys / h - 1, indexing="xy"), dim=-1)[None]
+    img = torch.from_numpy(image).permute(2, 0, 1)[None]
+    img = F.grid_sample(img, grid, mode="bicubic", padding_mode="border", align_corners=False)[0].clamp(0, 1)
+    dep = F.grid_sample(torch.from_numpy(depth)[None, None], grid, mode="nearest", padding_mode="border",
+                        align_corners=False)[0, 0]
+    sx, sy = res / w, res / h
+    K = (fx * sx, fy * sy, cx * sx, cy * sy)
+    inc = incident_map(*K, res, res)
+    return img * 2 - 1, inc, normalise_depth(dep)[None].expand(3, res, res), K
+
+
+# ---------------------------------------------------------------- stages
+
+def save_checkpoint(path, state):
+    tmp = path + ".tmp"
+    torch.save(state, tmp)
+    os.replace(tmp, path)
+
+
+def train_vae(args):
+    data = Dataset(args.data)
+    ckpt = os.path.join(args.work, "vae.ckpt")
+    vae = AutoencoderKL(**VAE_CONFIG)
+    opt = torch.optim.AdamW(vae.parameters(), lr=args.vae_lr, weight_decay=0.0)
+    step = 0
+    if os.path.exists(ckpt):
+        state = torch.load(ckpt)
+        vae.load_state_dict(state["model"])
+        opt.load_state_dict(state["opt"])
+        step = state["step"]
+        log(f"vae: resumed at step {step}")
+    rng = np.random.default_rng(1000 + step)
+    gen = torch.Generator().manual_seed(1000 + step)
+    crop = args.vae_crop
+    start = time.time()
+    while step < args.vae_steps:
+        batch = []
+        for _ in range(args.vae_batch):
+            image, depth, cam = data.load(int(rng.integers(len(data))))
+            img, inc, dep, _ = augment(image, depth, cam, rng, 0.5)
+            x0, y0 = rng.integers(0, PROCESSING_RES - crop + 1, size=2)
+            # the three modalities share the autoencoder; incident and depth are what it must decode well
+            which = rng.choice(3, p=[0.3, 0.4, 0.3])
+            x = (img, inc, dep)[which]
+            batch.append(x[:, y0:y0 + crop, x0:x0 + crop])
+        x = torch.stack(batch)
+        posterior = vae.encode(x).latent_dist
+        z = posterior.sample(generator=gen)
+        rec = vae.decode(z).sample
+        loss = (rec - x).abs().mean() + 1e-6 * posterior.kl().mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        step += 1
+        if step % 25 == 0:
+            log(f"vae step {step}/{args.vae_steps} loss {loss.item():.4f} ({(time.time() - start) / 25:.2f} s/step)")
+            start = time.time()
+        if step % 200 == 0 or step == args.vae_steps:
+            save_checkpoint(ckpt, {"model": vae.state_dict(), "opt": opt.state_dict(), "step": step})
+    return vae
+
+
+def load_vae(args):
+    vae = AutoencoderKL(**VAE_CONFIG)
+    vae.load_state_dict(torch.load(os.path.join(args.work, "vae.ckpt"))["model"])
+    return vae.eval()
+
+
+def encode_latents(args):
+    """Caches [N, 3, 4, h, w] fp16 latents (image, incident, depth), scaled by 0.18215."""
+    path = os.path.join(args.work, "latents.pt")
+    if os.path.exists(path):
+        return torch.load(path)
+    data = Dataset(args.data)
+    vae = load_vae(args)
+    rng = np.random.default_rng(7)
+    chunks, parts = [], os.path.join(args.work, "latents-part")
+    os.makedirs(parts, exist_ok=True)
+    chunk = 256
+    total = len(data) * args.augmentations
+    start = time.time()
+    for c0 in range(0, total, chunk):
+        part = os.path.join(parts, f"{c0:08d}.pt")
+        if os.path.exists(part):
+            chunks.append(torch.load(part))
+            continue
+        items = []
+        for k in range(c0, min(total, c0 + chunk)):
+            image, depth, cam = data.load(k % len(data))
+            rng_k = np.random.default_rng([7, k])
+            img, inc, dep, _ = augment(image, depth, cam, rng_k, 0.0 if k < len(data) else 1.0)
+            items.append(torch.stack([img, inc, dep]))
+        x = torch.stack(items)  # [B, 3, 3, H, W]
+        with torch.no_grad():
+            z = vae.encode(x.flatten(0, 1)).latent_dist.mean * LATENT_SCALE
+        z = z.unflatten(0, (x.shape[0], 3)).half()
+        save_checkpoint(part, z)
+        chunks.append(z)
+        log(f"encode {min(total, c0 + chunk)}/{total} ({time.time() - start:.0f} s)")
+    latents = torch.cat(chunks)
+    save_checkpoint(path, latents)
+    return latents
+
+
+def pyramid_noise(shape, gen, strength):
+    """Multi-resolution noise (Whitaker 2023) as Marigold trains with it, unit
+    variance; `strength` [B] is annealed with the timestep by the caller."""
+    b, c, h, w = shape
+    noise = torch.randn(shape, generator=gen)
+    strength = strength.view(b, 1, 1, 1)
+    scale = torch.ones_like(strength)
+    size_h, size_w = h, w
+    while min(size_h, size_w) > 1:
+        size_h, size_w = max(1, size_h // 2), max(1, size_w // 2)
+        scale *= strength
+        coarse = torch.randn((b, c, size_h, size_w), generator=gen)
+        noise = noise + F.interpolate(coarse, size=(h, w), mode="bilinear", align_corners=False) * scale
+    return noise / noise.flatten(1).std(dim=1).view(b, 1, 1, 1)
+
+
+def train_unet(args):
+    latents = encode_latents(args)
+    n = latents.shape[0]
+    ckpt = os.path.join(args.work, "unet.ckpt")
+    unet = UNet2DConditionModel(**UNET_CONFIG)
+    # the "empty text" conditioning: no text encoder runs, so it is learnt with the U-Net
+    embed = torch.nn.Parameter(torch.randn(1, 2, UNET_CONFIG["cross_attention_dim"], generator=torch.Generator().manual_seed(3)))
+    params = list(unet.parameters()) + [embed]
+    opt = torch.optim.AdamW(params, lr=args.unet_lr, weight_decay=1e-2)
+    ema = [p.detach().clone() for p in params]
+    step = 0
+    if os.path.exists(ckpt):
+        state = torch.load(ckpt)
+        unet.load_state_dict(state["model"])
+        embed.data.copy_(state["embed"])
+        opt.load_state_dict(state["opt"])
+        ema = state["ema"]
+        step = state["step"]
+        log(f"unet: resumed at step {step}")
+    sched = DDIMScheduler(**{k: v for k, v in SCHEDULER_CONFIG.items() if not k.startswith("_")})
+    alphas = sched.alphas_cumprod.float()
+    gen = torch.Generator().manual_seed(2000 + step)
+    start = time.time()
+    while step < args.unet_steps:
+        lr = args.unet_lr * min(1.0, (step + 1) / 200) * (0.5 * (1 + math.cos(math.pi * step / args.unet_steps)) * 0.9 + 0.1)
+        for g in opt.param_groups:
+            g["lr"] = lr
+        idx = torch.randint(0, n, (args.unet_batch,), generator=gen)
+        z = latents[idx].float()  # [B, 3, 4, h, w]
+        z_img, z_target = z[:, 0], z[:, 1:].flatten(1, 2)  # target: incident then depth, 8 channels
+        b = z.shape[0]
+        t = torch.randint(0, 1000, (b,), generator=gen)
+        # annealed multi-resolution noise, per latent
+        strength = args.mr_strength * t.float() / 1000
+        noise = torch.cat([pyramid_noise(z_target[:, :4].shape, gen, strength),
+                           pyramid_noise(z_target[:, 4:].shape, gen, strength)], dim=1)
+        a = alphas[t].view(b, 1, 1, 1)
+        noisy = a.sqrt() * z_target + (1 - a).sqrt() * noise
+        v_target = a.sqrt() * noise - (1 - a).sqrt() * z_target
+        pred = unet(torch.cat([z_img, noisy], dim=1), t, embed.expand(b, -1, -1)).sample
+        loss = F.mse_loss(pred, v_target)
+        opt.zero_grad()
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(params, 1.0)
+        opt.step()
+        with torch.no_grad():
+            decay = min(args.ema, (1 + step) / (10 + step))
+            for e, p in zip(ema, params):
+                e.mul_(decay).add_(p.detach(), alpha=1 - decay)
+        step += 1
+        if step % 25 == 0:
+            log(f"unet step {step}/{args.unet_steps} loss {loss.item():.4f} lr {lr:.2e} ({(time.time() - start) / 25:.2f} s/step)")
+            start = time.time()
+        if step % 100 == 0 or step == args.unet_steps:
+            save_checkpoint(ckpt, {"model": unet.state_dict(), "embed": embed.detach(), "opt": opt.state_dict(),
+                                   "ema": ema, "step": step})
+
+
+def export(args):
+    out = args.out
+    unet = UNet2DConditionModel(**UNET_CONFIG)
+    state = torch.load(os.path.join(args.work, "unet.ckpt"))
+    params = list(unet.parameters())
+    unet.load_state_dict(state["model"])
+    # EMA weights: ema[i] follows parameters() order, the embedding last
+    with torch.no_grad():
+        for p, e in zip(params, state["ema"][:len(params)]):
+            p.copy_(e)
+    embed = state["ema"][len(params)].detach()
+    vae = load_vae(args)
+    tmp = out + ".tmp"
+    shutil.rmtree(tmp, ignore_errors=True)
+    vae.half().save_pretrained(os.path.join(tmp, "vae"), safe_serialization=True)
+    unet.half().save_pretrained(os.path.join(tmp, "unet"), safe_serialization=True)
+    os.makedirs(os.path.join(tmp, "scheduler"))
+    with open(os.path.join(tmp, "scheduler", "scheduler_config.json"), "w") as f:
+        json.dump(SCHEDULER_CONFIG, f, indent=2)
+    safetensors.torch.save_file({"empty_text_embed": embed.half().contiguous()}, os.path.join(tmp, "empty_text_embed.safetensors"))
+    with open(os.path.join(tmp, "diffcalib.json"), "w") as f:
+        json.dump({"unet_input_order": ["rgb", "incident", "depth"], "depth_latent_init": "noise",
+                   "unet_output_order": ["incident", "depth"], "processing_res": PROCESSING_RES,
+                   "trained_steps": state["step"]}, f, indent=2)
+    if os.path.exists(out):
+        shutil.rmtree(out)
+    os.replace(tmp, out)
+    log(f"exported {out}")
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("stage", choices=["vae", "encode", "unet", "export", "all"])
+    p.add_argument("--data", required=True, help="diffcalib-synth training folder")
+    p.add_argument("--work", required=True, help="checkpoints and cached latents")
+    p.add_argument("--out", default="models/diffcalib-default")
+    p.add_argument("--threads", type=int, default=os.cpu_count())
+    p.add_argument("--vae-steps", type=int, default=1500)
+    p.add_argument("--vae-batch", type=int, default=8)
+    p.add_argument("--vae-crop", type=int, default=64)
+    p.add_argument("--vae-lr", type=float, default=3e-4)
+    p.add_argument("--augmentations", type=int, default=2, help="augmented variants cached per sample")
+    p.add_argument("--unet-steps", type=int, default=4000)
+    p.add_argument("--unet-batch", type=int, default=32)
+    p.add_argument("--unet-lr", type=float, default=3e-4)
+    p.add_argument("--mr-strength", type=float, default=0.9)
+    p.add_argument("--ema", type=float, default=0.999)
+    args = p.parse_args()
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(0)
+    os.makedirs(args.work, exist_ok=True)
+    if args.stage in ("vae", "all"):
+        train_vae(args)
+    if args.stage in ("encode", "all"):
+        encode_latents(args)
+    if args.stage in ("unet", "all"):
+        train_unet(args)
+    if args.stage in ("export", "all"):
+        export(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
