@@ -54,6 +54,9 @@ add_library(diffcalib_synth STATIC synth/scene.cpp)
 target_include_directories(diffcalib_synth PUBLIC ${CMAKE_CURRENT_SOURCE_DIR})
 add_executable(diffcalib-synth synth/main.cpp)
 target_link_libraries(diffcalib-synth PRIVATE diffcalib_synth diffcalib_engine)
+install(TARGETS diffcalib-synth RUNTIME DESTINATION bin)
+# The shipped model, where `diffcalib calibrate` finds it without --model.
+install(DIRECTORY models/diffcalib-default DESTINATION share/diffcalib/models OPTIONAL)
 
 if(DIFFCALIB_BUILD_TESTS)
   enable_testing()

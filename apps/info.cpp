@@ -6,6 +6,7 @@
 
 #include "apps/commands.h"
 #include "apps/options.h"
+#include "engine/diffusion/memory_plan.h"
 #include "engine/error.h"
 #include "engine/graph/planner.h"
 #include "engine/io/config.h"
@@ -33,6 +34,7 @@ struct InfoOptions {
   std::string processing_res;
   int batch = 10;
   std::string precision = "fp16";
+  double max_device_memory_gib = 0;
 };
 
 std::string mib(uint64_t b) { return std::to_string((b + (1 << 19)) >> 20) + " MiB"; }
@@ -67,27 +69,6 @@ void print_devices(const InfoOptions& o) {
               l.r16f_texel_read ? "yes" : "no", l.r16f_texel_write ? "yes" : "no", l.timestamps ? "yes" : "no");
   std::printf("  kernels: %s\n", ctx.cpu_kernels() ? "CPU-device variants (register blocks, no shared memory)"
                                                    : "GPU variants (shared-memory tiles)");
-}
-
-// Parameter and activation bytes of a graph built with shape-only weights.
-struct Measured {
-  uint64_t parameters = 0, parameter_bytes = 0, activation_bytes = 0, io_bytes = 0;
-};
-
-Measured measure(const Graph& g) {
-  Measured m;
-  MemoryPlan plan = plan_memory(g, uint64_t(1) << 62);
-  m.activation_bytes = plan.planned_bytes();
-  std::vector<bool> read(g.values().size(), false);
-  for (const Node& n : g.nodes())
-    for (int in : n.inputs) read[static_cast<size_t>(g.storage_of(in))] = true;
-  for (size_t i = 0; i < g.values().size(); ++i) {
-    const ValueInfo& v = g.values()[i];
-    uint64_t bytes = static_cast<uint64_t>(numel(v.shape)) * dtype_size(v.dtype);
-    if (v.kind == ValueKind::param && read[i]) m.parameter_bytes += bytes;
-    if (v.kind == ValueKind::input || v.output) m.io_bytes += bytes;
-  }
-  return m;
 }
 
 void print_model(const InfoOptions& o) {
@@ -147,13 +128,13 @@ void print_model(const InfoOptions& o) {
   Value y = models::build_unet(ug, uw, ucfg, ug.input("sample", {E, ucfg.in_channels, h, w}, dt), ug.input("t", {E}),
                                ug.input("context", {E, 2, ucfg.cross_attention_dim}, dt));
   ug.mark_output(y, "out");
-  Measured mu = measure(ug);
+  GraphMemory mu = graph_memory(ug);
   models::Weights vw(nullptr, dt, "vae");
   Graph eg(dt), dg(dt);
   eg.mark_output(models::build_vae_encoder(eg, vw, vcfg, eg.input("image", {1, vcfg.in_channels, H, W}, dt)), "mean");
   uint64_t encoder_parameters = vw.parameter_count();
   dg.mark_output(models::build_vae_decoder(dg, vw, vcfg, dg.input("latent", {1, vcfg.latent_channels, h, w}, dt)), "out");
-  Measured me = measure(eg), md = measure(dg);
+  GraphMemory me = graph_memory(eg), md = graph_memory(dg);
 
   std::printf("parameters: U-Net %s (checkpoint: %s)\n", with_commas(uw.parameter_count()).c_str(),
               checkpoint("unet").c_str());
@@ -163,7 +144,7 @@ void print_model(const InfoOptions& o) {
   std::printf("device memory, %s, %lldx%lld (latent %lldx%lld), ensemble batch %lld:\n", o.precision.c_str(),
               static_cast<long long>(W), static_cast<long long>(H), static_cast<long long>(w), static_cast<long long>(h),
               static_cast<long long>(E));
-  auto row = [](const char* what, const Measured& m) {
+  auto row = [](const char* what, const GraphMemory& m) {
     std::printf("  %-28s weights %9s  activations %9s  inputs/outputs %9s\n", what, mib(m.parameter_bytes).c_str(),
                 mib(m.activation_bytes).c_str(), mib(m.io_bytes).c_str());
   };
@@ -173,7 +154,13 @@ void print_model(const InfoOptions& o) {
   uint64_t weights = mu.parameter_bytes + me.parameter_bytes + md.parameter_bytes;
   uint64_t peak = weights + std::max({mu.activation_bytes + mu.io_bytes, me.activation_bytes + me.io_bytes,
                                       md.activation_bytes + md.io_bytes});
-  std::printf("  plan: all weights resident, one stage's activations at a time: about %s\n", mib(peak).c_str());
+  std::printf("  all three stages side by side: about %s\n", mib(peak).c_str());
+  if (o.max_device_memory_gib > 0) {
+    diffusion::PlanRequest req;
+    req.height = H, req.width = W, req.ensemble = E, req.budget = static_cast<uint64_t>(o.max_device_memory_gib * (1ull << 30));
+    const diffusion::RunPlan plan = diffusion::plan_run(ucfg, vcfg, dt, req);
+    std::printf("  plan within %.3g GiB: %s\n", o.max_device_memory_gib, plan.describe(E, h, w).c_str());
+  }
 }
 
 }  // namespace
@@ -186,6 +173,8 @@ void add_info_command(CLI::App& app) {
   cmd->add_option("--processing-res", o->processing_res, "N or WxH (default: the folder's diffcalib.json, else 768)");
   cmd->add_option("--batch", o->batch, "ensemble members per U-Net batch (default 10)");
   cmd->add_option("--precision", o->precision, "fp16 | fp32 (default fp16)");
+  cmd->add_option("--max-device-memory", o->max_device_memory_gib,
+                  "GiB: show how a run fits this budget (members per U-Net call, VAE decode tiles)");
   cmd->callback([o] {
     if (o->dir.empty())
       print_devices(*o);

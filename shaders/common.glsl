@@ -6,7 +6,15 @@
 #define OUTPUT(b, name) layout(set = 0, binding = b, OUT_FORMAT) uniform writeonly imageBuffer name
 
 #define LOAD(buf, i) texelFetch(buf, int(i)).x
+// fp16 outputs: a value past fp16's range becomes NaN, not the largest half (some
+// drivers, lavapipe among them, saturate on conversion), so an overflow reaches
+// the stage's output where the pipeline sees it and redoes the stage in fp32.
+#if OUT_HALF
+float fp16_checked(float v) { return abs(v) <= 65504.0 ? v : uintBitsToFloat(0x7fc00000u); }
+#define STORE(buf, i, v) imageStore(buf, int(i), vec4(fp16_checked(v)))
+#else
 #define STORE(buf, i, v) imageStore(buf, int(i), vec4(v))
+#endif
 
 // 1-D kernels use workgroups of WG1 invocations and loop over their items with a
 // grid stride, so a capped number of workgroups covers any size. Indices are built

@@ -248,3 +248,34 @@ TEST(ImageLoading, ExifOrientationIsApplied) {
   // displayed top-right is the stored top-left
   EXPECT_FLOAT_EQ(img.rgb.data[3], 0.0f);
 }
+
+// Three processes start on one empty pipeline-cache folder at once: each writes
+// its own temporary file and renames it over the cache, so all succeed with the
+// same result, no temporary file is left, and the cache that remains loads. A
+// corrupt cache file is ignored, not trusted.
+TEST_F(CalibrateCli, ProcessesShareOnePipelineCache) {
+  const fs::path cache = dir_ / "cache";
+  std::string script;
+  for (int i = 0; i < 3; ++i)
+    script += "DIFFCALIB_CACHE_DIR=" + cache.string() + " " + DIFFCALIB_BINARY + " " +
+              golden_args(kGolden, "best", dir_ / ("out" + std::to_string(i))) + " 2>" +
+              (dir_ / ("err" + std::to_string(i))).string() + " & ";
+  CliRun r = run_command("/bin/sh -c '" + script + "wait'");
+  ASSERT_EQ(r.code, 0);
+  for (int i = 0; i < 3; ++i) {
+    const fs::path out = dir_ / ("out" + std::to_string(i));
+    ASSERT_TRUE(fs::exists(out / "intrinsics.json")) << "process " << i;
+    EXPECT_EQ(io::read_npy((out / "incident.npy").string()).data, io::read_npy((dir_ / "out0" / "incident.npy").string()).data);
+  }
+  std::vector<fs::path> files;
+  for (const auto& e : fs::directory_iterator(cache)) files.push_back(e.path());
+  ASSERT_EQ(files.size(), 1u) << "one cache file, no temporaries left";
+  EXPECT_EQ(files[0].extension(), ".bin");
+  EXPECT_GE(fs::file_size(files[0]), 32u);  // at least the Vulkan pipeline-cache header
+
+  std::ofstream(files[0], std::ios::binary | std::ios::trunc) << "garbage, not a pipeline cache";
+  r = run_command("DIFFCALIB_CACHE_DIR=" + cache.string() + " " + DIFFCALIB_BINARY + " " +
+                  golden_args(kGolden, "best", dir_ / "after"));
+  ASSERT_EQ(r.code, 0) << r.err;
+  EXPECT_EQ(io::read_npy((dir_ / "after" / "incident.npy").string()).data, io::read_npy((dir_ / "out0" / "incident.npy").string()).data);
+}

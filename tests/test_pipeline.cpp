@@ -138,3 +138,88 @@ TEST_F(PipelineTest, BadNoiseAndSizesAreClearErrors) {
   EXPECT_THROW(p.run(HostTensor({3, 50, 64}), o), Error);  // not a multiple of 8
   EXPECT_THROW(diffusion::Pipeline(runtime(), kGolden + "no-such-folder", DType::f32), Error);
 }
+
+namespace {
+
+HostTensor random_latent(int64_t c, int64_t h, int64_t w, uint32_t seed) {
+  std::mt19937 rng(seed);
+  return random_tensor({c, h, w}, rng, -2.0f, 2.0f);
+}
+
+}  // namespace
+
+// The same inputs and seed on one device: bit-identical outputs, twice over.
+TEST_F(PipelineTest, SameSeedGivesBitIdenticalRuns) {
+  diffusion::Pipeline p(runtime(), kGolden, DType::f32);
+  diffusion::RunOptions o;
+  o.ensemble = 2;
+  o.steps = 2;
+  o.seed = 7;
+  const diffusion::RunResult a = p.run(pipeline_image(), o), b = p.run(pipeline_image(), o);
+  EXPECT_EQ(a.incident.data, b.incident.data);
+  EXPECT_EQ(a.depth.data, b.depth.data);
+  o.seed = 8;
+  EXPECT_NE(p.run(pipeline_image(), o).incident.data, a.incident.data);
+}
+
+// Under a budget too small for the whole decode, the plan tiles it; the blended
+// tiles stay close to the untiled decode. Tolerance: the decoder's group norms and
+// mid-block attention see one tile's statistics, so this is not bit-equal (the
+// random golden VAE is a harsh case; trained VAEs are smoother).
+TEST_F(PipelineTest, SmallMemoryBudgetTilesTheDecodeCloseToTheWhole) {
+  const int64_t h = 12, w = 16;
+  diffusion::Pipeline whole(runtime(), kGolden, DType::f32);
+  const diffusion::RunPlan unlimited = whole.plan(h * 8, w * 8, 4);
+  ASSERT_FALSE(unlimited.decode_tiled(h, w));
+  // a budget between one tile's needs and the whole decoder's
+  const uint64_t budget = diffusion::with_headroom(unlimited.decoder.total()) - 1;
+  auto small = budget_runtime(budget);
+  diffusion::Pipeline tiled(*small, kGolden, DType::f32);
+  const diffusion::RunPlan plan = tiled.plan(h * 8, w * 8, 4);
+  ASSERT_TRUE(plan.decode_tiled(h, w)) << plan.describe(4, h, w);
+  EXPECT_GT(plan.overlap, 0);
+  EXPECT_LT(plan.unet_batch, 5);
+
+  const HostTensor z = random_latent(4, h, w, 5);
+  const std::vector<float> a = whole.decode(z.data, h, w, unlimited), b = tiled.decode(z.data, h, w, plan);
+  ASSERT_EQ(a.size(), b.size());
+  double max_abs = 0, sum_abs = 0, range = 0;
+  for (size_t i = 0; i < a.size(); ++i) {
+    max_abs = std::max(max_abs, static_cast<double>(std::abs(a[i] - b[i])));
+    sum_abs += std::abs(a[i] - b[i]);
+    range = std::max(range, static_cast<double>(std::abs(a[i])));
+  }
+  const double mean_abs = sum_abs / static_cast<double>(a.size());
+  EXPECT_LT(mean_abs, 0.10 * range) << "mean |tiled - whole| " << mean_abs << ", max " << max_abs << ", range " << range;
+  // and a whole run under that budget works end to end (the U-Net chunked too)
+  diffusion::RunOptions o;
+  o.ensemble = 3;
+  o.steps = 2;
+  const diffusion::RunResult r = tiled.run(HostTensor({3, h * 8, w * 8}, 0.1f), o);
+  EXPECT_TRUE(r.plan.decode_tiled(h, w));
+  for (float v : r.incident.data) ASSERT_TRUE(std::isfinite(v));
+  // the smallest plan that still does not fit is an honest error
+  auto tiny = budget_runtime(64 << 10);
+  diffusion::Pipeline none(*tiny, kGolden, DType::f32);
+  EXPECT_THROW(none.plan(h * 8, w * 8, 4), Error);
+}
+
+// A latent far outside fp16's range overflows the fp16 decoder; the pipeline
+// redoes it in fp32 (once noted on stderr) and gives the fp32 decoder's bits.
+TEST_F(PipelineTest, Fp16VaeOverflowFallsBackToFp32) {
+  const int64_t h = 4, w = 6;
+  HostTensor z = random_latent(4, h, w, 9);
+  for (float& v : z.data) v *= 1e20f;  // far past 65504: fp16 activations overflow, fp32 ones do not
+  diffusion::Pipeline fp32(runtime(), kGolden, DType::f32), fp16(runtime(), kGolden, DType::f16);
+  const diffusion::RunPlan plan32 = fp32.plan(h * 8, w * 8, 1), plan16 = fp16.plan(h * 8, w * 8, 1);
+  const std::vector<float> want = fp32.decode(z.data, h, w, plan32);
+  bool fell_back = false;
+  const std::vector<float> got = fp16.decode(z.data, h, w, plan16, &fell_back);
+  EXPECT_TRUE(fell_back);
+  EXPECT_EQ(got, want);
+  for (float v : got) ASSERT_TRUE(std::isfinite(v));
+  // an ordinary latent after that: still fp32 (the fallback is sticky), still finite
+  fell_back = false;
+  const HostTensor normal = random_latent(4, h, w, 10);
+  EXPECT_EQ(fp16.decode(normal.data, h, w, plan16, &fell_back), fp32.decode(normal.data, h, w, plan32));
+}

@@ -28,6 +28,13 @@ Runtime& runtime() {
   return *rt;
 }
 
+std::unique_ptr<Runtime> budget_runtime(uint64_t max_device_memory) {
+  RuntimeOptions o;
+  o.context.validation = validation_wanted();
+  o.max_device_memory = max_device_memory;
+  return std::make_unique<Runtime>(o);
+}
+
 Runtime& gpu_kernel_runtime() {
   static std::unique_ptr<Runtime> rt = [] {
     RuntimeOptions o;

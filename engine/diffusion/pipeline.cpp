@@ -3,6 +3,7 @@
 #include <algorithm>
 #include <chrono>
 #include <cmath>
+#include <cstdio>
 #include <filesystem>
 
 #include "engine/diffusion/noise.h"
@@ -18,6 +19,10 @@ namespace {
 
 double ms_since(std::chrono::steady_clock::time_point t0) {
   return std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count();
+}
+
+bool all_finite(const std::vector<float>& v) {
+  return std::all_of(v.begin(), v.end(), [](float x) { return std::isfinite(x); });
 }
 
 void check_finite(const std::vector<float>& v, const char* stage) {
@@ -134,26 +139,36 @@ Pipeline::Pipeline(Runtime& rt, const std::string& folder, DType precision, cons
 
 Pipeline::~Pipeline() = default;
 
-Executor& Pipeline::encoder(int64_t H, int64_t W) {
-  auto& b = cache_[{'e', 1, H, W}];
+void Pipeline::make_room(const std::tuple<char, int64_t, int64_t, int64_t>& keep, uint64_t need) {
+  const uint64_t budget = rt_.allocator().budget();
+  if (budget == 0 || rt_.allocator().stats().in_use + with_headroom(need) <= budget) return;
+  for (auto it = cache_.begin(); it != cache_.end();) it = it->first == keep ? std::next(it) : cache_.erase(it);
+}
+
+Executor& Pipeline::encoder(int64_t H, int64_t W, DType dt) {
+  const auto key = std::make_tuple(dt == precision_ ? 'e' : 'E', int64_t{1}, H, W);
+  auto& b = cache_[key];
   if (!b.exec) {
-    models::Weights w(models::open_checkpoint(folder_ + "/vae"), precision_, "vae");
-    b.graph = std::make_unique<Graph>(precision_);
+    models::Weights w(models::open_checkpoint(folder_ + "/vae"), dt, "vae");
+    b.graph = std::make_unique<Graph>(dt);
     Value mean = models::build_vae_encoder(*b.graph, w, vae_cfg_, b.graph->input("image", {1, 3, H, W}, DType::f32));
     b.graph->mark_output(mean, "mean");
+    make_room(key, graph_memory(*b.graph).total());
     b.exec = std::make_unique<Executor>(rt_, *b.graph);
   }
   return *b.exec;
 }
 
-Executor& Pipeline::decoder(int64_t h, int64_t w) {
-  auto& b = cache_[{'d', 1, h, w}];
+Executor& Pipeline::decoder(int64_t h, int64_t w, DType dt) {
+  const auto key = std::make_tuple(dt == precision_ ? 'd' : 'D', int64_t{1}, h, w);
+  auto& b = cache_[key];
   if (!b.exec) {
-    models::Weights wt(models::open_checkpoint(folder_ + "/vae"), precision_, "vae");
-    b.graph = std::make_unique<Graph>(precision_);
+    models::Weights wt(models::open_checkpoint(folder_ + "/vae"), dt, "vae");
+    b.graph = std::make_unique<Graph>(dt);
     Value img = models::build_vae_decoder(*b.graph, wt, vae_cfg_,
                                           b.graph->input("latent", {1, vae_cfg_.latent_channels, h, w}, DType::f32));
     b.graph->mark_output(img, "image");
+    make_room(key, graph_memory(*b.graph).total());
     b.exec = std::make_unique<Executor>(rt_, *b.graph);
   }
   return *b.exec;
@@ -169,9 +184,90 @@ Executor& Pipeline::unet(int64_t batch, int64_t h, int64_t w) {
                                  g.input("t", {batch}),
                                  g.input("context", {batch, empty_embed_.shape[1], empty_embed_.shape[2]}, DType::f32));
     g.mark_output(y, "out");
+    make_room({'u', batch, h, w}, graph_memory(g).total());
     b.exec = std::make_unique<Executor>(rt_, g);
   }
   return *b.exec;
+}
+
+RunPlan Pipeline::plan(int64_t H, int64_t W, int64_t ensemble, int64_t max_batch) const {
+  PlanRequest r;
+  r.height = H, r.width = W, r.ensemble = ensemble, r.max_batch = max_batch;
+  r.context_tokens = empty_embed_.shape[1];
+  r.budget = rt_.allocator().budget();
+  return plan_run(unet_cfg_, vae_cfg_, precision_, r);
+}
+
+void Pipeline::note_fp16_overflow(const char* stage) {
+  if (!vae_fp32_)
+    std::fprintf(stderr, "diffcalib: the fp16 %s overflowed (non-finite values); running the VAE in fp32 from here on\n", stage);
+  vae_fp32_ = true;
+}
+
+std::vector<float> Pipeline::decode_window(const std::vector<float>& z, int64_t h, int64_t w, bool* fell_back) {
+  for (;;) {
+    const DType dt = vae_fp32_ ? DType::f32 : precision_;
+    Executor& dec = decoder(h, w, dt);
+    dec.set_input("latent", z);
+    dec.run();
+    std::vector<float> img = dec.read("image").data;
+    if (all_finite(img)) return img;
+    check_finite(dt == DType::f16 ? std::vector<float>{} : img, "VAE decoder");
+    note_fp16_overflow("VAE decoder");
+    if (fell_back) *fell_back = true;
+  }
+}
+
+std::vector<float> Pipeline::decode(const std::vector<float>& z, int64_t h, int64_t w, const RunPlan& plan, bool* fell_back) {
+  const int64_t L = vae_cfg_.latent_channels, f = vae_cfg_.downscale(), C = vae_cfg_.out_channels;
+  check(static_cast<int64_t>(z.size()) == L * h * w, "decode: the latent is not [", L, ", ", h, ", ", w, "]");
+  if (!plan.decode_tiled(h, w)) return decode_window(z, h, w, fell_back);
+  // Overlapping tiles, each weighted by a ramp across the part it shares with a
+  // neighbour, normalised by the summed weights.
+  const int64_t th = plan.tile_h, tw = plan.tile_w, ov = plan.overlap, H = h * f, W = w * f;
+  auto starts = [ov](int64_t size, int64_t tile) {
+    std::vector<int64_t> s;
+    for (int64_t p = 0;; p += tile - ov) {
+      if (p + tile >= size) {
+        s.push_back(size - tile);
+        break;
+      }
+      s.push_back(p);
+    }
+    return s;
+  };
+  std::vector<double> sum(static_cast<size_t>(C * H * W), 0.0), weight(static_cast<size_t>(H * W), 0.0);
+  std::vector<float> tile(static_cast<size_t>(L * th * tw));
+  auto ramp = [&](int64_t local, int64_t extent, bool before, bool after) {
+    const double r = static_cast<double>(ov * f);
+    double v = 1.0;
+    if (before) v = std::min(v, (local + 0.5) / r);
+    if (after) v = std::min(v, (extent - local - 0.5) / r);
+    return v;
+  };
+  for (int64_t y0 : starts(h, th))
+    for (int64_t x0 : starts(w, tw)) {
+      for (int64_t c = 0; c < L; ++c)
+        for (int64_t y = 0; y < th; ++y)
+          std::copy_n(z.begin() + (c * h + y0 + y) * w + x0, tw, tile.begin() + (c * th + y) * tw);
+      const std::vector<float> img = decode_window(tile, th, tw, fell_back);
+      const int64_t TH = th * f, TW = tw * f;
+      for (int64_t y = 0; y < TH; ++y) {
+        const double wy = ramp(y, TH, y0 > 0, y0 + th < h);
+        for (int64_t x = 0; x < TW; ++x) {
+          const double wgt = wy * ramp(x, TW, x0 > 0, x0 + tw < w);
+          const int64_t p = (y0 * f + y) * W + x0 * f + x;
+          weight[static_cast<size_t>(p)] += wgt;
+          for (int64_t c = 0; c < C; ++c)
+            sum[static_cast<size_t>(c * H * W + p)] += wgt * img[static_cast<size_t>((c * TH + y) * TW + x)];
+        }
+      }
+    }
+  std::vector<float> out(sum.size());
+  for (int64_t c = 0; c < C; ++c)
+    for (int64_t p = 0; p < H * W; ++p)
+      out[static_cast<size_t>(c * H * W + p)] = static_cast<float>(sum[static_cast<size_t>(c * H * W + p)] / weight[static_cast<size_t>(p)]);
+  return out;
 }
 
 RunResult Pipeline::run(const HostTensor& image, const RunOptions& o) {
@@ -185,12 +281,20 @@ RunResult Pipeline::run(const HostTensor& image, const RunOptions& o) {
   RunResult r;
 
   // 1-2. encode; the latent is the mean of the distribution, scaled
+  r.plan = plan(H, W, E, o.max_batch);
   auto t0 = std::chrono::steady_clock::now();
-  Executor& enc = encoder(H, W);
-  enc.set_input("image", image.data);
-  enc.run();
-  std::vector<float> rgb = enc.read("mean").data;
-  check_finite(rgb, "VAE encoder");
+  std::vector<float> rgb;
+  for (;;) {
+    const DType dt = vae_fp32_ ? DType::f32 : precision_;
+    Executor& enc = encoder(H, W, dt);
+    enc.set_input("image", image.data);
+    enc.run();
+    rgb = enc.read("mean").data;
+    if (all_finite(rgb)) break;
+    check_finite(dt == DType::f16 ? std::vector<float>{} : rgb, "VAE encoder");
+    note_fp16_overflow("VAE encoder");
+    r.vae_fp32_fallback = true;
+  }
   for (float& v : rgb) v *= scale;
   r.encode_ms = ms_since(t0);
 
@@ -216,7 +320,7 @@ RunResult Pipeline::run(const HostTensor& image, const RunOptions& o) {
 
   // 3-4. denoise, in chunks of members when asked (the same result either way)
   t0 = std::chrono::steady_clock::now();
-  const int64_t batch = o.max_batch > 0 ? std::min<int64_t>(o.max_batch, E) : E;
+  const int64_t batch = r.plan.unet_batch;
   for (int64_t e0 = 0; e0 < E; e0 += batch) {
     const int64_t nb = std::min(batch, E - e0);
     Executor& net = unet(nb, h, w);
@@ -256,7 +360,6 @@ RunResult Pipeline::run(const HostTensor& image, const RunOptions& o) {
 
   // 5-6. decode each member, clip, average
   t0 = std::chrono::steady_clock::now();
-  Executor& dec = decoder(h, w);
   const int64_t pix = H * W;
   r.incident = HostTensor({H, W, 3});
   r.depth = HostTensor({H, W});
@@ -267,10 +370,7 @@ RunResult Pipeline::run(const HostTensor& image, const RunOptions& o) {
       const std::vector<float>& lat = which == 0 ? incident : depth;
       std::vector<float> z(lat.begin() + e * plane, lat.begin() + (e + 1) * plane);  // member e only
       for (float& v : z) v /= scale;
-      dec.set_input("latent", z);
-      dec.run();
-      HostTensor img = dec.read("image");
-      check_finite(img.data, "VAE decoder");
+      HostTensor img({3, H, W}, decode(z, h, w, r.plan, &r.vae_fp32_fallback));
       for (float& v : img.data) v = std::clamp(v, -1.0f, 1.0f);
       auto& sum = which == 0 ? inc_sum : dep_sum;
       for (size_t i = 0; i < img.data.size(); ++i) sum[i] += img.data[i];

@@ -10,6 +10,7 @@
 #include <vector>
 
 #include "engine/diffusion/ddim.h"
+#include "engine/diffusion/memory_plan.h"
 #include "engine/graph/executor.h"
 #include "engine/models/unet.h"
 #include "engine/models/vae.h"
@@ -34,7 +35,7 @@ struct RunOptions {
   int ensemble = 10;
   uint64_t seed = 42;
   std::optional<HostTensor> noise;  // [E, noise_channels, h, w], replaces the generator
-  int max_batch = 0;                // members per U-Net batch; 0: all at once
+  int max_batch = 0;                // members per U-Net batch; 0: as many as fit the memory budget
 };
 
 struct RunResult {
@@ -47,6 +48,8 @@ struct RunResult {
   // min-max normalised. (Marigold aligns the members jointly; aligning each to
   // their mean is the closed-form version of the same idea.)
   HostTensor depth_aligned;
+  RunPlan plan;                  // how the run fitted the device-memory budget
+  bool vae_fp32_fallback = false;  // the fp16 VAE overflowed and a stage was redone in fp32
   double encode_ms = 0, denoise_ms = 0, decode_ms = 0;
   std::vector<double> step_ms;  // wall time of each U-Net call (whole batch), in order
 };
@@ -63,11 +66,21 @@ class Pipeline {
   const models::VaeConfig& vae_config() const { return vae_cfg_; }
   // Floating-point operations of one U-Net call at this batch and latent size (builds it if needed).
   double unet_flops(int64_t batch, int64_t h, int64_t w) { return unet(batch, h, w).flops(); }
+  // How a run at this processing size fits the device's memory budget.
+  RunPlan plan(int64_t H, int64_t W, int64_t ensemble, int64_t max_batch = 0) const;
+  // One latent [L, h, w] (already divided by the scaling factor) to an image [3, h*f, w*f], per plan.
+  std::vector<float> decode(const std::vector<float>& latent, int64_t h, int64_t w, const RunPlan& plan,
+                            bool* fell_back = nullptr);
 
  private:
-  Executor& encoder(int64_t H, int64_t W);
-  Executor& decoder(int64_t h, int64_t w);
+  // The VAE stages run in fp32 once the fp16 VAE has overflowed (vae_fp32_).
+  Executor& encoder(int64_t H, int64_t W, DType dt);
+  Executor& decoder(int64_t h, int64_t w, DType dt);
   Executor& unet(int64_t batch, int64_t h, int64_t w);
+  // Frees the other stages' executors when `need` more bytes would pass the budget.
+  void make_room(const std::tuple<char, int64_t, int64_t, int64_t>& keep, uint64_t need);
+  std::vector<float> decode_window(const std::vector<float>& latent, int64_t h, int64_t w, bool* fell_back);
+  void note_fp16_overflow(const char* stage);
 
   Runtime& rt_;
   std::string folder_;
@@ -83,6 +96,7 @@ class Pipeline {
     std::unique_ptr<Executor> exec;
   };
   std::map<std::tuple<char, int64_t, int64_t, int64_t>, Built> cache_;
+  bool vae_fp32_ = false;
 };
 
 // Members' depth maps ([0, 1], H*W each) aligned and reduced as RunResult::depth_aligned.

@@ -83,4 +83,19 @@ MemoryPlan plan_memory(const Graph& g, uint64_t arena_capacity, uint64_t alignme
   return plan;
 }
 
+GraphMemory graph_memory(const Graph& g) {
+  GraphMemory m;
+  m.activation_bytes = plan_memory(g, uint64_t(1) << 62).planned_bytes();
+  std::vector<bool> read(g.values().size(), false);
+  for (const Node& n : g.nodes())
+    for (int in : n.inputs) read[static_cast<size_t>(g.storage_of(in))] = true;
+  for (size_t i = 0; i < g.values().size(); ++i) {
+    const ValueInfo& v = g.values()[i];
+    const uint64_t bytes = static_cast<uint64_t>(numel(v.shape)) * dtype_size(v.dtype);
+    if (v.kind == ValueKind::param && read[i]) m.parameter_bytes += bytes;
+    if (v.kind == ValueKind::input || v.output) m.io_bytes += bytes;
+  }
+  return m;
+}
+
 }  // namespace diffcalib

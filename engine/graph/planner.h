@@ -25,4 +25,13 @@ struct MemoryPlan {
 // arena_capacity: the most bytes one arena may hold (the device's largest allocation).
 MemoryPlan plan_memory(const Graph& g, uint64_t arena_capacity, uint64_t alignment = 256);
 
+// The device bytes an Executor of `g` will hold: parameters that some node reads,
+// the planned activation arenas, and inputs and outputs. Works on graphs built
+// with shape-only parameters, so memory can be planned before weights load.
+struct GraphMemory {
+  uint64_t parameter_bytes = 0, activation_bytes = 0, io_bytes = 0;
+  uint64_t total() const { return parameter_bytes + activation_bytes + io_bytes; }
+};
+GraphMemory graph_memory(const Graph& g);
+
 }  // namespace diffcalib

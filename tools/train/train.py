@@ -154,7 +154,7 @@ def train_vae(args):
             img, inc, dep, _ = augment(image, depth, cam, rng, 0.5)
             x0, y0 = rng.integers(0, PROCESSING_RES - crop + 1, size=2)
             # the three modalities share the autoencoder; incident and depth are what it must decode well
-            which = rng.choice(3, p=[0.3, 0.4, 0.3])
+            which = rng.choice(3, p=[0.25, 0.5, 0.25])
             x = (img, inc, dep)[which]
             batch.append(x[:, y0:y0 + crop, x0:x0 + crop])
         x = torch.stack(batch)
@@ -191,7 +191,7 @@ def encode_latents(args):
     chunks, parts = [], os.path.join(args.work, "latents-part")
     os.makedirs(parts, exist_ok=True)
     chunk = 256
-    total = len(data) * args.augmentations
+    total = args.variants
     start = time.time()
     for c0 in range(0, total, chunk):
         part = os.path.join(parts, f"{c0:08d}.pt")
@@ -214,6 +214,38 @@ def encode_latents(args):
     latents = torch.cat(chunks)
     save_checkpoint(path, latents)
     return latents
+
+
+def fit_intrinsics(incident):
+    """Least-squares K from an incident map [3, H, W]: u = fx x/z + cx, v = fy y/z + cy."""
+    _, h, w = incident.shape
+    a = (incident[0] / incident[2]).flatten().double()
+    b = (incident[1] / incident[2]).flatten().double()
+    u = (torch.arange(w, dtype=torch.float64) + 0.5).repeat(h)
+    v = (torch.arange(h, dtype=torch.float64) + 0.5).repeat_interleave(w)
+    fx, cx = torch.linalg.lstsq(torch.stack([a, torch.ones_like(a)], 1), u[:, None]).solution.flatten().tolist()
+    fy, cy = torch.linalg.lstsq(torch.stack([b, torch.ones_like(b)], 1), v[:, None]).solution.flatten().tolist()
+    return fx, fy, cx, cy
+
+
+def check_vae(args):
+    """The accuracy bound the VAE sets: ground-truth incident maps encoded, decoded
+    and solved (least squares), e_f and e_b at the processing size."""
+    data = Dataset(args.data)
+    vae = load_vae(args)
+    rng = np.random.default_rng(99)
+    ef, eb, depth_err = [], [], []
+    for i in range(min(args.check_samples, len(data))):
+        image, depth, cam = data.load(i)
+        _, inc, dep, K = augment(image, depth, cam, rng, 0.0)
+        with torch.no_grad():
+            rec = vae.decode(vae.encode(torch.stack([inc, dep])).latent_dist.mean).sample.clamp(-1, 1)
+        fx, fy, cx, cy = fit_intrinsics(rec[0])
+        ef.append(max(abs(fx - K[0]) / K[0], abs(fy - K[1]) / K[1]))
+        eb.append(max(2 * abs(cx - K[2]) / PROCESSING_RES, 2 * abs(cy - K[3]) / PROCESSING_RES))
+        depth_err.append((rec[1].mean(0) - dep[0]).abs().mean().item())
+    log(f"vae round trip over {len(ef)} samples: e_f mean {np.mean(ef):.4f} median {np.median(ef):.4f}, "
+        f"e_b mean {np.mean(eb):.4f}, depth L1 (of [-1, 1]) {np.mean(depth_err):.4f}")
 
 
 def pyramid_noise(shape, gen, strength):
@@ -322,16 +354,19 @@ def export(args):
 
 def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("stage", choices=["vae", "encode", "unet", "export", "all"])
+    p.add_argument("stage", choices=["vae", "vaecheck", "encode", "unet", "export", "all"])
     p.add_argument("--data", required=True, help="diffcalib-synth training folder")
     p.add_argument("--work", required=True, help="checkpoints and cached latents")
     p.add_argument("--out", default="models/diffcalib-default")
     p.add_argument("--threads", type=int, default=os.cpu_count())
+    p.add_argument("--check-samples", type=int, default=100)
     p.add_argument("--vae-steps", type=int, default=1500)
     p.add_argument("--vae-batch", type=int, default=8)
-    p.add_argument("--vae-crop", type=int, default=64)
+    p.add_argument("--vae-crop", type=int, default=PROCESSING_RES,
+                   help="training crop; smaller crops train faster but decode whole maps worse (group norm statistics)")
     p.add_argument("--vae-lr", type=float, default=3e-4)
-    p.add_argument("--augmentations", type=int, default=2, help="augmented variants cached per sample")
+    p.add_argument("--variants", type=int, default=16000,
+                   help="latents cached: every sample once as rendered, the rest augmented")
     p.add_argument("--unet-steps", type=int, default=4000)
     p.add_argument("--unet-batch", type=int, default=32)
     p.add_argument("--unet-lr", type=float, default=3e-4)
@@ -343,6 +378,8 @@ def main():
     os.makedirs(args.work, exist_ok=True)
     if args.stage in ("vae", "all"):
         train_vae(args)
+    if args.stage == "vaecheck":
+        check_vae(args)
     if args.stage in ("encode", "all"):
         encode_latents(args)
     if args.stage in ("unet", "all"):

@@ -1,0 +1,47 @@
+// How one DiffCalib run fits a device-memory budget. Each stage (VAE encode, the
+// U-Net over a batch of members, VAE decode of one member) runs on its own
+// executor; when two do not fit side by side the pipeline frees the others first.
+// A stage that does not fit alone is shrunk: the U-Net runs the ensemble in
+// smaller batches (same result), the VAE decodes in overlapping tiles blended
+// together (close to, not bit-equal with, the untiled result: the decoder's group
+// norms and attention see one tile). Only when the smallest plan does not fit is
+// it an error.
+#pragma once
+#include <cstdint>
+#include <string>
+
+#include "engine/graph/planner.h"
+#include "engine/graph/tensor.h"
+#include "engine/models/unet.h"
+#include "engine/models/vae.h"
+
+namespace diffcalib::diffusion {
+
+struct RunPlan {
+  int64_t unet_batch = 0;            // members per U-Net call
+  int64_t tile_h = 0, tile_w = 0;    // decoder tile in latent pixels (the whole latent when untiled)
+  int64_t overlap = 0;               // latent pixels neighbouring tiles share
+  GraphMemory unet, encoder, decoder;  // one executor of each at the planned sizes
+  uint64_t budget = 0;               // 0: unlimited
+  bool decode_tiled(int64_t h, int64_t w) const { return tile_h < h || tile_w < w; }
+  // The most any stage needs, and all three side by side.
+  uint64_t largest_stage() const;
+  uint64_t all_stages() const { return unet.total() + encoder.total() + decoder.total(); }
+  std::string describe(int64_t ensemble, int64_t h, int64_t w) const;
+};
+
+struct PlanRequest {
+  int64_t height = 0, width = 0;   // processing size
+  int64_t ensemble = 1;
+  int64_t max_batch = 0;           // 0: as many members per U-Net call as fit
+  int64_t context_tokens = 2;      // empty-text embedding length
+  uint64_t budget = 0;             // device bytes (0: unlimited)
+};
+
+// Sizes every stage with shape-only graphs (no weights needed).
+RunPlan plan_run(const models::UNetConfig& unet, const models::VaeConfig& vae, DType precision, const PlanRequest& r);
+
+// Room an executor needs beyond its graph's bytes (alignment, allocator blocks).
+inline uint64_t with_headroom(uint64_t bytes) { return bytes + bytes / 16 + (4ull << 20); }
+
+}  // namespace diffcalib::diffusion
