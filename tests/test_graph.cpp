@@ -3,7 +3,9 @@
 // for bit, inputs change without re-recording, and the result matches the CPU.
 #include <gtest/gtest.h>
 
+#include <array>
 #include <random>
+#include <thread>
 
 #include "engine/error.h"
 #include "engine/graph/planner.h"
@@ -136,6 +138,41 @@ TEST_F(GraphTest, ResnetAndTransformerBlocks) {
   ex.set_input("x", hx2.data);
   ex.run();
   expect_close(ex.read("y"), host.transformer(host.resnet(hx2, ht), hc), 1e-5, 1e-5, "after changing an input");
+}
+
+// The documented thread-safety contract: one Runtime shared by threads, one
+// Executor per thread. Four threads build, upload and replay their own executors
+// of the same graph at once; each matches the single-threaded result bit for bit.
+TEST_F(GraphTest, ThreadsShareARuntimeWithAnExecutorEach) {
+  Weights w;
+  Graph g;
+  DeviceBlocks dev{g, w};
+  Value x = g.input("x", {B, C, H, W});
+  Value temb = g.input("temb", {B, TEMB});
+  Value ctx = g.input("ctx", {B, T, CTX});
+  g.mark_output(dev.transformer(dev.resnet(x, temb), ctx), "y");
+  std::mt19937 rng(11);
+  std::vector<std::array<HostTensor, 3>> inputs;
+  for (int i = 0; i < 4; ++i)
+    inputs.push_back({random_tensor({B, C, H, W}, rng), random_tensor({B, TEMB}, rng), random_tensor({B, T, CTX}, rng)});
+  auto run = [&](const std::array<HostTensor, 3>& in) {
+    Executor ex(runtime(), g);
+    ex.set_input("x", in[0].data);
+    ex.set_input("temb", in[1].data);
+    ex.set_input("ctx", in[2].data);
+    std::vector<float> out;
+    for (int rep = 0; rep < 3; ++rep) {
+      ex.run();
+      out = ex.read("y").data;
+    }
+    return out;
+  };
+  std::vector<std::vector<float>> sequential, threaded(4);
+  for (const auto& in : inputs) sequential.push_back(run(in));
+  std::vector<std::thread> threads;
+  for (int i = 0; i < 4; ++i) threads.emplace_back([&, i] { threaded[static_cast<size_t>(i)] = run(inputs[static_cast<size_t>(i)]); });
+  for (auto& t : threads) t.join();
+  for (int i = 0; i < 4; ++i) EXPECT_EQ(threaded[static_cast<size_t>(i)], sequential[static_cast<size_t>(i)]) << "thread " << i;
 }
 
 TEST(Planner, DisjointLifetimesShareAndOverlappingOnesDoNot) {

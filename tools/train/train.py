@@ -174,10 +174,82 @@ def train_vae(args):
     return vae
 
 
-def load_vae(args):
+def load_vae(args, decoder_tuned=True):
+    """The trained VAE; with decoder_tuned, its decoder from the `decoder` stage when that ran."""
     vae = AutoencoderKL(**VAE_CONFIG)
     vae.load_state_dict(torch.load(os.path.join(args.work, "vae.ckpt"))["model"])
+    tuned = os.path.join(args.work, "decoder-best.ckpt")
+    if decoder_tuned and os.path.exists(tuned):
+        vae.load_state_dict(torch.load(tuned)["model"])
     return vae.eval()
+
+
+def roundtrip_errors(vae, data, indices, seed):
+    """Mean e_f, e_b of ground-truth incident maps encoded, decoded and solved."""
+    rng = np.random.default_rng(seed)
+    ef, eb = [], []
+    for i in indices:
+        image, depth, cam = data.load(i)
+        _, inc, _, K = augment(image, depth, cam, rng, 0.0)
+        with torch.no_grad():
+            rec = vae.decode(vae.encode(inc[None]).latent_dist.mean).sample.clamp(-1, 1)[0]
+        fx, fy, cx, cy = fit_intrinsics(rec)
+        ef.append(max(abs(fx - K[0]) / K[0], abs(fy - K[1]) / K[1]))
+        eb.append(max(2 * abs(cx - K[2]) / PROCESSING_RES, 2 * abs(cy - K[3]) / PROCESSING_RES))
+    return float(np.mean(ef)), float(np.mean(eb))
+
+
+def tune_decoder(args):
+    """Fine-tunes the decoder (encoder frozen, so the latent space the U-Net learns
+    stays the same) on the maps it must decode: incident maps and depth, at the
+    processing size, from the encoder's mean as at inference. The last 300
+    training samples are held out; the checkpoint with the lowest round-trip e_f
+    on them is kept."""
+    data = Dataset(args.data)
+    vae = load_vae(args, decoder_tuned=False)
+    for p in list(vae.encoder.parameters()) + list(vae.quant_conv.parameters()):
+        p.requires_grad_(False)
+    params = list(vae.decoder.parameters()) + list(vae.post_quant_conv.parameters())
+    opt = torch.optim.AdamW(params, lr=args.decoder_lr, weight_decay=0.0)
+    ckpt, best_path = os.path.join(args.work, "decoder.ckpt"), os.path.join(args.work, "decoder-best.ckpt")
+    step, best = 0, float("inf")
+    if os.path.exists(ckpt):
+        state = torch.load(ckpt)
+        vae.load_state_dict(state["model"])
+        opt.load_state_dict(state["opt"])
+        step, best = state["step"], state["best"]
+        log(f"decoder: resumed at step {step}")
+    held_out = list(range(len(data) - 300, len(data)))[::10]
+    if step == 0:
+        best = roundtrip_errors(vae, data, held_out, 5)[0]
+        log(f"decoder: before tuning, held-out round-trip e_f {best:.4f}")
+    rng = np.random.default_rng(3000 + step)
+    vae.train()
+    while step < args.decoder_steps:
+        xs = []
+        for _ in range(args.vae_batch):
+            image, depth, cam = data.load(int(rng.integers(len(data) - 300)))
+            _, inc, dep, _ = augment(image, depth, cam, rng, 0.5)
+            xs.append(inc if rng.random() < 0.7 else dep)
+        x = torch.stack(xs)
+        with torch.no_grad():
+            z = vae.encode(x).latent_dist.mean
+        loss = (vae.decode(z).sample - x).abs().mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        step += 1
+        if step % 25 == 0:
+            log(f"decoder step {step}/{args.decoder_steps} loss {loss.item():.4f}")
+        if step % 150 == 0 or step == args.decoder_steps:
+            vae.eval()
+            ef, eb = roundtrip_errors(vae, data, held_out, 5)
+            vae.train()
+            log(f"decoder step {step}: held-out round-trip e_f {ef:.4f} e_b {eb:.4f} (best {best:.4f})")
+            if ef < best:
+                best = ef
+                save_checkpoint(best_path, {"model": vae.state_dict(), "step": step, "e_f": ef, "e_b": eb})
+            save_checkpoint(ckpt, {"model": vae.state_dict(), "opt": opt.state_dict(), "step": step, "best": best})
 
 
 def encode_latents(args):
@@ -354,7 +426,7 @@ def export(args):
 
 def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("stage", choices=["vae", "vaecheck", "encode", "unet", "export", "all"])
+    p.add_argument("stage", choices=["vae", "vaecheck", "decoder", "encode", "unet", "export", "all"])
     p.add_argument("--data", required=True, help="diffcalib-synth training folder")
     p.add_argument("--work", required=True, help="checkpoints and cached latents")
     p.add_argument("--out", default="models/diffcalib-default")
@@ -365,6 +437,8 @@ def main():
     p.add_argument("--vae-crop", type=int, default=PROCESSING_RES,
                    help="training crop; smaller crops train faster but decode whole maps worse (group norm statistics)")
     p.add_argument("--vae-lr", type=float, default=3e-4)
+    p.add_argument("--decoder-steps", type=int, default=1500)
+    p.add_argument("--decoder-lr", type=float, default=5e-5)
     p.add_argument("--variants", type=int, default=16000,
                    help="latents cached: every sample once as rendered, the rest augmented")
     p.add_argument("--unet-steps", type=int, default=4000)
@@ -380,6 +454,8 @@ def main():
         train_vae(args)
     if args.stage == "vaecheck":
         check_vae(args)
+    if args.stage == "decoder":
+        tune_decoder(args)
     if args.stage in ("encode", "all"):
         encode_latents(args)
     if args.stage in ("unet", "all"):
