@@ -279,3 +279,31 @@ TEST_F(CalibrateCli, ProcessesShareOnePipelineCache) {
   ASSERT_EQ(r.code, 0) << r.err;
   EXPECT_EQ(io::read_npy((dir_ / "after" / "incident.npy").string()).data, io::read_npy((dir_ / "out0" / "incident.npy").string()).data);
 }
+
+// The README's demo: `diffcalib calibrate examples/street.png` with no --model
+// uses the shipped model and prints intrinsics near the example's true camera
+// (examples/cameras.json). The bounds are loose multiples of what the model
+// reaches on its held-out set (models/diffcalib-default/README.md): a broken
+// model, solver or resize fails them, the model's ordinary error does not.
+TEST_F(CalibrateCli, DemoCalibratesTheExampleWithTheShippedModel) {
+  const fs::path model = kSrc + "/models/diffcalib-default";
+  ASSERT_TRUE(fs::exists(model / "unet" / "config.json")) << "the shipped model is missing";
+  const fs::path out = dir_ / "demo";
+  CliRun r = run_command("env -u DIFFCALIB_MODEL " + std::string(DIFFCALIB_BINARY) + " calibrate " + kSrc +
+                         "/examples/street.png --json --quiet --out " + out.string());
+  ASSERT_EQ(r.code, 0) << r.err;
+  nlohmann::json j = nlohmann::json::parse(r.out, nullptr, false);
+  ASSERT_FALSE(j.is_discarded()) << r.out;
+  std::ifstream f(kSrc + "/examples/cameras.json");
+  const nlohmann::json truth = nlohmann::json::parse(f)["street.png"];
+  EXPECT_EQ(j["width"], 320);
+  EXPECT_EQ(j["height"], 180);
+  const double e_f = std::max(std::abs(j["fx"].get<double>() - truth["fx"].get<double>()) / truth["fx"].get<double>(),
+                              std::abs(j["fy"].get<double>() - truth["fy"].get<double>()) / truth["fy"].get<double>());
+  const double e_b = std::max(2 * std::abs(j["cx"].get<double>() - truth["cx"].get<double>()) / 320,
+                              2 * std::abs(j["cy"].get<double>() - truth["cy"].get<double>()) / 180);
+  EXPECT_LT(e_f, 0.35) << r.out;
+  EXPECT_LT(e_b, 0.25) << r.out;
+  EXPECT_TRUE(fs::exists(out / "intrinsics.json"));
+  EXPECT_TRUE(fs::exists(out / "points.ply"));
+}

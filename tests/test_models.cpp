@@ -121,3 +121,42 @@ TEST(Checkpoints, UnusedTensorsAreAnError) {
     EXPECT_NE(std::string(e.what()).find("does not use"), std::string::npos) << e.what();
   }
 }
+
+// The model that ships (models/diffcalib-default, fp16 weights) against diffusers'
+// fp32 outputs from the same weights (tools/train/shipped_golden.py): its VAE
+// (changing channel counts, 16 groups, one resnet per block) and its U-Net (three
+// levels, one resnet per block, per-level heads) exercise config paths the
+// uniform golden model does not. DIFFCALIB_SHIPPED_MODEL / _GOLDEN override the
+// folders (to check a model before it ships).
+class ShippedModel : public VulkanTest {};
+
+TEST_F(ShippedModel, MatchesDiffusers) {
+  auto env = [](const char* name, const std::string& fallback) {
+    const char* v = std::getenv(name);
+    return v ? std::string(v) : fallback;
+  };
+  const std::string model = env("DIFFCALIB_SHIPPED_MODEL", std::string(DIFFCALIB_SOURCE_DIR) + "/models/diffcalib-default");
+  const std::string gold = env("DIFFCALIB_SHIPPED_GOLDEN", kGolden + "shipped") + "/";
+  auto npy = [&](const char* name) { return io::read_npy(gold + name + ".npy"); };
+  auto vcfg = models::VaeConfig::parse(io::Config::load(model + "/vae/config.json"));
+  auto ucfg = models::UNetConfig::parse(io::Config::load(model + "/unet/config.json"));
+  {
+    HostTensor image = npy("vae_image"), latent = npy("vae_latent");
+    models::Weights w(models::open_checkpoint(model + "/vae"), DType::f32, "vae");
+    Graph ge(DType::f32), gd(DType::f32);
+    ge.mark_output(models::build_vae_encoder(ge, w, vcfg, ge.input("image", image.shape)), "mean");
+    gd.mark_output(models::build_vae_decoder(gd, w, vcfg, gd.input("latent", latent.shape)), "decoded");
+    w.check_all_used();
+    expect_close(run(runtime(), ge, {{"image", image}}, {"mean"}).at("mean"), npy("vae_mean"), 0, 1e-4, "shipped VAE encode");
+    expect_close(run(runtime(), gd, {{"latent", latent}}, {"decoded"}).at("decoded"), npy("vae_decoded"), 0, 3e-4,
+                 "shipped VAE decode");
+  }
+  HostTensor sample = npy("unet_sample"), t = npy("unet_t"), ctx = npy("unet_context");
+  models::Weights w(models::open_checkpoint(model + "/unet"), DType::f32, "unet");
+  Graph g(DType::f32);
+  g.mark_output(models::build_unet(g, w, ucfg, g.input("sample", sample.shape), g.input("t", t.shape), g.input("ctx", ctx.shape)),
+                "out");
+  w.check_all_used();
+  expect_close(run(runtime(), g, {{"sample", sample}, {"t", t}, {"ctx", ctx}}, {"out"}).at("out"), npy("unet_out"), 0, 1e-4,
+               "shipped U-Net");
+}

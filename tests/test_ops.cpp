@@ -168,6 +168,9 @@ TEST_P(OpTest, Conv2dAnyKernelStridePadding) {
       {{3, 4, 8, 24}, 24, 3, {1, 1, 1, 1}, true, false},  // vec4 3x3 kernel, batch 3, left/right tiles
       {{2, 5, 4, 4}, 8, 3, {1, 1, 1, 1}, true, true},     // vec4 3x3 kernel with 4-pixel tiles (the 4x4 level)
       {{1, 3, 5, 12}, 16, 3, {1, 1, 1, 1}, true, false},  // 4-pixel tiles, 3 per row
+      {{1, 16, 128, 128}, 16, 3, {1, 1, 1, 1}, true, true},  // the shipped VAE's 128x128 level
+      {{1, 3, 128, 128}, 16, 3, {1, 1, 1, 1}, true, false},  // its conv_in
+      {{1, 16, 128, 128}, 16, 3, {2, 2, 0, 0, 1, 1}, true, false},  // its first downsample
   };
   for (const C& c : cases) {
     reset();
@@ -186,7 +189,7 @@ TEST_P(OpTest, Conv2dAnyKernelStridePadding) {
 }
 
 TEST_P(OpTest, GroupNormWithAndWithoutSilu) {
-  for (auto [s, groups] : std::vector<std::pair<Shape, int>>{{{1, 4, 3, 3}, 2}, {{2, 64, 5, 7}, 32}, {{3, 96, 1, 1}, 32}, {{1, 32, 33, 17}, 8}}) {
+  for (auto [s, groups] : std::vector<std::pair<Shape, int>>{{{1, 4, 3, 3}, 2}, {{2, 64, 5, 7}, 32}, {{3, 96, 1, 1}, 32}, {{1, 32, 33, 17}, 8}, {{1, 16, 128, 128}, 16}, {{1, 32, 128, 128}, 8}}) {  // the last: slices past the loop limit
     for (bool silu : {false, true}) {
       reset();
       HostTensor x = random_tensor(s, rng, -3.0f, 5.0f);
@@ -215,7 +218,7 @@ TEST_P(OpTest, AttentionSelfAndCross) {
   struct C {
     int64_t B, Nq, Nk, heads, D;
   };
-  for (const C& c : {C{1, 1, 1, 1, 8}, C{2, 37, 37, 2, 64}, C{2, 100, 2, 5, 64}, C{1, 65, 77, 3, 40}, C{1, 19, 23, 1, 512}}) {
+  for (const C& c : {C{1, 1, 1, 1, 8}, C{2, 37, 37, 2, 64}, C{2, 100, 2, 5, 64}, C{1, 65, 77, 3, 40}, C{1, 19, 23, 1, 512}, C{1, 70, 256, 1, 128}, C{2, 9, 1100, 2, 64}, C{1, 5, 300, 1, 512}}) {  // the last three run as dispatch chains
     reset();
     Value q = in("q", random_tensor({c.B, c.Nq, c.heads * c.D}, rng, -2, 2));
     Value k = in("k", random_tensor({c.B, c.Nk, c.heads * c.D}, rng, -2, 2));
@@ -356,3 +359,4 @@ TEST(OpErrors, InvalidShapesNameTheOpAndShapes) {
   EXPECT_THROW(g.reshape(x, {5, 5}), Error);
   EXPECT_THROW(ops::concat({x, g.input("c", {1, 3, 8, 9})}, 1), Error);
 }
+

@@ -12,31 +12,42 @@ using namespace detail;
 
 namespace {
 
+// One dispatch chain link: keys [k_begin, k_end) of every (query, head) row. The
+// inputs are q, k, v and the running state (ignored by the first link); the output
+// is the next state [B, Nq, heads, D + 2] (fp32), or the attention output for the
+// last link.
 class AttentionNode : public Op {
  public:
-  AttentionNode(int heads, float scale) : heads_(heads), scale_(scale) {}
+  AttentionNode(int heads, float scale, int64_t k_begin, int64_t k_end, bool first, bool last)
+      : heads_(heads), scale_(scale), k_begin_(k_begin), k_end_(k_end), first_(first), last_(last) {}
   std::string name() const override { return "attention"; }
-  double flops(std::span<const TensorRef> in, const TensorRef& out) const override {
-    // two products of Nq x Nk x (H*D) per sample
-    return 4.0 * static_cast<double>(out.numel()) * static_cast<double>(in[1].shape[1]);
+  double flops(std::span<const TensorRef> in, const TensorRef&) const override {
+    // two products of Nq x (keys of this link) x (H*D) per sample
+    return 4.0 * static_cast<double>(in[0].numel()) * static_cast<double>(k_end_ - k_begin_);
   }
   void record(Dispatcher& d, std::span<const TensorRef> in, const TensorRef& out) const override {
-    const TensorRef &q = in[0], &k = in[1], &v = in[2];
+    const TensorRef &q = in[0], &k = in[1], &v = in[2], &state = in[3];
     const int64_t B = q.shape[0], Nq = q.shape[1], Nk = k.shape[1], HD = q.shape[2], D = HD / heads_;
     const uint64_t q_per = static_cast<uint64_t>(Nq * HD), k_per = static_cast<uint64_t>(Nk * HD);
-    uint64_t per = d.slices_per_binding(std::max(q_per, k_per), name());
+    const uint64_t s_per = static_cast<uint64_t>(Nq * heads_ * (D + 2));
+    const uint64_t o_per = last_ ? q_per : s_per;
+    uint64_t per = d.slices_per_binding(std::max({q_per, k_per, s_per}), name());
     for_chunks(static_cast<uint64_t>(B), per, [&](uint64_t first, uint64_t n) {
       Window wq = d.window(q, first * q_per, n * q_per), wk = d.window(k, first * k_per, n * k_per);
-      Window wv = d.window(v, first * k_per, n * k_per), wo = d.window(out, first * q_per, n * q_per);
+      Window wv = d.window(v, first * k_per, n * k_per), wo = d.window(out, first * o_per, n * o_per);
+      // the first link has no state: it binds q in its place and never reads it
+      Window ws = first_ ? wq : d.window(state, first * s_per, n * s_per);
       struct {
         int32_t Nq, Nk, H;
         int32_t q_off, q_sb, q_sn, k_off, k_sb, k_sn, v_off, v_sb, v_sn, o_off, o_sb, o_sn;
         float scale;
+        int32_t k_begin, k_end, first, last, s_off;
       } push{i32(Nq), i32(Nk), heads_, i32(wq.shift), i32(q_per), i32(HD), i32(wk.shift), i32(k_per), i32(HD),
-             i32(wv.shift), i32(k_per), i32(HD), i32(wo.shift), i32(q_per), i32(HD), scale_};
+             i32(wv.shift), i32(k_per), i32(HD), i32(wo.shift), i32(q_per), i32(HD), scale_,
+             i32(k_begin_), i32(k_end_), first_ ? 1 : 0, last_ ? 1 : 0, i32(ws.shift)};
       // keys per online-softmax block: 16, or all of them when fewer (cross attention on 2 tokens)
-      const uint32_t kb = static_cast<uint32_t>(std::min<int64_t>(16, Nk));
-      d.dispatch("attention", {static_cast<uint32_t>(D), kb}, {wq, wk, wv}, wo, push,
+      const uint32_t kb = static_cast<uint32_t>(std::min<int64_t>(16, k_end_ - k_begin_));
+      d.dispatch("attention", {static_cast<uint32_t>(D), kb}, {wq, wk, wv, ws}, wo, push,
                  {ceil_div(Nq, 64), static_cast<uint32_t>(heads_), static_cast<uint32_t>(n)}, name());
     });
   }
@@ -44,9 +55,18 @@ class AttentionNode : public Op {
  private:
   int heads_;
   float scale_;
+  int64_t k_begin_, k_end_;
+  bool first_, last_;
 };
 
 }  // namespace
+
+int64_t attention_keys_per_dispatch(int64_t head_dim) {
+  // lavapipe's shader loop limiter ends an invocation's loops after 65535
+  // iterations in all; a link costs about 2 * D per key plus 4 * D of set-up.
+  const int64_t budget = 50000 - 4 * head_dim;
+  return std::max<int64_t>(16, budget / (2 * head_dim + 1) / 16 * 16);
+}
 
 Value attention(Value q, Value k, Value v, int heads, std::optional<float> scale) {
   Graph& g = graph_of("attention", {q, k, v});
@@ -56,10 +76,18 @@ Value attention(Value q, Value k, Value v, int heads, std::optional<float> scale
   check(q.dim(0) == k.dim(0) && q.dim(2) == k.dim(2), "attention: q ", q.shape(), " and k ", k.shape(),
         " disagree in batch or width");
   check(heads >= 1 && q.dim(2) % heads == 0, "attention: width ", q.dim(2), " does not split into ", heads, " heads");
-  const int64_t D = q.dim(2) / heads;
+  const int64_t D = q.dim(2) / heads, Nk = k.dim(1);
   check(D <= 512, "attention: head dimension ", D, " exceeds 512");
   float s = scale ? *scale : static_cast<float>(1.0 / std::sqrt(static_cast<double>(D)));
-  return add_node<AttentionNode>(g, {q, k, v}, q.shape(), heads, s);
+  const int64_t per = attention_keys_per_dispatch(D);
+  Value state = q;  // placeholder input of the first link
+  for (int64_t k0 = 0;; k0 += per) {
+    const int64_t k1 = std::min(Nk, k0 + per);
+    const bool first = k0 == 0, last = k1 == Nk;
+    if (last) return add_node<AttentionNode>(g, {q, k, v, state}, q.shape(), heads, s, k0, k1, first, true);
+    state = g.add(std::make_unique<AttentionNode>(heads, s, k0, k1, first, false), {q, k, v, state},
+                  {q.dim(0), q.dim(1), heads, D + 2}, DType::f32);
+  }
 }
 
 namespace ref {

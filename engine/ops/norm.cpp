@@ -27,7 +27,10 @@ class GroupNormNode : public Op {
         uint32_t C, HW, G, x_off, y_off, g_off, b_off, slice0, slices;
         float eps;
       } push{u32(C), u32(HW), u32(groups_), wx.shift, wy.shift, wg.shift, wb.shift, u32(first), u32(n), eps_};
-      const bool per_lane = d.cpu_device();  // see shaders/group_norm.comp
+      // One invocation per slice on CPU devices (see shaders/group_norm.comp), unless
+      // its three passes would pass lavapipe's 65535-iteration loop limit per
+      // invocation; then the workgroup variant, whose lanes share the slice.
+      const bool per_lane = d.cpu_device() && 3 * slice < 60000;
       const uint32_t wg_size = per_lane ? 8 : 256;
       const uint32_t groups = per_lane ? ceil_div(n, wg_size) : u32(n);
       check(groups <= d.limits().max_workgroup_count[0], name(), ": too many (sample, group) slices");

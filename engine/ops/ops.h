@@ -65,6 +65,9 @@ Value layer_norm(Value x, Value gamma, Value beta, float eps);
 // softmax(q k^T * scale) v per head; q [B, Nq, H*D], k/v [B, Nk, H*D] -> [B, Nq, H*D].
 // scale defaults to 1/sqrt(D).
 Value attention(Value q, Value k, Value v, int heads, std::optional<float> scale = std::nullopt);
+// Keys one attention dispatch handles at this head size; longer key ranges run as
+// a chain of dispatches carrying the online-softmax state (lavapipe's loop limit).
+int64_t attention_keys_per_dispatch(int64_t head_dim);
 
 // ---- layout.cpp --------------------------------------------------------------
 Value concat(const std::vector<Value>& xs, int dim);
