@@ -31,7 +31,8 @@ class AttentionNode : public Op {
     const uint64_t q_per = static_cast<uint64_t>(Nq * HD), k_per = static_cast<uint64_t>(Nk * HD);
     const uint64_t s_per = static_cast<uint64_t>(Nq * heads_ * (D + 2));
     const uint64_t o_per = last_ ? q_per : s_per;
-    uint64_t per = d.slices_per_binding(std::max({q_per, k_per, s_per}), name());
+    const bool uses_state = !first_ || !last_;  // reads or writes the running state
+    uint64_t per = d.slices_per_binding(std::max({q_per, k_per, uses_state ? s_per : 0}), name());
     for_chunks(static_cast<uint64_t>(B), per, [&](uint64_t first, uint64_t n) {
       Window wq = d.window(q, first * q_per, n * q_per), wk = d.window(k, first * k_per, n * k_per);
       Window wv = d.window(v, first * k_per, n * k_per), wo = d.window(out, first * o_per, n * o_per);
