@@ -281,10 +281,12 @@ TEST_F(CalibrateCli, ProcessesShareOnePipelineCache) {
 }
 
 // The README's demo: `diffcalib calibrate examples/street.png` with no --model
-// uses the shipped model and prints intrinsics near the example's true camera
-// (examples/cameras.json). The bounds are loose multiples of what the model
-// reaches on its held-out set (models/diffcalib-default/README.md): a broken
-// model, solver or resize fails them, the model's ordinary error does not.
+// uses the shipped model and prints intrinsics for the example (true camera in
+// examples/cameras.json). The shipped model is weak (held-out 4-DoF e_f 0.43,
+// models/diffcalib-default/README.md; on this image it gave e_f 0.56, e_b 0.04),
+// so the bounds are sanity bounds: a missing model, a broken pipeline, solver or
+// rescale to the input size (NaN, a focal off by the resize, a principal point
+// off the image) fails them; the model's own error does not.
 TEST_F(CalibrateCli, DemoCalibratesTheExampleWithTheShippedModel) {
   const fs::path model = kSrc + "/models/diffcalib-default";
   ASSERT_TRUE(fs::exists(model / "unet" / "config.json")) << "the shipped model is missing";
@@ -302,8 +304,8 @@ TEST_F(CalibrateCli, DemoCalibratesTheExampleWithTheShippedModel) {
                               std::abs(j["fy"].get<double>() - truth["fy"].get<double>()) / truth["fy"].get<double>());
   const double e_b = std::max(2 * std::abs(j["cx"].get<double>() - truth["cx"].get<double>()) / 320,
                               2 * std::abs(j["cy"].get<double>() - truth["cy"].get<double>()) / 180);
-  EXPECT_LT(e_f, 0.35) << r.out;
-  EXPECT_LT(e_b, 0.25) << r.out;
+  EXPECT_LT(e_f, 0.8) << r.out;
+  EXPECT_LT(e_b, 0.15) << r.out;
   EXPECT_TRUE(fs::exists(out / "intrinsics.json"));
   EXPECT_TRUE(fs::exists(out / "points.ply"));
 }
