@@ -102,17 +102,21 @@ struct HostBlocks {
 
 class GraphTest : public VulkanTest {};
 
+// The resnet + transformer block graph both graph tests run: inputs x, temb, ctx; output y.
+void build_blocks(Graph& g, Weights& w) {
+  DeviceBlocks dev{g, w};
+  Value x = g.input("x", {B, C, H, W});
+  Value temb = g.input("temb", {B, TEMB});
+  Value ctx = g.input("ctx", {B, T, CTX});
+  g.mark_output(dev.transformer(dev.resnet(x, temb), ctx), "y");
+}
+
 }  // namespace
 
 TEST_F(GraphTest, ResnetAndTransformerBlocks) {
   Weights w;
   Graph g;
-  DeviceBlocks dev{g, w};
-  Value x = g.input("x", {B, C, H, W});
-  Value temb = g.input("temb", {B, TEMB});
-  Value ctx = g.input("ctx", {B, T, CTX});
-  Value y = dev.transformer(dev.resnet(x, temb), ctx);
-  g.mark_output(y, "y");
+  build_blocks(g, w);
   EXPECT_GT(g.nodes().size(), 25u);
 
   std::mt19937 rng(3);
@@ -146,11 +150,7 @@ TEST_F(GraphTest, ResnetAndTransformerBlocks) {
 TEST_F(GraphTest, ThreadsShareARuntimeWithAnExecutorEach) {
   Weights w;
   Graph g;
-  DeviceBlocks dev{g, w};
-  Value x = g.input("x", {B, C, H, W});
-  Value temb = g.input("temb", {B, TEMB});
-  Value ctx = g.input("ctx", {B, T, CTX});
-  g.mark_output(dev.transformer(dev.resnet(x, temb), ctx), "y");
+  build_blocks(g, w);
   std::mt19937 rng(11);
   std::vector<std::array<HostTensor, 3>> inputs;
   for (int i = 0; i < 4; ++i)

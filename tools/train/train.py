@@ -304,20 +304,9 @@ def check_vae(args):
     """The accuracy bound the VAE sets: ground-truth incident maps encoded, decoded
     and solved (least squares), e_f and e_b at the processing size."""
     data = Dataset(args.data)
-    vae = load_vae(args)
-    rng = np.random.default_rng(99)
-    ef, eb, depth_err = [], [], []
-    for i in range(min(args.check_samples, len(data))):
-        image, depth, cam = data.load(i)
-        _, inc, dep, K = augment(image, depth, cam, rng, 0.0)
-        with torch.no_grad():
-            rec = vae.decode(vae.encode(torch.stack([inc, dep])).latent_dist.mean).sample.clamp(-1, 1)
-        fx, fy, cx, cy = fit_intrinsics(rec[0])
-        ef.append(max(abs(fx - K[0]) / K[0], abs(fy - K[1]) / K[1]))
-        eb.append(max(2 * abs(cx - K[2]) / PROCESSING_RES, 2 * abs(cy - K[3]) / PROCESSING_RES))
-        depth_err.append((rec[1].mean(0) - dep[0]).abs().mean().item())
-    log(f"vae round trip over {len(ef)} samples: e_f mean {np.mean(ef):.4f} median {np.median(ef):.4f}, "
-        f"e_b mean {np.mean(eb):.4f}, depth L1 (of [-1, 1]) {np.mean(depth_err):.4f}")
+    n = min(args.check_samples, len(data))
+    ef, eb = roundtrip_errors(load_vae(args), data, range(n), 99)
+    log(f"vae round trip over {n} samples: e_f mean {ef:.4f}, e_b mean {eb:.4f}")
 
 
 def pyramid_noise(shape, gen, strength):
