@@ -306,11 +306,13 @@ std::optional<calib::CloudScore> score_reconstruction(const EvalOptions& o, cons
   if (s.depth.data.empty() || predicted.data.empty()) return std::nullopt;
   const int64_t W = s.image.width, H = s.image.height;
   const std::vector<float> pred = resize_map(predicted, W, H);
-  std::vector<uint8_t> valid(pred.size());
+  // ground-truth pixels with depth; of those, the ones the prediction covers
+  std::vector<uint8_t> truth_valid(pred.size()), valid(pred.size());
   int64_t n_valid = 0;
   for (size_t i = 0; i < valid.size(); ++i) {
     const float d = s.depth.data[i];
-    valid[i] = std::isfinite(d) && d > 0 && (o.max_depth <= 0 || d <= o.max_depth) && std::isfinite(pred[i]);
+    truth_valid[i] = std::isfinite(d) && d > 0 && (o.max_depth <= 0 || d <= o.max_depth);
+    valid[i] = truth_valid[i] && std::isfinite(pred[i]);
     n_valid += valid[i];
   }
   if (n_valid < 16) return std::nullopt;
@@ -321,11 +323,6 @@ std::optional<calib::CloudScore> score_reconstruction(const EvalOptions& o, cons
     if (valid[i] && aligned[i] <= 0) valid[i] = 0;  // behind the camera after the fit: no point
   }
   const int64_t stride = std::max<int64_t>(1, n_valid / std::max(1, o.cloud_points));
-  std::vector<uint8_t> truth_valid(pred.size());
-  for (size_t i = 0; i < pred.size(); ++i) {
-    const float d = s.depth.data[i];
-    truth_valid[i] = std::isfinite(d) && d > 0 && (o.max_depth <= 0 || d <= o.max_depth);
-  }
   const auto predicted_cloud = calib::back_project(aligned, valid, k, stride);
   const auto truth_cloud = calib::back_project(s.depth.data, truth_valid, s.truth, stride);
   if (predicted_cloud.empty() || truth_cloud.empty()) return std::nullopt;

@@ -191,11 +191,13 @@ Executor& Pipeline::unet(int64_t batch, int64_t h, int64_t w) {
 }
 
 RunPlan Pipeline::plan(int64_t H, int64_t W, int64_t ensemble, int64_t max_batch) const {
+  const auto key = std::make_tuple(H, W, ensemble, max_batch);
+  if (auto it = plans_.find(key); it != plans_.end()) return it->second;
   PlanRequest r;
   r.height = H, r.width = W, r.ensemble = ensemble, r.max_batch = max_batch;
   r.context_tokens = empty_embed_.shape[1];
   r.budget = rt_.allocator().budget();
-  return plan_run(unet_cfg_, vae_cfg_, precision_, r);
+  return plans_[key] = plan_run(unet_cfg_, vae_cfg_, precision_, r);
 }
 
 void Pipeline::note_fp16_overflow(const char* stage) {

@@ -97,6 +97,8 @@ class Pipeline {
   };
   std::map<std::tuple<char, int64_t, int64_t, int64_t>, Built> cache_;
   bool vae_fp32_ = false;
+  // plans by (H, W, ensemble, max_batch): sizing builds shape-only graphs, once per size
+  mutable std::map<std::tuple<int64_t, int64_t, int64_t, int64_t>, RunPlan> plans_;
 };
 
 // Members' depth maps ([0, 1], H*W each) aligned and reduced as RunResult::depth_aligned.
