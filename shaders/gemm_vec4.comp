@@ -2,7 +2,8 @@
 #extension GL_GOOGLE_include_directive : require
 #extension GL_EXT_control_flow_attributes : require
 // The fast GEMM for operands with A contiguous along K and B contiguous along N
-// (K and N multiples of 4): A and B are read as vec4 texels (RGBA views), each
+// (K and N multiples of 4), or with B transposed (NT = 1: B contiguous along K, as
+// K in Q K^T): A and B are read as vec4 texels (RGBA views), each
 // invocation accumulates an 8 x 8 block of C in 16 vec4 registers, and each step
 // of 4 k issues all its 16 fetches before its 64 vec4 FMAs. No shared memory, no
 // barriers: the kernel that reaches the texel-fetch limit on lavapipe (PERF-NOTES.md).
@@ -11,6 +12,7 @@
 layout(local_size_x_id = 0, local_size_y_id = 1) in;
 layout(constant_id = 4) const int BIAS = 0;      // 0 none, 1 per column n, 2 per row m
 layout(constant_id = 5) const int RESIDUAL = 0;
+layout(constant_id = 6) const int NT = 0;        // 1: B(k, n) at n * b_sn + k
 INPUT(0, A4);
 INPUT(1, B4);
 INPUT(2, BIASV);
@@ -33,26 +35,40 @@ void main() {
 
   int arow[8];
   [[unroll]] for (int i = 0; i < 8; ++i) arow[i] = (p.a_off + b * p.a_sb + min(m0 + i, p.M - 1) * p.a_sm) >> 2;
-  const int last4 = (p.N >> 2) - 1;
-  const int bcol0 = ((p.b_off + b * p.b_sb) >> 2) + min(n0 >> 2, last4);
-  const int bcol1 = ((p.b_off + b * p.b_sb) >> 2) + min((n0 >> 2) + 1, last4);
-  const int bstep = p.b_sk >> 2;
-
   vec4 acc[8][2];
   [[unroll]] for (int i = 0; i < 8; ++i) acc[i][0] = acc[i][1] = vec4(0.0);
 
-  for (int k = 0; k < p.K; k += 4) {
-    vec4 a[8];
-    vec4 b0[4], b1[4];
-    [[unroll]] for (int i = 0; i < 8; ++i) a[i] = texelFetch(A4, arow[i] + (k >> 2));
-    [[unroll]] for (int kk = 0; kk < 4; ++kk) {
-      b0[kk] = texelFetch(B4, bcol0 + (k + kk) * bstep);
-      b1[kk] = texelFetch(B4, bcol1 + (k + kk) * bstep);
+  if (NT == 1) {
+    // 8 rows of A and 8 rows of B^T per step of 4 k: 16 fetches, 64 dot products
+    int brow[8];
+    [[unroll]] for (int j = 0; j < 8; ++j) brow[j] = (p.b_off + b * p.b_sb + min(n0 + j, p.N - 1) * p.b_sn) >> 2;
+    for (int k = 0; k < p.K; k += 4) {
+      vec4 a[8], bt[8];
+      [[unroll]] for (int i = 0; i < 8; ++i) a[i] = texelFetch(A4, arow[i] + (k >> 2));
+      [[unroll]] for (int j = 0; j < 8; ++j) bt[j] = texelFetch(B4, brow[j] + (k >> 2));
+      [[unroll]] for (int i = 0; i < 8; ++i) {
+        acc[i][0] += vec4(dot(a[i], bt[0]), dot(a[i], bt[1]), dot(a[i], bt[2]), dot(a[i], bt[3]));
+        acc[i][1] += vec4(dot(a[i], bt[4]), dot(a[i], bt[5]), dot(a[i], bt[6]), dot(a[i], bt[7]));
+      }
     }
-    [[unroll]] for (int i = 0; i < 8; ++i) {
+  } else {
+    const int last4 = (p.N >> 2) - 1;
+    const int bcol0 = ((p.b_off + b * p.b_sb) >> 2) + min(n0 >> 2, last4);
+    const int bcol1 = ((p.b_off + b * p.b_sb) >> 2) + min((n0 >> 2) + 1, last4);
+    const int bstep = p.b_sk >> 2;
+    for (int k = 0; k < p.K; k += 4) {
+      vec4 a[8];
+      vec4 b0[4], b1[4];
+      [[unroll]] for (int i = 0; i < 8; ++i) a[i] = texelFetch(A4, arow[i] + (k >> 2));
       [[unroll]] for (int kk = 0; kk < 4; ++kk) {
-        acc[i][0] = fma(vec4(a[i][kk]), b0[kk], acc[i][0]);
-        acc[i][1] = fma(vec4(a[i][kk]), b1[kk], acc[i][1]);
+        b0[kk] = texelFetch(B4, bcol0 + (k + kk) * bstep);
+        b1[kk] = texelFetch(B4, bcol1 + (k + kk) * bstep);
+      }
+      [[unroll]] for (int i = 0; i < 8; ++i) {
+        [[unroll]] for (int kk = 0; kk < 4; ++kk) {
+          acc[i][0] = fma(vec4(a[i][kk]), b0[kk], acc[i][0]);
+          acc[i][1] = fma(vec4(a[i][kk]), b1[kk], acc[i][1]);
+        }
       }
     }
   }

@@ -217,13 +217,19 @@ TEST_P(OpTest, LayerNorm) {
 TEST_P(OpTest, AttentionSelfAndCross) {
   struct C {
     int64_t B, Nq, Nk, heads, D;
+    int64_t max_scores = 0;  // GEMM path: the score elements per chunk (0: the default)
   };
-  for (const C& c : {C{1, 1, 1, 1, 8}, C{2, 37, 37, 2, 64}, C{2, 100, 2, 5, 64}, C{1, 65, 77, 3, 40}, C{1, 19, 23, 1, 512}, C{1, 70, 256, 1, 128}, C{2, 9, 1100, 2, 64}, C{1, 5, 300, 1, 512}}) {  // the last three run as dispatch chains
+  // Fused kernel: Nk not a multiple of 4 or under 32 (1001 keys run as a chain of
+  // dispatches). GEMM path: 256, 1100, 300 keys, and chunks of samples (3 per chunk)
+  // or of queries (24 rows per chunk, the last one short).
+  for (const C& c : {C{1, 1, 1, 1, 8}, C{2, 37, 37, 2, 64}, C{2, 100, 2, 5, 64}, C{1, 65, 77, 3, 40},
+                     C{1, 19, 23, 1, 512}, C{1, 6, 1001, 2, 64}, C{1, 70, 256, 1, 128}, C{2, 9, 1100, 2, 64},
+                     C{1, 5, 300, 1, 512}, C{7, 20, 64, 2, 16, 3 * 20 * 2 * 64}, C{2, 100, 36, 3, 8, 24 * 3 * 36}}) {
     reset();
     Value q = in("q", random_tensor({c.B, c.Nq, c.heads * c.D}, rng, -2, 2));
     Value k = in("k", random_tensor({c.B, c.Nk, c.heads * c.D}, rng, -2, 2));
     Value v = in("v", random_tensor({c.B, c.Nk, c.heads * c.D}, rng));
-    HostTensor got = run_one(ops::attention(q, k, v, static_cast<int>(c.heads)));
+    HostTensor got = run_one(ops::attention(q, k, v, static_cast<int>(c.heads), std::nullopt, c.max_scores));
     HostTensor want = ops::ref::attention(host("q"), host("k"), host("v"), static_cast<int>(c.heads));
     Tol t = tol({1e-5, 1e-6}, {2e-3, 1e-5});
     expect_close(got, want, t.rtol, t.atol,

@@ -1,5 +1,11 @@
-// Multi-head attention, fused (shaders/attention.comp): QK^T, online softmax and
-// the product with V in one kernel; the scores are never stored.
+// Multi-head attention. Two paths:
+// - through GEMMs (self attention and other long key ranges): per chunk of queries,
+//   the scores S = scale Q K^T [B, heads, Nq, Nk] in fp32 (the vec4 GEMM with B
+//   transposed on CPU devices), a row softmax in place (shaders/softmax_rows.comp),
+//   then P V. Chunks of (samples, queries) keep each score block under
+//   kScoreElementsPerChunk, so 96x96-latent attention in a batch of 10 fits.
+// - fused (shaders/attention.comp) for the rest (cross attention on a few tokens,
+//   odd sizes): QK^T, online softmax and the product with V in one kernel.
 #include <algorithm>
 #include <cmath>
 
@@ -11,6 +17,9 @@ namespace diffcalib::ops {
 using namespace detail;
 
 namespace {
+
+// The most score elements one (samples, queries) chunk of GEMM attention holds (64 MiB).
+constexpr int64_t kScoreElementsPerChunk = int64_t{1} << 24;
 
 // One dispatch chain link: keys [k_begin, k_end) of every (query, head) row. The
 // inputs are q, k, v and the running state (ignored by the first link); the output
@@ -60,6 +69,110 @@ class AttentionNode : public Op {
   bool first_, last_;
 };
 
+// Scores of queries [q0, q0 + Qc) of samples [b0, b0 + nb) against every key,
+// softmax-normalised: output [nb, heads, Qc, Nk] fp32.
+class ScoresNode : public Op {
+ public:
+  ScoresNode(int heads, float scale, int64_t b0, int64_t q0) : heads_(heads), scale_(scale), b0_(b0), q0_(q0) {}
+  std::string name() const override { return "attention_scores"; }
+  double flops(std::span<const TensorRef> in, const TensorRef& out) const override {
+    return 2.0 * static_cast<double>(out.numel()) * static_cast<double>(in[0].shape[2] / heads_);
+  }
+  void record(Dispatcher& d, std::span<const TensorRef> in, const TensorRef& out) const override {
+    const TensorRef &q = in[0], &k = in[1];
+    const int64_t Nq = q.shape[1], Nk = k.shape[1], HD = q.shape[2], D = HD / heads_;
+    const int64_t nb = out.shape[0], Qc = out.shape[2];
+    for (int64_t i = 0; i < nb; ++i) {
+      GemmSpec s;
+      s.batch = heads_, s.M = Qc, s.N = Nk, s.K = D;
+      s.a = {D, HD, 1};  // Q[b, q0 + m, h * D + k]
+      s.a_base = ((b0_ + i) * Nq + q0_) * HD;
+      s.bm = {D, 1, HD};  // K[b, n, h * D + k] read as (k, n)
+      s.b_base = (b0_ + i) * Nk * HD;
+      s.c = {Qc * Nk, Nk, 1};
+      s.c_base = i * heads_ * Qc * Nk;
+      s.alpha = scale_;
+      record_gemm(d, "attention_qk", s, q, k, nullptr, nullptr, out);
+    }
+    // the softmax, one invocation per row, in place
+    const uint64_t rows_total = static_cast<uint64_t>(nb * heads_ * Qc), row = static_cast<uint64_t>(Nk);
+    for_chunks(rows_total, d.slices_per_binding(row, name()), [&](uint64_t first, uint64_t n) {
+      Window wy = d.window(out, first * row, n * row);
+      std::optional<Window> wx = d.window_vec4(out, first * row, n * row);
+      check(wx.has_value(), name(), ": score rows are not texel-aligned");
+      struct {
+        int32_t rows, n4, x_off4, y_off;
+      } push{i32(n), i32(Nk / 4), i32(wx->shift / 4), i32(wy.shift)};
+      const uint32_t groups = ceil_div(n, 64);
+      const uint32_t gx = std::min<uint32_t>(groups, d.limits().max_workgroup_count[0]);
+      d.dispatch("softmax_rows", {}, {*wx}, wy, push, {gx, ceil_div(groups, gx), 1}, "attention_softmax");
+    });
+  }
+
+ private:
+  int heads_;
+  float scale_;
+  int64_t b0_, q0_;
+};
+
+// P [nb, heads, Qc, Nk] times V: output [nb, Qc, heads * D], the rows of q's layout.
+class ProbsTimesValuesNode : public Op {
+ public:
+  ProbsTimesValuesNode(int heads, int64_t b0) : heads_(heads), b0_(b0) {}
+  std::string name() const override { return "attention_pv"; }
+  double flops(std::span<const TensorRef> in, const TensorRef& out) const override {
+    return 2.0 * static_cast<double>(out.numel()) * static_cast<double>(in[0].shape[3]);
+  }
+  void record(Dispatcher& d, std::span<const TensorRef> in, const TensorRef& out) const override {
+    const TensorRef &probs = in[0], &v = in[1];
+    const int64_t nb = probs.shape[0], Qc = probs.shape[2], Nk = probs.shape[3], HD = v.shape[2], D = HD / heads_;
+    for (int64_t i = 0; i < nb; ++i) {
+      GemmSpec s;
+      s.batch = heads_, s.M = Qc, s.N = D, s.K = Nk;
+      s.a = {Qc * Nk, Nk, 1};
+      s.a_base = i * heads_ * Qc * Nk;
+      s.bm = {D, HD, 1};  // V[b, k, h * D + n]
+      s.b_base = (b0_ + i) * Nk * HD;
+      s.c = {D, HD, 1};
+      s.c_base = i * Qc * HD;
+      record_gemm(d, "attention_pv", s, probs, v, nullptr, nullptr, out);
+    }
+  }
+
+ private:
+  int heads_;
+  int64_t b0_;
+};
+
+// Attention through GEMMs applies when the rows are whole texels and the softmax's
+// three passes over a row stay under lavapipe's loop limit.
+bool attention_via_gemm(int64_t head_dim, int64_t keys) {
+  return head_dim % 4 == 0 && keys % 4 == 0 && keys >= 32 && 3 * (keys / 4) <= 60000;
+}
+
+Value attention_gemm(Graph& g, Value q, Value k, Value v, int heads, float scale, int64_t max_scores) {
+  const int64_t B = q.dim(0), Nq = q.dim(1), Nk = k.dim(1), HD = q.dim(2);
+  const int64_t per_query = heads * Nk;  // score elements of one query of one sample
+  int64_t nb = 1, Qc = Nq;
+  if (Nq * per_query <= max_scores) {
+    nb = std::clamp<int64_t>(max_scores / (Nq * per_query), 1, B);
+  } else {
+    Qc = std::max<int64_t>(8, max_scores / per_query / 8 * 8);
+  }
+  std::vector<Value> samples;
+  for (int64_t b0 = 0; b0 < B; b0 += nb) {
+    const int64_t n = std::min(nb, B - b0);
+    std::vector<Value> rows;
+    for (int64_t q0 = 0; q0 < Nq; q0 += Qc) {
+      const int64_t qc = std::min(Qc, Nq - q0);
+      Value p = g.add(std::make_unique<ScoresNode>(heads, scale, b0, q0), {q, k}, {n, heads, qc, Nk}, DType::f32);
+      rows.push_back(add_node<ProbsTimesValuesNode>(g, {p, v}, {n, qc, HD}, heads, b0));
+    }
+    samples.push_back(rows.size() == 1 ? rows[0] : concat(rows, 1));
+  }
+  return samples.size() == 1 ? samples[0] : concat(samples, 0);
+}
+
 }  // namespace
 
 int64_t attention_keys_per_dispatch(int64_t head_dim) {
@@ -69,7 +182,7 @@ int64_t attention_keys_per_dispatch(int64_t head_dim) {
   return std::max<int64_t>(16, budget / (2 * head_dim + 1) / 16 * 16);
 }
 
-Value attention(Value q, Value k, Value v, int heads, std::optional<float> scale) {
+Value attention(Value q, Value k, Value v, int heads, std::optional<float> scale, int64_t max_score_elements) {
   Graph& g = graph_of("attention", {q, k, v});
   check(q.rank() == 3 && k.rank() == 3 && v.rank() == 3, "attention: q ", q.shape(), ", k ", k.shape(), ", v ",
         v.shape(), " must be [B, N, heads*D]");
@@ -80,6 +193,8 @@ Value attention(Value q, Value k, Value v, int heads, std::optional<float> scale
   const int64_t D = q.dim(2) / heads, Nk = k.dim(1);
   check(D <= 512, "attention: head dimension ", D, " exceeds 512");
   float s = scale ? *scale : static_cast<float>(1.0 / std::sqrt(static_cast<double>(D)));
+  if (attention_via_gemm(D, Nk))
+    return attention_gemm(g, q, k, v, heads, s, max_score_elements > 0 ? max_score_elements : kScoreElementsPerChunk);
   const int64_t per = attention_keys_per_dispatch(D);
   Value state = q;  // placeholder input of the first link
   for (int64_t k0 = 0;; k0 += per) {

@@ -12,20 +12,6 @@ using namespace detail;
 
 namespace {
 
-// Strides in elements of one operand: batch, then its two matrix axes.
-struct Strides {
-  int64_t b = 0, r = 0, c = 0;
-};
-
-struct GemmSpec {
-  int64_t batch = 1, M = 0, N = 0, K = 0;
-  Strides a, bm, c;  // a(m, k), bm(k, n), c(m, n)
-  int bias = 0;      // 0 none, 1 per n, 2 per m
-  bool residual = false;
-  float alpha = 1.0f;
-  float div = 1.0f;  // the result is divided by this (diffusers' output_scale_factor)
-};
-
 struct Tiles {
   uint32_t wg_x, wg_y, tm, tn;
 };
@@ -40,6 +26,104 @@ uint64_t extent(const Strides& s, int64_t rows, int64_t cols) {
   return static_cast<uint64_t>((rows - 1) * s.r + (cols - 1) * s.c + 1);
 }
 
+
+// The vec4 kernel reads A along K and B along N (NN) or along K (B transposed: NT),
+// both in whole texels.
+enum class Vec4Layout { none, nn, nt };
+
+Vec4Layout vec4_layout(const GemmSpec& s) {
+  auto m4 = [](int64_t v) { return v % 4 == 0; };
+  const bool a_ok = s.a.c == 1 && m4(s.K) && (m4(s.a.r) || s.M == 1) && m4(s.a.b) && m4(s.a_base);
+  if (!a_ok || !m4(s.bm.b) || !m4(s.b_base)) return Vec4Layout::none;
+  if (s.bm.c == 1 && m4(s.N) && m4(s.bm.r)) return Vec4Layout::nn;
+  if (s.bm.r == 1 && (m4(s.bm.c) || s.N == 1)) return Vec4Layout::nt;
+  return Vec4Layout::none;
+}
+
+}  // namespace
+
+namespace detail {
+
+void record_gemm(Dispatcher& d, const std::string& label, const GemmSpec& s, const TensorRef& A, const TensorRef& B,
+                 const TensorRef* bias_ref, const TensorRef* res_ref, const TensorRef& out) {
+  const TensorRef& bias = bias_ref ? *bias_ref : A;
+  const TensorRef& res = res_ref ? *res_ref : A;
+  Tiles t = gemm_tiles(d);
+
+  // Work in chunks of (batches, rows of M) whose bindings fit the device. Rows can
+  // be split only when A's and C's rows are their outer axis.
+  const uint64_t limit = d.max_binding_elements() - 64;
+  auto batch_extent = [&](const Strides& st, int64_t rows, int64_t cols, int64_t nb) {
+    return static_cast<uint64_t>((nb - 1) * st.b) + extent(st, rows, cols);
+  };
+  int64_t batch_chunk = s.batch, row_chunk = s.M;
+  auto fits = [&](int64_t nb, int64_t rows) {
+    return batch_extent(s.a, rows, s.K, nb) <= limit && batch_extent(s.c, rows, s.N, nb) <= limit &&
+           (s.bm.b == 0 ? extent(s.bm, s.K, s.N) : batch_extent(s.bm, s.K, s.N, nb)) <= limit;
+  };
+  while (batch_chunk > 1 && !fits(batch_chunk, s.M)) batch_chunk = (batch_chunk + 1) / 2;
+  if (!fits(batch_chunk, s.M)) {
+    check(s.a.r >= s.a.c * s.K && s.c.r >= s.c.c * s.N, label, ": operands of ", s.M, "x", s.K, " by ", s.K, "x",
+          s.N, " exceed the device's binding limit and cannot be split");
+    while (row_chunk > 1 && !fits(1, row_chunk)) row_chunk = (row_chunk + 1) / 2;
+    check(fits(1, row_chunk), label, ": one row exceeds the device's binding limit");
+  }
+  const Vec4Layout layout = d.cpu_device() ? vec4_layout(s) : Vec4Layout::none;
+
+  for (int64_t b0 = 0; b0 < s.batch; b0 += batch_chunk) {
+    int64_t nb = std::min(batch_chunk, s.batch - b0);
+    for (int64_t m0 = 0; m0 < s.M; m0 += row_chunk) {
+      int64_t rows = std::min(row_chunk, s.M - m0);
+      const uint64_t a_first = s.a_base + b0 * s.a.b + m0 * s.a.r, a_count = batch_extent(s.a, rows, s.K, nb);
+      const uint64_t b_first = s.b_base + (s.bm.b == 0 ? 0 : b0 * s.bm.b);
+      const uint64_t b_count = s.bm.b == 0 ? extent(s.bm, s.K, s.N) : batch_extent(s.bm, s.K, s.N, nb);
+      const uint64_t c_first = s.c_base + b0 * s.c.b + m0 * s.c.r, c_count = batch_extent(s.c, rows, s.N, nb);
+      Window wa = d.window(A, a_first, a_count);
+      Window wb = d.window(B, b_first, b_count);
+      std::optional<Window> wa4, wb4;
+      if (layout != Vec4Layout::none) {
+        wa4 = d.window_vec4(A, a_first, a_count);
+        wb4 = d.window_vec4(B, b_first, b_count);
+      }
+      Window wc = d.window(out, c_first, c_count);
+      Window wbias = s.bias == 2 ? d.window(bias, m0, rows) : s.bias == 1 ? d.whole(bias) : d.window(bias, 0, 1);
+      Window wr = s.residual ? d.window(res, c_first, c_count) : d.window(res, 0, 1);
+      struct {
+        int32_t M, N, K;
+        int32_t a_off, a_sb, a_sm, a_sk;
+        int32_t b_off, b_sb, b_sk, b_sn;
+        int32_t c_off, c_sb, c_sm, c_sn;
+        int32_t bias_off, r_off;
+        float alpha, div;
+      } push{i32(rows), i32(s.N), i32(s.K), i32(wa.shift), i32(s.a.b), i32(s.a.r), i32(s.a.c),
+             i32(wb.shift), i32(s.bm.b), i32(s.bm.r), i32(s.bm.c), i32(wc.shift), i32(s.c.b), i32(s.c.r),
+             i32(s.c.c), i32(wbias.shift), i32(wr.shift), s.alpha, s.div};
+      const uint32_t bias_kind = static_cast<uint32_t>(s.bias), residual = s.residual ? 1u : 0u;
+      if (!d.cpu_device()) {  // GPUs: shared-memory tiles
+        std::array<uint32_t, 3> groups{ceil_div(s.N, 64), ceil_div(rows, 64), static_cast<uint32_t>(nb)};
+        d.dispatch("gemm_tiled", {bias_kind, residual}, {wa, wb, wbias, wr}, wc, push, groups, label);
+        continue;
+      }
+      if (wa4 && wb4) {
+        push.a_off = i32(wa4->shift), push.b_off = i32(wb4->shift);
+        std::array<uint32_t, 3> groups{ceil_div(s.N, 8 * 8), ceil_div(rows, 8 * 8), static_cast<uint32_t>(nb)};
+        const uint32_t nt = layout == Vec4Layout::nt ? 1u : 0u;
+        d.dispatch("gemm_vec4", {8, 8, 8, 8, bias_kind, residual, nt}, {*wa4, *wb4, wbias, wr}, wc, push, groups,
+                   label);
+        continue;
+      }
+      std::array<uint32_t, 3> groups{ceil_div(s.N, t.wg_x * t.tn), ceil_div(rows, t.wg_y * t.tm),
+                                     static_cast<uint32_t>(nb)};
+      d.dispatch("gemm", {t.wg_x, t.wg_y, t.tm, t.tn, bias_kind, residual}, {wa, wb, wbias, wr}, wc, push, groups,
+                 label);
+    }
+  }
+}
+
+}  // namespace detail
+
+namespace {
+
 class GemmNode : public Op {
  public:
   GemmNode(std::string name, GemmSpec s) : name_(std::move(name)), s_(s) {}
@@ -49,90 +133,11 @@ class GemmNode : public Op {
   }
 
   void record(Dispatcher& d, std::span<const TensorRef> in, const TensorRef& out) const override {
-    const GemmSpec& s = s_;
-    const TensorRef& A = in[0];
-    const TensorRef& B = in[1];
-    const TensorRef& bias = s.bias ? in[2] : in[0];
-    const TensorRef& res = s.residual ? in[s.bias ? 3 : 2] : in[0];
-    Tiles t = gemm_tiles(d);
-
-    // Work in chunks of (batches, rows of M) whose bindings fit the device. Rows can
-    // be split only when A's and C's rows are their outer axis.
-    const uint64_t limit = d.max_binding_elements() - 64;
-    auto batch_extent = [&](const Strides& st, int64_t rows, int64_t cols, int64_t nb) {
-      return static_cast<uint64_t>((nb - 1) * st.b) + extent(st, rows, cols);
-    };
-    int64_t batch_chunk = s.batch, row_chunk = s.M;
-    auto fits = [&](int64_t nb, int64_t rows) {
-      return batch_extent(s.a, rows, s.K, nb) <= limit && batch_extent(s.c, rows, s.N, nb) <= limit &&
-             (s.bm.b == 0 ? extent(s.bm, s.K, s.N) : batch_extent(s.bm, s.K, s.N, nb)) <= limit;
-    };
-    while (batch_chunk > 1 && !fits(batch_chunk, s.M)) batch_chunk = (batch_chunk + 1) / 2;
-    if (!fits(batch_chunk, s.M)) {
-      check(s.a.r >= s.a.c * s.K && s.c.r >= s.c.c * s.N, name_, ": operands of ", s.M, "x", s.K, " by ", s.K,
-            "x", s.N, " exceed the device's binding limit and cannot be split");
-      while (row_chunk > 1 && !fits(1, row_chunk)) row_chunk = (row_chunk + 1) / 2;
-      check(fits(1, row_chunk), name_, ": one row exceeds the device's binding limit");
-    }
-
-    for (int64_t b0 = 0; b0 < s.batch; b0 += batch_chunk) {
-      int64_t nb = std::min(batch_chunk, s.batch - b0);
-      for (int64_t m0 = 0; m0 < s.M; m0 += row_chunk) {
-        int64_t rows = std::min(row_chunk, s.M - m0);
-        const uint64_t a_first = b0 * s.a.b + m0 * s.a.r, a_count = batch_extent(s.a, rows, s.K, nb);
-        const uint64_t b_first = s.bm.b == 0 ? 0 : b0 * s.bm.b;
-        const uint64_t b_count = s.bm.b == 0 ? extent(s.bm, s.K, s.N) : batch_extent(s.bm, s.K, s.N, nb);
-        Window wa = d.window(A, a_first, a_count);
-        Window wb = d.window(B, b_first, b_count);
-        std::optional<Window> wa4, wb4;
-        if (d.cpu_device() && vec4_layout()) {
-          wa4 = d.window_vec4(A, a_first, a_count);
-          wb4 = d.window_vec4(B, b_first, b_count);
-        }
-        Window wc = d.window(out, b0 * s.c.b + m0 * s.c.r, batch_extent(s.c, rows, s.N, nb));
-        Window wbias = s.bias == 2 ? d.window(bias, m0, rows) : s.bias == 1 ? d.whole(bias) : d.window(bias, 0, 1);
-        Window wr = s.residual ? d.window(res, b0 * s.c.b + m0 * s.c.r, batch_extent(s.c, rows, s.N, nb))
-                               : d.window(res, 0, 1);
-        struct {
-          int32_t M, N, K;
-          int32_t a_off, a_sb, a_sm, a_sk;
-          int32_t b_off, b_sb, b_sk, b_sn;
-          int32_t c_off, c_sb, c_sm, c_sn;
-          int32_t bias_off, r_off;
-          float alpha, div;
-        } push{i32(rows), i32(s.N), i32(s.K), i32(wa.shift), i32(s.a.b), i32(s.a.r), i32(s.a.c),
-               i32(wb.shift), i32(s.bm.b), i32(s.bm.r), i32(s.bm.c), i32(wc.shift), i32(s.c.b), i32(s.c.r),
-               i32(s.c.c), i32(wbias.shift), i32(wr.shift), s.alpha, s.div};
-        if (!d.cpu_device()) {  // GPUs: shared-memory tiles
-          std::array<uint32_t, 3> groups{ceil_div(s.N, 64), ceil_div(rows, 64), static_cast<uint32_t>(nb)};
-          d.dispatch("gemm_tiled", {static_cast<uint32_t>(s.bias), s.residual ? 1u : 0u}, {wa, wb, wbias, wr}, wc,
-                     push, groups, name_);
-          continue;
-        }
-        if (wa4 && wb4) {
-          push.a_off = i32(wa4->shift), push.b_off = i32(wb4->shift);
-          std::array<uint32_t, 3> groups{ceil_div(s.N, 8 * 8), ceil_div(rows, 8 * 8), static_cast<uint32_t>(nb)};
-          d.dispatch("gemm_vec4", {8, 8, 8, 8, static_cast<uint32_t>(s.bias), s.residual ? 1u : 0u},
-                     {*wa4, *wb4, wbias, wr}, wc, push, groups, name_);
-          continue;
-        }
-        std::array<uint32_t, 3> groups{ceil_div(s.N, t.wg_x * t.tn), ceil_div(rows, t.wg_y * t.tm),
-                                       static_cast<uint32_t>(nb)};
-        d.dispatch("gemm", {t.wg_x, t.wg_y, t.tm, t.tn, static_cast<uint32_t>(s.bias), s.residual ? 1u : 0u},
-                   {wa, wb, wbias, wr}, wc, push, groups, name_);
-      }
-    }
+    record_gemm(d, name_, s_, in[0], in[1], s_.bias ? &in[2] : nullptr, s_.residual ? &in[s_.bias ? 3 : 2] : nullptr,
+                out);
   }
 
  private:
-  // A contiguous along K, B along N, both in whole texels: the vec4 kernel applies.
-  bool vec4_layout() const {
-    const GemmSpec& s = s_;
-    auto m4 = [](int64_t v) { return v % 4 == 0; };
-    return s.a.c == 1 && s.bm.c == 1 && m4(s.K) && m4(s.N) && (m4(s.a.r) || s.M == 1) && m4(s.a.b) &&
-           m4(s.bm.r) && m4(s.bm.b);
-  }
-
   std::string name_;
   GemmSpec s_;
 };

@@ -43,6 +43,28 @@ void for_chunks(uint64_t total, uint64_t per_chunk, F&& body) {
 // parameter. Shape-only parameters give shape-only transposes.
 std::optional<Value> transposed_param(Value w);
 
+// Strides in elements of one operand: batch, then its two matrix axes.
+struct Strides {
+  int64_t b = 0, r = 0, c = 0;
+};
+
+// C(m, n) = alpha * sum_k A(m, k) B(k, n) (+ bias) (+ residual), divided by div, for
+// `batch` matrices; operand x's element (batch i, row r, col c) sits at
+// base + i * b + r * r_stride + c * c_stride of its tensor.
+struct GemmSpec {
+  int64_t batch = 1, M = 0, N = 0, K = 0;
+  Strides a, bm, c;  // a(m, k), bm(k, n), c(m, n)
+  int64_t a_base = 0, b_base = 0, c_base = 0;  // the residual shares C's layout
+  int bias = 0;      // 0 none, 1 per n, 2 per m
+  bool residual = false;
+  float alpha = 1.0f;
+  float div = 1.0f;  // the result is divided by this (diffusers' output_scale_factor)
+};
+
+// Records the dispatches of one GEMM (the kernel chosen for the device and layout).
+void record_gemm(Dispatcher& d, const std::string& label, const GemmSpec& s, const TensorRef& A, const TensorRef& B,
+                 const TensorRef* bias, const TensorRef* residual, const TensorRef& out);
+
 Value conv1x1_as_gemm(Value x, Value weight, Value bias, Value residual, float output_scale);
 
 }  // namespace diffcalib::ops::detail

@@ -63,8 +63,11 @@ Value layer_norm(Value x, Value gamma, Value beta, float eps);
 
 // ---- attention.cpp -----------------------------------------------------------
 // softmax(q k^T * scale) v per head; q [B, Nq, H*D], k/v [B, Nk, H*D] -> [B, Nq, H*D].
-// scale defaults to 1/sqrt(D).
-Value attention(Value q, Value k, Value v, int heads, std::optional<float> scale = std::nullopt);
+// scale defaults to 1/sqrt(D). Self attention (whole-texel rows, 32+ keys) runs as
+// GEMMs over chunks of (samples, queries) whose fp32 scores stay within
+// max_score_elements (0: 2^24, 64 MiB); other shapes run as one fused kernel.
+Value attention(Value q, Value k, Value v, int heads, std::optional<float> scale = std::nullopt,
+                int64_t max_score_elements = 0);
 // Keys one attention dispatch handles at this head size; longer key ranges run as
 // a chain of dispatches carrying the online-softmax state (lavapipe's loop limit).
 int64_t attention_keys_per_dispatch(int64_t head_dim);
