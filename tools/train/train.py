@@ -365,7 +365,10 @@ def train_unet(args):
         noisy = a.sqrt() * z_target + (1 - a).sqrt() * noise
         v_target = a.sqrt() * noise - (1 - a).sqrt() * z_target
         pred = unet(torch.cat([z_img, noisy], dim=1), t, embed.expand(b, -1, -1)).sample
-        loss = F.mse_loss(pred, v_target)
+        # the incident latents vary little around their mean (rms 0.054 against the depth
+        # latents' 0.34 on diffcalib-synth), so an unweighted loss is met by the mean camera
+        err = (pred - v_target).pow(2).mean(dim=(0, 2, 3))
+        loss = (args.incident_weight * err[:4].sum() + err[4:].sum()) / (4 * args.incident_weight + 4)
         opt.zero_grad()
         loss.backward()
         torch.nn.utils.clip_grad_norm_(params, 1.0)
@@ -434,6 +437,8 @@ def main():
     p.add_argument("--unet-batch", type=int, default=32)
     p.add_argument("--unet-lr", type=float, default=3e-4)
     p.add_argument("--mr-strength", type=float, default=0.9)
+    p.add_argument("--incident-weight", type=float, default=20.0,
+                   help="weight of the incident latent's 4 channels in the U-Net loss against depth's 4")
     p.add_argument("--ema", type=float, default=0.999)
     args = p.parse_args()
     torch.set_num_threads(args.threads)
