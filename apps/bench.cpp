@@ -5,6 +5,7 @@
 #include <algorithm>
 #include <chrono>
 #include <cstdio>
+#include <map>
 #include <random>
 #include <sstream>
 
@@ -37,6 +38,7 @@ struct BenchOptions {
   std::string device;
   int reps = 3;
   bool json = false;
+  bool profile = false;
 };
 
 std::vector<int64_t> parse_shape(const std::string& s) {
@@ -175,6 +177,7 @@ void run_model_bench(const BenchOptions& o) {
   std::mt19937 rng(3);
   std::uniform_real_distribution<float> u(-1, 1);
   for (float& v : image.data) v = u(rng);
+  pipe.set_unet_timing(o.profile);
   diffusion::RunOptions run;
   run.ensemble = o.ensemble;
   run.steps = o.steps;
@@ -198,6 +201,23 @@ void run_model_bench(const BenchOptions& o) {
                       {"peak_device_bytes", rt.allocator().stats().peak},
                       {"reserved_device_bytes", rt.allocator().stats().reserved}, {"unet_gflop", gflop},
                       {"unet_gflops_per_s", gflop / (step * 1e-3)}};
+  if (o.profile) {
+    // the last U-Net call's GPU time by op label, largest first
+    const int64_t batch = std::min<int64_t>(o.ensemble, r.plan.unet_batch);
+    std::map<std::string, std::pair<double, int>> by_label;
+    double gpu = 0;
+    for (auto& [label, ms] : pipe.unet_timings(batch, H / f, W / f)) {
+      by_label[label].first += ms, by_label[label].second += 1;
+      gpu += ms;
+    }
+    std::vector<std::pair<std::string, std::pair<double, int>>> rows(by_label.begin(), by_label.end());
+    std::sort(rows.begin(), rows.end(), [](auto& a, auto& b) { return a.second.first > b.second.first; });
+    nlohmann::json prof = nlohmann::json::array();
+    for (auto& [label, v] : rows)
+      prof.push_back({{"op", label}, {"ms", v.first}, {"dispatches", v.second}, {"share", v.first / gpu}});
+    j["unet_profile"] = prof;
+    j["unet_profile_gpu_ms"] = gpu;
+  }
   std::printf("%s\n", o.json ? j.dump().c_str() : j.dump(2).c_str());
 }
 
@@ -263,6 +283,7 @@ void add_bench_command(CLI::App& app) {
   cmd->add_option("--device", o->device, "device index or name substring");
   cmd->add_option("--reps", o->reps, "timed repetitions (median reported)");
   cmd->add_flag("--json", o->json, "one JSON object per line");
+  cmd->add_flag("--profile", o->profile, "with --model: the last U-Net call's GPU time per op (GPU timestamps)");
   cmd->callback([o] { run_bench(*o); });
 }
 

@@ -101,8 +101,10 @@ TEST_P(OpTest, LinearWithBiasAndResidual) {
     Shape x;
     int64_t n;
   };
-  // (129, 40) -> 200 and (3, 37, 64) -> 36 take the vec4 kernel (K, N multiples of 4), with ragged M
-  for (const C& c : {C{{1, 1}, 1}, C{{5, 3}, 7}, C{{2, 77, 64}, 65}, C{{3, 37, 130}, 19}, C{{129, 40}, 200}, C{{3, 37, 64}, 36}}) {
+  // (129, 40) -> 200 and (3, 37, 64) -> 36 take the vec4 kernel (K, N multiples of 4), with ragged M;
+  // (9, 1600) -> 24 also splits K into slices (CPU devices, fp32): bias and residual once
+  for (const C& c : {C{{1, 1}, 1}, C{{5, 3}, 7}, C{{2, 77, 64}, 65}, C{{3, 37, 130}, 19}, C{{129, 40}, 200}, C{{3, 37, 64}, 36},
+                     C{{9, 1600}, 24}}) {
     reset();
     HostTensor w = random_tensor({c.n, c.x.back()}, rng), b = random_tensor({c.n}, rng);
     Shape ys = c.x;
@@ -138,7 +140,8 @@ TEST_P(OpTest, LinearOverChannelsBothWays) {
 }
 
 TEST_P(OpTest, BatchedMatmul) {
-  for (auto [B, M, K, N] : std::vector<std::array<int64_t, 4>>{{1, 1, 1, 1}, {3, 17, 9, 33}, {2, 64, 64, 64}, {1, 65, 127, 3}}) {
+  // the last: K in 3 slices on CPU devices (fp32), each adding to C
+  for (auto [B, M, K, N] : std::vector<std::array<int64_t, 4>>{{1, 1, 1, 1}, {3, 17, 9, 33}, {2, 64, 64, 64}, {1, 65, 127, 3}, {2, 20, 1700, 12}}) {
     reset();
     HostTensor got = run_one(ops::matmul(in("a", random_tensor({B, M, K}, rng)), in("b", random_tensor({B, K, N}, rng)), 0.5f));
     Tol t = tol({2e-6, 1e-6}, {2e-3, 1e-5});
@@ -171,6 +174,7 @@ TEST_P(OpTest, Conv2dAnyKernelStridePadding) {
       {{1, 16, 128, 128}, 16, 3, {1, 1, 1, 1}, true, true},  // the shipped VAE's 128x128 level
       {{1, 3, 128, 128}, 16, 3, {1, 1, 1, 1}, true, false},  // its conv_in
       {{1, 16, 128, 128}, 16, 3, {2, 2, 0, 0, 1, 1}, true, false},  // its first downsample
+      {{2, 300, 4, 8}, 16, 3, {1, 1, 1, 1}, true, true},   // vec4 3x3 over 3 channel slices (CPU devices, fp32)
   };
   for (const C& c : cases) {
     reset();

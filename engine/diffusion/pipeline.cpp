@@ -185,9 +185,17 @@ Executor& Pipeline::unet(int64_t batch, int64_t h, int64_t w) {
                                  g.input("context", {batch, empty_embed_.shape[1], empty_embed_.shape[2]}, DType::f32));
     g.mark_output(y, "out");
     make_room({'u', batch, h, w}, graph_memory(g).total());
-    b.exec = std::make_unique<Executor>(rt_, g);
+    ExecutorOptions eo;
+    eo.timing = unet_timing_;
+    b.exec = std::make_unique<Executor>(rt_, g, eo);
   }
   return *b.exec;
+}
+
+std::vector<std::pair<std::string, double>> Pipeline::unet_timings(int64_t batch, int64_t h, int64_t w) const {
+  auto it = cache_.find({'u', batch, h, w});
+  return it == cache_.end() || !it->second.exec ? std::vector<std::pair<std::string, double>>{}
+                                                 : it->second.exec->timings();
 }
 
 RunPlan Pipeline::plan(int64_t H, int64_t W, int64_t ensemble, int64_t max_batch) const {

@@ -66,6 +66,10 @@ class Pipeline {
   const models::VaeConfig& vae_config() const { return vae_cfg_; }
   // Floating-point operations of one U-Net call at this batch and latent size (builds it if needed).
   double unet_flops(int64_t batch, int64_t h, int64_t w) { return unet(batch, h, w).flops(); }
+  // GPU timestamps around every U-Net dispatch from now on (U-Nets built later);
+  // unet_timings gives (op label, ms) of the last call at that batch and size.
+  void set_unet_timing(bool on) { unet_timing_ = on; }
+  std::vector<std::pair<std::string, double>> unet_timings(int64_t batch, int64_t h, int64_t w) const;
   // How a run at this processing size fits the device's memory budget.
   RunPlan plan(int64_t H, int64_t W, int64_t ensemble, int64_t max_batch = 0) const;
   // One latent [L, h, w] (already divided by the scaling factor) to an image [3, h*f, w*f], per plan.
@@ -97,6 +101,7 @@ class Pipeline {
   };
   std::map<std::tuple<char, int64_t, int64_t, int64_t>, Built> cache_;
   bool vae_fp32_ = false;
+  bool unet_timing_ = false;
   // plans by (H, W, ensemble, max_batch): sizing builds shape-only graphs, once per size
   mutable std::map<std::tuple<int64_t, int64_t, int64_t, int64_t>, RunPlan> plans_;
 };

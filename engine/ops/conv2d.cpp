@@ -85,6 +85,8 @@ class Conv2dNode : public Op {
   float output_scale_;
 };
 
+constexpr int64_t kCpuChannelSlice = 128;
+
 // 3x3 / stride 1 / pad 1 over rows of whole vec4 texels (W % 4 == 0; shaders/conv3x3_vec4.comp),
 // with the weights transposed once to [Ci*9, Co].
 class Conv3x3Vec4Node : public Op {
@@ -131,8 +133,22 @@ class Conv3x3Vec4Node : public Op {
              i32(wb.shift), i32(wr.shift), i32(wy.shift), i32(y_per), output_scale_};
       const uint64_t tiles = static_cast<uint64_t>(H * W) / tn;
       std::array<uint32_t, 3> groups{ceil_div(tiles, wg_x), ceil_div(Co / 8, wg_y), static_cast<uint32_t>(nb)};
-      d.dispatch("conv3x3_vec4", {wg_x, wg_y, bias_ ? 1u : 0u, residual_ ? 1u : 0u, tn}, {*wx, *ww, wb, wr}, wy, push,
-                 groups, name());
+      // CPU devices, fp32 outputs: input channels in slices of kCpuChannelSlice, each
+      // dispatch adding to Y, so the slice's weights and input rows stay in cache
+      // (lavapipe: 22-28 -> 40-45 GFLOP/s at 640-1280 channels). An fp16 Y would round
+      // every partial sum, so fp16 outputs take all channels at once.
+      const int64_t cc = d.cpu_device() && out.dtype == DType::f32 && Ci > kCpuChannelSlice ? kCpuChannelSlice : Ci;
+      for (int64_t c0 = 0; c0 < Ci; c0 += cc) {
+        const bool first = c0 == 0, last = c0 + cc >= Ci;
+        auto p = push;
+        p.Ci = i32(std::min(cc, Ci - c0));
+        p.x_off4 = i32(wx->shift / 4 + c0 * H * W / 4);
+        p.w_off4 = i32(ww->shift / 4 + c0 * 9 * Co / 4);
+        p.div = last ? output_scale_ : 1.0f;
+        if (!first) p.r_off = i32(wy.shift);
+        d.dispatch("conv3x3_vec4", {wg_x, wg_y, first && bias_ ? 1u : 0u, first ? (residual_ ? 1u : 0u) : 1u, tn},
+                   {*wx, *ww, wb, first ? wr : wy}, wy, p, groups, name());
+      }
     }
   }
 
