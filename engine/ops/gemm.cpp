@@ -215,16 +215,15 @@ Value linear(Value x, Value weight, Value bias, Value residual) {
   GemmSpec s;
   s.M = M, s.N = N, s.K = K;
   s.a = {0, K, 1};
-  s.bm = {0, 1, K};  // W[n][k] read as (k, n)
+  // W[n][k] read as (k, n): B transposed, which the vec4 kernel reads along K. On
+  // lavapipe that beat W^T [K, N] read along N by 1.2-1.4x at N >= 2560 (each
+  // workgroup's strip of W is then contiguous).
+  s.bm = {0, 1, K};
   s.c = {0, N, 1};
   s.bias = bias ? 1 : 0;
   s.residual = static_cast<bool>(residual);
   Shape out = x.shape();
   out.back() = N;
-  if (auto wt = transposed_param(weight)) {
-    s.bm = {0, N, 1};
-    return make_gemm("linear", s, x, *wt, bias, residual, out);
-  }
   return make_gemm("linear", s, x, weight, bias, residual, out);
 }
 
@@ -253,14 +252,10 @@ Value linear_to_channels(Value x, Value weight, Value bias, Value residual, int6
   GemmSpec s;
   s.batch = B, s.M = HW, s.N = N, s.K = K;
   s.a = {HW * K, K, 1};
-  s.bm = {0, 1, K};
+  s.bm = {0, 1, K};  // W read along K, as in linear()
   s.c = {N * HW, 1, HW};  // token m, channel n of NCHW
   s.bias = bias ? 1 : 0;
   s.residual = static_cast<bool>(residual);
-  if (auto wt = transposed_param(weight)) {
-    s.bm = {0, N, 1};
-    return make_gemm("linear_to_channels", s, x, *wt, bias, residual, {B, N, height, width});
-  }
   return make_gemm("linear_to_channels", s, x, weight, bias, residual, {B, N, height, width});
 }
 

@@ -39,8 +39,8 @@ void for_chunks(uint64_t total, uint64_t per_chunk, F&& body) {
 
 // A parameter [rows, ...] as its transpose [cols, rows] (cols = the other dimensions
 // flattened), made once per parameter and stored in the layout the fast kernels read
-// (linear weights as W^T [K, N], 3x3 weights as [Ci*9, Co]); nullopt when `w` is not a
-// parameter. Shape-only parameters give shape-only transposes.
+// (3x3 weights as [Ci*9, Co]); nullopt when `w` is not a parameter. Shape-only
+// parameters give shape-only transposes.
 std::optional<Value> transposed_param(Value w);
 
 // Strides in elements of one operand: batch, then its two matrix axes.
