@@ -39,6 +39,7 @@ struct BenchOptions {
   int reps = 3;
   bool json = false;
   bool profile = false;
+  bool unet_only = false;
 };
 
 std::vector<int64_t> parse_shape(const std::string& s) {
@@ -162,6 +163,25 @@ Result run_case(Runtime& rt, const Case& c, DType dt, int reps) {
   return r;
 }
 
+// Each stage's last call: GPU time by op label, largest first.
+void add_profile(nlohmann::json& j, const diffusion::Pipeline& pipe) {
+  for (auto [stage, key] : {std::pair{'e', "vae_encode"}, {'u', "unet"}, {'d', "vae_decode"}}) {
+    std::map<std::string, std::pair<double, int>> by_label;
+    double gpu = 0;
+    for (auto& [label, ms] : pipe.timings(stage)) {
+      by_label[label].first += ms, by_label[label].second += 1;
+      gpu += ms;
+    }
+    if (by_label.empty()) continue;
+    std::vector<std::pair<std::string, std::pair<double, int>>> rows(by_label.begin(), by_label.end());
+    std::sort(rows.begin(), rows.end(), [](auto& a, auto& b) { return a.second.first > b.second.first; });
+    nlohmann::json prof = nlohmann::json::array();
+    for (auto& [label, v] : rows)
+      prof.push_back({{"op", label}, {"ms", v.first}, {"dispatches", v.second}, {"share", v.first / gpu}});
+    j[std::string(key) + "_profile"] = {{"gpu_ms", gpu}, {"ops", prof}};
+  }
+}
+
 // The real pipeline on a model folder (random weights are fine): one JSON object.
 void run_model_bench(const BenchOptions& o) {
   check(o.precision == "fp32" || o.precision == "fp16", "--precision must be fp16 or fp32");
@@ -177,13 +197,28 @@ void run_model_bench(const BenchOptions& o) {
   std::mt19937 rng(3);
   std::uniform_real_distribution<float> u(-1, 1);
   for (float& v : image.data) v = u(rng);
-  pipe.set_unet_timing(o.profile);
+  pipe.set_timing(o.profile);
   diffusion::RunOptions run;
   run.ensemble = o.ensemble;
   run.steps = o.steps;
   const int64_t f = pipe.vae_config().downscale();
   const double gflop = pipe.unet_flops(o.ensemble, H / f, W / f) * 1e-9;
   const double setup_ms = std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t_setup).count();
+  if (o.unet_only) {
+    // U-Net calls alone on random latents, the whole ensemble in one batch (no memory plan)
+    std::vector<double> steps = pipe.time_unet(o.ensemble, H / f, W / f, o.steps);
+    std::vector<double> sorted = steps;
+    std::sort(sorted.begin(), sorted.end());
+    const double step = sorted[sorted.size() / 2];
+    nlohmann::json j = {{"device", rt.context().info().name}, {"precision", o.precision},
+                        {"processing_res", std::to_string(W) + "x" + std::to_string(H)}, {"ensemble", o.ensemble},
+                        {"steps", o.steps}, {"setup_ms", setup_ms}, {"unet_step_ms", step}, {"unet_steps_ms", steps},
+                        {"peak_device_bytes", rt.allocator().stats().peak}, {"unet_gflop", gflop},
+                        {"unet_gflops_per_s", gflop / (step * 1e-3)}};
+    if (o.profile) add_profile(j, pipe);
+    std::printf("%s\n", o.json ? j.dump().c_str() : j.dump(2).c_str());
+    return;
+  }
   auto t0 = std::chrono::steady_clock::now();
   diffusion::RunResult r = pipe.run(image, run);
   auto t1 = std::chrono::steady_clock::now();
@@ -201,23 +236,7 @@ void run_model_bench(const BenchOptions& o) {
                       {"peak_device_bytes", rt.allocator().stats().peak},
                       {"reserved_device_bytes", rt.allocator().stats().reserved}, {"unet_gflop", gflop},
                       {"unet_gflops_per_s", gflop / (step * 1e-3)}};
-  if (o.profile) {
-    // the last U-Net call's GPU time by op label, largest first
-    const int64_t batch = std::min<int64_t>(o.ensemble, r.plan.unet_batch);
-    std::map<std::string, std::pair<double, int>> by_label;
-    double gpu = 0;
-    for (auto& [label, ms] : pipe.unet_timings(batch, H / f, W / f)) {
-      by_label[label].first += ms, by_label[label].second += 1;
-      gpu += ms;
-    }
-    std::vector<std::pair<std::string, std::pair<double, int>>> rows(by_label.begin(), by_label.end());
-    std::sort(rows.begin(), rows.end(), [](auto& a, auto& b) { return a.second.first > b.second.first; });
-    nlohmann::json prof = nlohmann::json::array();
-    for (auto& [label, v] : rows)
-      prof.push_back({{"op", label}, {"ms", v.first}, {"dispatches", v.second}, {"share", v.first / gpu}});
-    j["unet_profile"] = prof;
-    j["unet_profile_gpu_ms"] = gpu;
-  }
+  if (o.profile) add_profile(j, pipe);
   std::printf("%s\n", o.json ? j.dump().c_str() : j.dump(2).c_str());
 }
 
@@ -283,7 +302,8 @@ void add_bench_command(CLI::App& app) {
   cmd->add_option("--device", o->device, "device index or name substring");
   cmd->add_option("--reps", o->reps, "timed repetitions (median reported)");
   cmd->add_flag("--json", o->json, "one JSON object per line");
-  cmd->add_flag("--profile", o->profile, "with --model: the last U-Net call's GPU time per op (GPU timestamps)");
+  cmd->add_flag("--unet-only", o->unet_only, "with --model: time --steps U-Net calls on random latents, batch --ensemble, nothing else");
+  cmd->add_flag("--profile", o->profile, "with --model: GPU time per op of the last encode, U-Net call and decode (timestamps)");
   cmd->callback([o] { run_bench(*o); });
 }
 

@@ -5,6 +5,7 @@
 #include <cmath>
 #include <cstdio>
 #include <filesystem>
+#include <random>
 
 #include "engine/diffusion/noise.h"
 #include "engine/error.h"
@@ -154,7 +155,7 @@ Executor& Pipeline::encoder(int64_t H, int64_t W, DType dt) {
     Value mean = models::build_vae_encoder(*b.graph, w, vae_cfg_, b.graph->input("image", {1, 3, H, W}, DType::f32));
     b.graph->mark_output(mean, "mean");
     make_room(key, graph_memory(*b.graph).total());
-    b.exec = std::make_unique<Executor>(rt_, *b.graph);
+    b.exec = std::make_unique<Executor>(rt_, *b.graph, executor_options());
   }
   return *b.exec;
 }
@@ -169,7 +170,7 @@ Executor& Pipeline::decoder(int64_t h, int64_t w, DType dt) {
                                           b.graph->input("latent", {1, vae_cfg_.latent_channels, h, w}, DType::f32));
     b.graph->mark_output(img, "image");
     make_room(key, graph_memory(*b.graph).total());
-    b.exec = std::make_unique<Executor>(rt_, *b.graph);
+    b.exec = std::make_unique<Executor>(rt_, *b.graph, executor_options());
   }
   return *b.exec;
 }
@@ -185,17 +186,41 @@ Executor& Pipeline::unet(int64_t batch, int64_t h, int64_t w) {
                                  g.input("context", {batch, empty_embed_.shape[1], empty_embed_.shape[2]}, DType::f32));
     g.mark_output(y, "out");
     make_room({'u', batch, h, w}, graph_memory(g).total());
-    ExecutorOptions eo;
-    eo.timing = unet_timing_;
-    b.exec = std::make_unique<Executor>(rt_, g, eo);
+    b.exec = std::make_unique<Executor>(rt_, g, executor_options());
   }
   return *b.exec;
 }
 
-std::vector<std::pair<std::string, double>> Pipeline::unet_timings(int64_t batch, int64_t h, int64_t w) const {
-  auto it = cache_.find({'u', batch, h, w});
-  return it == cache_.end() || !it->second.exec ? std::vector<std::pair<std::string, double>>{}
-                                                 : it->second.exec->timings();
+std::vector<double> Pipeline::time_unet(int64_t batch, int64_t h, int64_t w, int calls) {
+  Executor& net = unet(batch, h, w);
+  std::vector<float> context;
+  for (int64_t i = 0; i < batch; ++i) context.insert(context.end(), empty_embed_.data.begin(), empty_embed_.data.end());
+  net.set_input("context", context);
+  std::vector<float> x(static_cast<size_t>(batch * unet_cfg_.in_channels * h * w));
+  std::mt19937 rng(5);
+  std::normal_distribution<float> normal;
+  for (float& v : x) v = normal(rng);
+  net.set_input("sample", x);
+  net.set_input("t", std::vector<float>(static_cast<size_t>(batch), 501.0f));
+  std::vector<double> ms;
+  for (int i = 0; i < calls; ++i) {
+    const auto start = std::chrono::steady_clock::now();
+    net.run();
+    ms.push_back(ms_since(start));
+  }
+  return ms;
+}
+
+ExecutorOptions Pipeline::executor_options() const {
+  ExecutorOptions eo;
+  eo.timing = timing_;
+  return eo;
+}
+
+std::vector<std::pair<std::string, double>> Pipeline::timings(char stage) const {
+  for (const auto& [key, b] : cache_)
+    if (std::get<0>(key) == stage && b.exec) return b.exec->timings();
+  return {};
 }
 
 RunPlan Pipeline::plan(int64_t H, int64_t W, int64_t ensemble, int64_t max_batch) const {

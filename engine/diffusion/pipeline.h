@@ -66,10 +66,13 @@ class Pipeline {
   const models::VaeConfig& vae_config() const { return vae_cfg_; }
   // Floating-point operations of one U-Net call at this batch and latent size (builds it if needed).
   double unet_flops(int64_t batch, int64_t h, int64_t w) { return unet(batch, h, w).flops(); }
-  // GPU timestamps around every U-Net dispatch from now on (U-Nets built later);
-  // unet_timings gives (op label, ms) of the last call at that batch and size.
-  void set_unet_timing(bool on) { unet_timing_ = on; }
-  std::vector<std::pair<std::string, double>> unet_timings(int64_t batch, int64_t h, int64_t w) const;
+  // GPU timestamps around every dispatch of the stages built from now on; timings
+  // gives (op label, ms) of the last call of a stage: 'e' encoder, 'u' U-Net (the
+  // first batch size built), 'd' decoder.
+  void set_timing(bool on) { timing_ = on; }
+  // Wall milliseconds of `calls` U-Net calls on random latents (benchmarks).
+  std::vector<double> time_unet(int64_t batch, int64_t h, int64_t w, int calls);
+  std::vector<std::pair<std::string, double>> timings(char stage) const;
   // How a run at this processing size fits the device's memory budget.
   RunPlan plan(int64_t H, int64_t W, int64_t ensemble, int64_t max_batch = 0) const;
   // One latent [L, h, w] (already divided by the scaling factor) to an image [3, h*f, w*f], per plan.
@@ -85,6 +88,7 @@ class Pipeline {
   void make_room(const std::tuple<char, int64_t, int64_t, int64_t>& keep, uint64_t need);
   std::vector<float> decode_window(const std::vector<float>& latent, int64_t h, int64_t w, bool* fell_back);
   void note_fp16_overflow(const char* stage);
+  ExecutorOptions executor_options() const;
 
   Runtime& rt_;
   std::string folder_;
@@ -101,7 +105,7 @@ class Pipeline {
   };
   std::map<std::tuple<char, int64_t, int64_t, int64_t>, Built> cache_;
   bool vae_fp32_ = false;
-  bool unet_timing_ = false;
+  bool timing_ = false;
   // plans by (H, W, ensemble, max_batch): sizing builds shape-only graphs, once per size
   mutable std::map<std::tuple<int64_t, int64_t, int64_t, int64_t>, RunPlan> plans_;
 };
