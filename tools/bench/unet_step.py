@@ -5,7 +5,7 @@ size, batch and precision, in one run on one machine.
     python tools/bench/make_sd21_folder.py /tmp/sd21 --weights random   # once
     .venv/bin/python tools/bench/unet_step.py /tmp/sd21 --res 256 --batch 1 --precision fp32
 
-Prints the engine's `diffcalib bench --model` JSON, PyTorch's median step time,
+Prints the engine's `diffcalib bench --model --unet-only` JSON, PyTorch's median step time,
 and the ratio (PyTorch ms / engine ms: above 1 means the engine is faster).
 PyTorch runs with torch.get_num_threads() threads (all cores by default).
 """
@@ -54,7 +54,8 @@ def main():
     ap.add_argument("--max-device-memory", default="0")
     a = ap.parse_args()
     cmd = [a.engine, "bench", "--model", a.folder, "--processing-res", str(a.res), "--ensemble", str(a.batch),
-           "--steps", str(a.reps + 1), "--precision", a.precision, "--max-device-memory", a.max_device_memory, "--json"]
+           "--steps", str(a.reps + 1), "--precision", a.precision, "--max-device-memory", a.max_device_memory, "--unet-only",
+           "--json"]
     engine = json.loads(subprocess.run(cmd, check=True, capture_output=True, text=True).stdout)
     torch_ms, threads = torch_step_ms(a.folder, a.res, a.batch, a.precision, a.reps, a.torch_device)
     out = {"engine": engine, "torch_step_ms": torch_ms, "torch_threads": threads, "torch_device": a.torch_device,
