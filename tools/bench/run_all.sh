@@ -1,0 +1,19 @@
+#!/bin/bash
+# Every measurement of the README's performance section, in one run:
+#   tools/bench/run_all.sh [OUT]   (default /tmp/perf; needs build/, .venv and /tmp/sd21,
+#                                   see tools/bench/make_sd21_folder.py)
+# Stop anything else that uses the CPU first: the figures swing with load.
+set -eu
+cd "$(dirname "$0")/../.."
+out=${1:-/tmp/perf}
+model=${SD21:-/tmp/sd21}
+mkdir -p "$out"
+.venv/bin/python tools/bench/unet_step.py "$model" --res 256 --batch 1 --precision fp32 --reps 3 > "$out/step256_fp32.json"
+build/diffcalib bench --model "$model" --processing-res 256 --unet-only --steps 3 --precision fp16 --json > "$out/step256_fp16.json"
+build/diffcalib bench --model "$model" --processing-res 768 --unet-only --steps 2 --precision fp32 --profile --json > "$out/step768_fp32.json"
+build/diffcalib bench --model "$model" --processing-res 768 --unet-only --steps 1 --precision fp16 --json > "$out/step768_fp16.json"
+for p in fp32 fp16; do
+  build/diffcalib info "$model" --processing-res 768 --batch 10 --precision $p --max-device-memory 4 > "$out/plan768_$p.txt"
+done
+build/diffcalib bench --reps 2 --json > "$out/kernels768.json"
+echo "results in $out"
