@@ -40,6 +40,7 @@ struct BenchOptions {
   bool json = false;
   bool profile = false;
   bool unet_only = false;
+  bool random_weights = false;
 };
 
 std::vector<int64_t> parse_shape(const std::string& s) {
@@ -191,7 +192,7 @@ void run_model_bench(const BenchOptions& o) {
   Runtime rt(ro);
   const DType dt = o.precision == "fp16" ? DType::f16 : DType::f32;
   auto t_setup = std::chrono::steady_clock::now();
-  diffusion::Pipeline pipe(rt, o.model, dt);
+  diffusion::Pipeline pipe(rt, o.model, dt, "", o.random_weights);
   auto [W, H] = parse_size(o.processing_res, pipe.manifest().processing_res, "--processing-res");
   HostTensor image({3, H, W});
   std::mt19937 rng(3);
@@ -302,6 +303,8 @@ void add_bench_command(CLI::App& app) {
   cmd->add_option("--device", o->device, "device index or name substring");
   cmd->add_option("--reps", o->reps, "timed repetitions (median reported)");
   cmd->add_flag("--json", o->json, "one JSON object per line");
+  cmd->add_flag("--random-weights", o->random_weights,
+                "with --model: read only the configs and use random weights (no checkpoint needed)");
   cmd->add_flag("--unet-only", o->unet_only, "with --model: time --steps U-Net calls on random latents, batch --ensemble, nothing else");
   cmd->add_flag("--profile", o->profile, "with --model: GPU time per op of the last encode, U-Net call and decode (timestamps)");
   cmd->callback([o] { run_bench(*o); });

@@ -2,6 +2,9 @@
 // reference steps run with diffusers components (tools/golden/make_golden.py).
 #include <gtest/gtest.h>
 
+#include <unistd.h>
+
+#include <cmath>
 #include <filesystem>
 
 #include "engine/diffusion/ddim.h"
@@ -160,6 +163,39 @@ TEST_F(PipelineTest, SameSeedGivesBitIdenticalRuns) {
   EXPECT_EQ(a.depth.data, b.depth.data);
   o.seed = 8;
   EXPECT_NE(p.run(pipeline_image(), o).incident.data, a.incident.data);
+}
+
+// Benchmarks without a checkpoint: a folder of configs only runs with random
+// weights (deterministic per tensor name) and an all-zero 77-token embedding; the
+// same folder without random weights is a clear error.
+TEST_F(PipelineTest, ConfigsOnlyFolderRunsWithRandomWeights) {
+  namespace fs = std::filesystem;
+  const fs::path dir = fs::temp_directory_path() / ("diffcalib-configs-" + std::to_string(::getpid()));
+  fs::remove_all(dir);
+  for (const char* part : {"unet", "vae", "scheduler"}) fs::create_directories(dir / part);
+  fs::copy_file(kGolden + "unet/config.json", dir / "unet" / "config.json");
+  fs::copy_file(kGolden + "vae/config.json", dir / "vae" / "config.json");
+  fs::copy_file(kGolden + "scheduler/scheduler_config.json", dir / "scheduler" / "scheduler_config.json");
+  EXPECT_THROW(diffusion::Pipeline(runtime(), dir.string(), DType::f32), Error);
+  diffusion::RunOptions o;
+  o.ensemble = 2;
+  o.steps = 2;
+  diffusion::RunResult a, b;
+  {
+    diffusion::Pipeline p(runtime(), dir.string(), DType::f32, "", true);
+    a = p.run(pipeline_image(), o);
+  }
+  {
+    diffusion::Pipeline p(runtime(), dir.string(), DType::f32, "", true);
+    b = p.run(pipeline_image(), o);
+  }
+  fs::remove_all(dir);
+  ASSERT_EQ(a.incident.shape, (Shape{pipeline_image().shape[1], pipeline_image().shape[2], 3}));
+  for (float v : a.incident.data) ASSERT_TRUE(std::isfinite(v));
+  EXPECT_EQ(a.incident.data, b.incident.data);
+  // random weights are not the checkpoint's: the golden model gives another map
+  diffusion::Pipeline real(runtime(), kGolden, DType::f32);
+  EXPECT_NE(real.run(pipeline_image(), o).incident.data, a.incident.data);
 }
 
 // Under a budget too small for the whole decode, the plan tiles it; the blended

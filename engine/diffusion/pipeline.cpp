@@ -105,21 +105,26 @@ HostTensor load_empty_text_embedding(const std::string& folder) {
   return t;
 }
 
-Pipeline::Pipeline(Runtime& rt, const std::string& folder, DType precision, const std::string& manifest_path)
-    : rt_(rt), folder_(folder), precision_(precision) {
+Pipeline::Pipeline(Runtime& rt, const std::string& folder, DType precision, const std::string& manifest_path,
+                   bool random_weights)
+    : rt_(rt), folder_(folder), precision_(precision), random_weights_(random_weights) {
   const fs::path dir(folder);
   check(fs::is_directory(dir), folder, ": model folder not found");
   manifest_ = Manifest::load(manifest_path.empty() ? (dir / "diffcalib.json").string() : manifest_path);
   unet_cfg_ = models::UNetConfig::parse(io::Config::load((dir / "unet" / "config.json").string()));
   vae_cfg_ = models::VaeConfig::parse(io::Config::load((dir / "vae" / "config.json").string()));
   scheduler_ = DdimScheduler::from_config(io::Config::load((dir / "scheduler" / "scheduler_config.json").string()));
-  empty_embed_ = load_empty_text_embedding(folder);
+  const bool has_embed = fs::exists(dir / "empty_text_embed.npy") || fs::exists(dir / "empty_text_embed.pt") ||
+                         fs::exists(dir / "empty_text_embed.safetensors");
+  empty_embed_ = random_weights && !has_embed ? HostTensor({1, 77, unet_cfg_.cross_attention_dim})
+                                              : load_empty_text_embedding(folder);
   const int64_t L = vae_cfg_.latent_channels;
   check(unet_cfg_.in_channels == 3 * L && unet_cfg_.out_channels == 2 * L, folder, ": the U-Net takes ",
         unet_cfg_.in_channels, " and gives ", unet_cfg_.out_channels, " channels; DiffCalib needs ", 3 * L, " and ",
         2 * L);
   check(empty_embed_.shape[2] == unet_cfg_.cross_attention_dim, folder, ": the empty text embedding is ",
         empty_embed_.shape, " but the U-Net's cross_attention_dim is ", unet_cfg_.cross_attention_dim);
+  if (random_weights_) return;
   // Check every tensor of both checkpoints against the configs now (shapes only).
   {
     models::Weights w(models::open_checkpoint((dir / "unet").string()), precision_, "unet", true);
@@ -150,7 +155,7 @@ Executor& Pipeline::encoder(int64_t H, int64_t W, DType dt) {
   const auto key = std::make_tuple(dt == precision_ ? 'e' : 'E', int64_t{1}, H, W);
   auto& b = cache_[key];
   if (!b.exec) {
-    models::Weights w(models::open_checkpoint(folder_ + "/vae"), dt, "vae");
+    models::Weights w = weights("vae", dt);
     b.graph = std::make_unique<Graph>(dt);
     Value mean = models::build_vae_encoder(*b.graph, w, vae_cfg_, b.graph->input("image", {1, 3, H, W}, DType::f32));
     b.graph->mark_output(mean, "mean");
@@ -164,7 +169,7 @@ Executor& Pipeline::decoder(int64_t h, int64_t w, DType dt) {
   const auto key = std::make_tuple(dt == precision_ ? 'd' : 'D', int64_t{1}, h, w);
   auto& b = cache_[key];
   if (!b.exec) {
-    models::Weights wt(models::open_checkpoint(folder_ + "/vae"), dt, "vae");
+    models::Weights wt = weights("vae", dt);
     b.graph = std::make_unique<Graph>(dt);
     Value img = models::build_vae_decoder(*b.graph, wt, vae_cfg_,
                                           b.graph->input("latent", {1, vae_cfg_.latent_channels, h, w}, DType::f32));
@@ -178,7 +183,7 @@ Executor& Pipeline::decoder(int64_t h, int64_t w, DType dt) {
 Executor& Pipeline::unet(int64_t batch, int64_t h, int64_t w) {
   auto& b = cache_[{'u', batch, h, w}];
   if (!b.exec) {
-    models::Weights wt(models::open_checkpoint(folder_ + "/unet"), precision_, "unet");
+    models::Weights wt = weights("unet", precision_);
     b.graph = std::make_unique<Graph>(precision_);
     Graph& g = *b.graph;
     Value y = models::build_unet(g, wt, unet_cfg_, g.input("sample", {batch, unet_cfg_.in_channels, h, w}, DType::f32),
@@ -209,6 +214,11 @@ std::vector<double> Pipeline::time_unet(int64_t batch, int64_t h, int64_t w, int
     ms.push_back(ms_since(start));
   }
   return ms;
+}
+
+models::Weights Pipeline::weights(const std::string& part, DType dt) const {
+  if (random_weights_) return models::Weights::random(dt, part);
+  return models::Weights(models::open_checkpoint(folder_ + "/" + part), dt, part);
 }
 
 ExecutorOptions Pipeline::executor_options() const {

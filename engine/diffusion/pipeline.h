@@ -58,7 +58,11 @@ class Pipeline {
  public:
   // folder: unet/ vae/ scheduler/ empty_text_embed.* diffcalib.json (DESIGN.md).
   // manifest_path overrides folder/diffcalib.json.
-  Pipeline(Runtime& rt, const std::string& folder, DType precision, const std::string& manifest_path = "");
+  // random_weights: only the configs are read; every parameter gets random values
+  // (models::Weights::random), and the empty text embedding is zeros [1, 77, D]
+  // when the folder has none (benchmarks without a checkpoint).
+  Pipeline(Runtime& rt, const std::string& folder, DType precision, const std::string& manifest_path = "",
+           bool random_weights = false);
   ~Pipeline();
   // image: [3, H, W] in [-1, 1] at the processing size (a multiple of the VAE factor).
   RunResult run(const HostTensor& image, const RunOptions& o);
@@ -88,6 +92,7 @@ class Pipeline {
   void make_room(const std::tuple<char, int64_t, int64_t, int64_t>& keep, uint64_t need);
   std::vector<float> decode_window(const std::vector<float>& latent, int64_t h, int64_t w, bool* fell_back);
   void note_fp16_overflow(const char* stage);
+  models::Weights weights(const std::string& part, DType dt) const;
   ExecutorOptions executor_options() const;
 
   Runtime& rt_;
@@ -106,6 +111,7 @@ class Pipeline {
   std::map<std::tuple<char, int64_t, int64_t, int64_t>, Built> cache_;
   bool vae_fp32_ = false;
   bool timing_ = false;
+  bool random_weights_ = false;
   // plans by (H, W, ensemble, max_batch): sizing builds shape-only graphs, once per size
   mutable std::map<std::tuple<int64_t, int64_t, int64_t, int64_t>, RunPlan> plans_;
 };

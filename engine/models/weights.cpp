@@ -1,6 +1,9 @@
 #include "engine/models/weights.h"
 
+#include <cmath>
 #include <filesystem>
+#include <functional>
+#include <random>
 
 #include "engine/error.h"
 
@@ -8,6 +11,28 @@ namespace diffcalib::models {
 
 Weights::Weights(std::unique_ptr<io::TensorFile> file, DType dtype, std::string model_name, bool check_only)
     : file_(std::move(file)), dtype_(dtype), model_(std::move(model_name)), check_only_(check_only) {}
+
+Weights Weights::random(DType dtype, std::string model_name, uint64_t seed) {
+  Weights w(nullptr, dtype, std::move(model_name));
+  w.random_ = true;
+  w.seed_ = seed;
+  return w;
+}
+
+std::vector<float> Weights::random_values(const std::string& key, const Shape& shape) const {
+  std::vector<float> v(static_cast<size_t>(numel(shape)));
+  if (shape.size() == 1) {
+    const bool scale = key.size() >= 6 && key.compare(key.size() - 6, 6, "weight") == 0;
+    std::fill(v.begin(), v.end(), scale ? 1.0f : 0.0f);
+    return v;
+  }
+  const double fan_in = static_cast<double>(numel(shape) / shape[0]);
+  std::mt19937_64 rng(seed_ ^ std::hash<std::string>{}(key));
+  std::uniform_real_distribution<float> u(static_cast<float>(-1 / std::sqrt(fan_in)),
+                                          static_cast<float>(1 / std::sqrt(fan_in)));
+  for (float& x : v) x = u(rng);
+  return v;
+}
 
 const io::StoredTensor& Weights::find(const std::string& key, const Shape& shape) {
   check(file_ != nullptr, "internal: Weights::find without a file");
@@ -21,6 +46,10 @@ const io::StoredTensor& Weights::find(const std::string& key, const Shape& shape
 }
 
 Value Weights::get(Graph& g, const std::string& key, const Shape& shape) {
+  if (random_) {
+    parameters_ += static_cast<uint64_t>(numel(shape));
+    return g.param(key, shape, random_values(key, shape), dtype_);
+  }
   if (!file_) {
     parameters_ += static_cast<uint64_t>(numel(shape));
     return g.shape_only_param(key, shape, dtype_);
@@ -31,6 +60,14 @@ Value Weights::get(Graph& g, const std::string& key, const Shape& shape) {
 }
 
 Value Weights::get_rows(Graph& g, const std::string& key, const Shape& shape, int64_t rows) {
+  if (random_) {
+    parameters_ += static_cast<uint64_t>(numel(shape));
+    std::vector<float> all = random_values(key, shape);
+    Shape part = shape;
+    part[0] = rows;
+    all.resize(static_cast<size_t>(numel(part)));
+    return g.param(key + "[:" + std::to_string(rows) + "]", part, std::move(all), dtype_);
+  }
   if (!file_) {
     parameters_ += static_cast<uint64_t>(numel(shape));
     Shape part = shape;

@@ -17,6 +17,11 @@ class Weights {
   // Without a file, every parameter is shape-only (graphs built to be measured).
   // With check_only, shapes are checked against the file but no values are read.
   Weights(std::unique_ptr<io::TensorFile> file, DType dtype, std::string model_name, bool check_only = false);
+  // Random values instead of a checkpoint (benchmarks): PyTorch's default
+  // initialisation, uniform in +-1/sqrt(fan_in) for weights of rank 2 and up, 1
+  // for 1-D "weight" (norm scales), 0 for other 1-D tensors (biases); the same
+  // key always gets the same values.
+  static Weights random(DType dtype, std::string model_name, uint64_t seed = 1);
   // A parameter with this key and exactly this shape.
   Value get(Graph& g, const std::string& key, const Shape& shape);
   // The same, for when only the first `rows` of dimension 0 are needed (the mean half of quant_conv).
@@ -30,10 +35,13 @@ class Weights {
 
  private:
   const io::StoredTensor& find(const std::string& key, const Shape& shape);
+  std::vector<float> random_values(const std::string& key, const Shape& shape) const;
   std::unique_ptr<io::TensorFile> file_;
   DType dtype_;
   std::string model_;
   bool check_only_ = false;
+  bool random_ = false;
+  uint64_t seed_ = 0;
   std::set<std::string> used_;
   uint64_t parameters_ = 0;
 };
