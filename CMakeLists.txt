@@ -48,6 +48,11 @@ if(BLAS_FOUND)
   target_compile_definitions(diffcalib PRIVATE DIFFCALIB_HAVE_BLAS=1)
 endif()
 install(TARGETS diffcalib RUNTIME DESTINATION bin)
+# info + bench only, without OpenImageIO / HDF5 / BLAS at run time (--as-needed drops
+# the libraries it never calls), to carry to a machine with nothing but a Vulkan driver.
+add_executable(diffcalib-devcheck apps/devcheck.cpp apps/bench.cpp apps/info.cpp)
+target_link_libraries(diffcalib-devcheck PRIVATE diffcalib_engine Eigen3::Eigen)
+target_link_options(diffcalib-devcheck PRIVATE -Wl,--as-needed)
 
 # Procedural scenes with exact cameras (training and evaluation data).
 add_library(diffcalib_synth STATIC synth/scene.cpp)
