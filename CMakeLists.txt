@@ -41,7 +41,7 @@ target_include_directories(diffcalib_engine PUBLIC ${CMAKE_CURRENT_SOURCE_DIR})
 target_link_libraries(diffcalib_engine PUBLIC Vulkan::Vulkan Threads::Threads PRIVATE diffcalib_shaders PkgConfig::OIIO PkgConfig::HDF5 Eigen3::Eigen)
 
 find_package(BLAS)
-add_executable(diffcalib apps/diffcalib.cpp apps/bench.cpp apps/info.cpp apps/calibrate.cpp apps/eval.cpp)
+add_executable(diffcalib apps/diffcalib.cpp apps/run_app.cpp apps/bench.cpp apps/info.cpp apps/calibrate.cpp apps/eval.cpp)
 target_link_libraries(diffcalib PRIVATE diffcalib_engine Eigen3::Eigen)
 if(BLAS_FOUND)
   target_link_libraries(diffcalib PRIVATE ${BLAS_LIBRARIES})
@@ -50,7 +50,7 @@ endif()
 install(TARGETS diffcalib RUNTIME DESTINATION bin)
 # info + bench only, without OpenImageIO / HDF5 / BLAS at run time (--as-needed drops
 # the libraries it never calls), to carry to a machine with nothing but a Vulkan driver.
-add_executable(diffcalib-devcheck apps/devcheck.cpp apps/bench.cpp apps/info.cpp)
+add_executable(diffcalib-devcheck apps/devcheck.cpp apps/run_app.cpp apps/bench.cpp apps/info.cpp)
 target_link_libraries(diffcalib-devcheck PRIVATE diffcalib_engine Eigen3::Eigen)
 target_link_options(diffcalib-devcheck PRIVATE -Wl,--as-needed)
 

@@ -10,4 +10,7 @@ void add_calibrate_command(CLI::App& app);  // calibrate and solve
 void add_eval_command(CLI::App& app);
 // The model `calibrate` and `eval` use without --model (throws when there is none).
 std::string default_model();
+// Parses and runs `app`; every failure ends as one line on stderr ("PROGRAM: error: ...")
+// and exit status 1.
+int run_app(CLI::App& app, int argc, char** argv, const char* program);
 }  // namespace diffcalib::app

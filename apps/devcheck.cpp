@@ -2,7 +2,6 @@
 // libraries, so the binary can be carried to a machine that has only a Vulkan
 // driver (GPU checks; see tools/bench/README.md). Same failure contract as diffcalib.
 #include <CLI/CLI.hpp>
-#include <cstdio>
 
 #include "apps/commands.h"
 
@@ -11,13 +10,5 @@ int main(int argc, char** argv) {
   app.require_subcommand(1);
   diffcalib::app::add_info_command(app);
   diffcalib::app::add_bench_command(app);
-  try {
-    app.parse(argc, argv);
-  } catch (const CLI::ParseError& e) {
-    return app.exit(e);
-  } catch (const std::exception& e) {
-    std::fprintf(stderr, "diffcalib-devcheck: error: %s\n", e.what());
-    return 1;
-  }
-  return 0;
+  return diffcalib::app::run_app(app, argc, argv, "diffcalib-devcheck");
 }
