@@ -228,9 +228,10 @@ ExecutorOptions Pipeline::executor_options() const {
 }
 
 std::vector<std::pair<std::string, double>> Pipeline::timings(char stage) const {
+  const Executor* last = nullptr;  // keys sort by batch: the largest batch built
   for (const auto& [key, b] : cache_)
-    if (std::get<0>(key) == stage && b.exec) return b.exec->timings();
-  return {};
+    if (std::get<0>(key) == stage && b.exec) last = b.exec.get();
+  return last ? last->timings() : std::vector<std::pair<std::string, double>>{};
 }
 
 RunPlan Pipeline::plan(int64_t H, int64_t W, int64_t ensemble, int64_t max_batch) const {

@@ -71,8 +71,8 @@ class Pipeline {
   // Floating-point operations of one U-Net call at this batch and latent size (builds it if needed).
   double unet_flops(int64_t batch, int64_t h, int64_t w) { return unet(batch, h, w).flops(); }
   // GPU timestamps around every dispatch of the stages built from now on; timings
-  // gives (op label, ms) of the last call of a stage: 'e' encoder, 'u' U-Net (the
-  // first batch size built), 'd' decoder.
+  // gives (op label, ms) of the last call of a stage: 'e' encoder, 'u' U-Net (of
+  // the largest batch built), 'd' decoder.
   void set_timing(bool on) { timing_ = on; }
   // Wall milliseconds of `calls` U-Net calls on random latents (benchmarks).
   std::vector<double> time_unet(int64_t batch, int64_t h, int64_t w, int calls);
