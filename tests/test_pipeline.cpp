@@ -166,7 +166,7 @@ TEST_F(PipelineTest, SameSeedGivesBitIdenticalRuns) {
 }
 
 // Benchmarks without a checkpoint: a folder of configs only runs with random
-// weights (deterministic per tensor name) and an all-zero 77-token embedding; the
+// weights (deterministic per tensor name) and an all-zero 2-token embedding; the
 // same folder without random weights is a clear error.
 TEST_F(PipelineTest, ConfigsOnlyFolderRunsWithRandomWeights) {
   namespace fs = std::filesystem;

@@ -116,7 +116,7 @@ Pipeline::Pipeline(Runtime& rt, const std::string& folder, DType precision, cons
   scheduler_ = DdimScheduler::from_config(io::Config::load((dir / "scheduler" / "scheduler_config.json").string()));
   const bool has_embed = fs::exists(dir / "empty_text_embed.npy") || fs::exists(dir / "empty_text_embed.pt") ||
                          fs::exists(dir / "empty_text_embed.safetensors");
-  empty_embed_ = random_weights && !has_embed ? HostTensor({1, 77, unet_cfg_.cross_attention_dim})
+  empty_embed_ = random_weights && !has_embed ? HostTensor({1, 2, unet_cfg_.cross_attention_dim})
                                               : load_empty_text_embedding(folder);
   const int64_t L = vae_cfg_.latent_channels;
   check(unet_cfg_.in_channels == 3 * L && unet_cfg_.out_channels == 2 * L, folder, ": the U-Net takes ",

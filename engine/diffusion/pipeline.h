@@ -59,7 +59,7 @@ class Pipeline {
   // folder: unet/ vae/ scheduler/ empty_text_embed.* diffcalib.json (DESIGN.md).
   // manifest_path overrides folder/diffcalib.json.
   // random_weights: only the configs are read; every parameter gets random values
-  // (models::Weights::random), and the empty text embedding is zeros [1, 77, D]
+  // (models::Weights::random), and the empty text embedding is zeros [1, 2, D] (the official shape)
   // when the folder has none (benchmarks without a checkpoint).
   Pipeline(Runtime& rt, const std::string& folder, DType precision, const std::string& manifest_path = "",
            bool random_weights = false);

@@ -24,7 +24,7 @@ import time
 
 
 def context_tokens(folder, random):
-    """Tokens of the empty-text embedding the engine uses: the folder's, else 77 (random weights)."""
+    """Tokens of the empty-text embedding the engine uses: the folder's, else 2 (random weights, the official shape)."""
     import torch
     for name in ("empty_text_embed.pt", "empty_text_embed.safetensors", "empty_text_embed.npy"):
         path = os.path.join(folder, name)
@@ -38,7 +38,7 @@ def context_tokens(folder, random):
             return next(iter(safetensors.torch.load_file(path).values())).shape[-2]
     if not random:
         sys.exit(f"{folder}: no empty_text_embed file")
-    return 77
+    return 2
 
 
 def torch_step_ms(folder, res, batch, precision, reps, device, random):
