@@ -110,8 +110,15 @@ class Conv3x3Vec4Node : public Op {
     const int64_t batch_chunk = std::max<int64_t>(1, std::min<int64_t>(B, static_cast<int64_t>(
                                                          std::min(limit * 4 / x_per, limit / y_per))));
     const uint32_t tn = W % 8 == 0 ? 8 : 4;
+    // CPU devices: tiles of 4 rows x tn pixels x 8 channels where an image has at least
+    // 8 of them, else single rows. On lavapipe the 8 lanes of a SIMD vector must be 8
+    // tiles that share the weights' addresses: 4-row tiles then reach 55-67 GFLOP/s
+    // against 37-44 for single rows (16x16 to 128x128 images), but at 8x8 they leave
+    // only 2 tiles per image and the lanes spread over channels (15 against 37).
+    // GPUs keep single rows: 64 accumulators a thread would cost occupancy.
+    const uint32_t rows = d.cpu_device() && ceil_div(H, 4) * (W / tn) >= 8 ? 4 : 1, co4 = 2;
     // 32 invocations per workgroup, on channels rather than idle pixel tiles for small images
-    const uint64_t tiles_per_image = static_cast<uint64_t>(H * W) / tn;
+    const uint64_t tiles_per_image = static_cast<uint64_t>(ceil_div(H, rows)) * static_cast<uint64_t>(W / tn);
     uint32_t wg_x = 8;
     while (wg_x > 1 && wg_x / 2 >= tiles_per_image) wg_x /= 2;
     const uint32_t wg_y = 32 / wg_x;
@@ -131,8 +138,8 @@ class Conv3x3Vec4Node : public Op {
         float div;
       } push{i32(Ci), i32(H), i32(W), i32(Co), i32(wx->shift / 4), i32(x_per / 4), i32(ww->shift / 4),
              i32(wb.shift), i32(wr.shift), i32(wy.shift), i32(y_per), output_scale_};
-      const uint64_t tiles = static_cast<uint64_t>(H * W) / tn;
-      std::array<uint32_t, 3> groups{ceil_div(tiles, wg_x), ceil_div(Co / 8, wg_y), static_cast<uint32_t>(nb)};
+      std::array<uint32_t, 3> groups{ceil_div(tiles_per_image, wg_x), ceil_div(Co / (4 * co4), wg_y),
+                                     static_cast<uint32_t>(nb)};
       // CPU devices, fp32 outputs: input channels in slices of kCpuChannelSlice, each
       // dispatch adding to Y, so the slice's weights and input rows stay in cache
       // (lavapipe: 22-28 -> 40-45 GFLOP/s at 640-1280 channels). An fp16 Y would round
@@ -146,7 +153,7 @@ class Conv3x3Vec4Node : public Op {
         p.w_off4 = i32(ww->shift / 4 + c0 * 9 * Co / 4);
         p.div = last ? output_scale_ : 1.0f;
         if (!first) p.r_off = i32(wy.shift);
-        d.dispatch("conv3x3_vec4", {wg_x, wg_y, first && bias_ ? 1u : 0u, first ? (residual_ ? 1u : 0u) : 1u, tn},
+        d.dispatch("conv3x3_vec4", {wg_x, wg_y, first && bias_ ? 1u : 0u, first ? (residual_ ? 1u : 0u) : 1u, tn, rows, co4},
                    {*wx, *ww, wb, first ? wr : wy}, wy, p, groups, name());
       }
     }
