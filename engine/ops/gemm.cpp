@@ -107,7 +107,10 @@ void record_gemm(Dispatcher& d, const std::string& label, const GemmSpec& s, con
         continue;
       }
       if (wa4 && wb4) {
-        std::array<uint32_t, 3> groups{ceil_div(s.N, 8 * 8), ceil_div(rows, 8 * 8), static_cast<uint32_t>(nb)};
+        // 16 rows of C an invocation where M has them: on lavapipe about 10 % faster
+        // at the SD-2.1 shapes than 8 (`bench --op gemm`, 40 -> 44 GFLOP/s typical)
+        const uint32_t tm = rows >= 16 ? 16 : 8;
+        std::array<uint32_t, 3> groups{ceil_div(s.N, 8 * 8), ceil_div(rows, 8 * tm), static_cast<uint32_t>(nb)};
         const uint32_t nt = layout == Vec4Layout::nt ? 1u : 0u;
         // K in slices of kCpuKSlice, each dispatch adding to C, so the operand strips
         // stay in cache (lavapipe, K 2880-8640: about 1.4x). fp32 outputs only: an
@@ -121,7 +124,7 @@ void record_gemm(Dispatcher& d, const std::string& label, const GemmSpec& s, con
           p.b_off = i32(wb4->shift + k0 * (nt ? 1 : s.bm.r));
           p.div = last ? s.div : 1.0f;
           if (!first) p.r_off = i32(wc.shift);
-          d.dispatch("gemm_vec4", {8, 8, 8, 8, first ? bias_kind : 0u, first ? residual : 1u, nt},
+          d.dispatch("gemm_vec4", {8, 8, 8, 8, first ? bias_kind : 0u, first ? residual : 1u, nt, tm},
                      {*wa4, *wb4, wbias, first ? wr : wc}, wc, p, groups, label);
         }
         continue;
