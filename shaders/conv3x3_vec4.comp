@@ -26,15 +26,18 @@ layout(push_constant) uniform P {
   int x_off4, x_sb4, w_off4;  // in texels
   int bias_off, r_off, y_off, y_sb;
   float div;
+  int samples;
 } p;
 
 void main() {
-  const int tiles_per_row = p.Wd / TN;
-  const int tile = int(gl_WorkGroupID.x * gl_WorkGroupSize.x + gl_LocalInvocationID.x);
+  // x runs over the tiles of every sample, so the lanes that share a weight fetch
+  // (the same output channels) can be tiles of different samples in small images
+  const int tiles_per_row = p.Wd / TN, tiles = (p.H + ROWS - 1) / ROWS * tiles_per_row;
+  const int gtile = int(gl_WorkGroupID.x * gl_WorkGroupSize.x + gl_LocalInvocationID.x);
   const int co0 = int(gl_WorkGroupID.y * gl_WorkGroupSize.y + gl_LocalInvocationID.y) * 4 * CO4;
-  const int b = int(gl_WorkGroupID.z);
+  const int b = gtile / tiles, tile = gtile % tiles;
   const int oy0 = (tile / tiles_per_row) * ROWS, ox0 = (tile % tiles_per_row) * TN;
-  if (oy0 >= p.H || co0 >= p.Co) return;
+  if (b >= p.samples || co0 >= p.Co) return;
   const bool has_left = ox0 > 0, has_right = ox0 + TN < p.Wd;
   const int row4 = p.Wd >> 2, plane4 = p.H * row4, co4 = p.Co >> 2;
 

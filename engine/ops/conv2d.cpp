@@ -110,20 +110,22 @@ class Conv3x3Vec4Node : public Op {
     const int64_t batch_chunk = std::max<int64_t>(1, std::min<int64_t>(B, static_cast<int64_t>(
                                                          std::min(limit * 4 / x_per, limit / y_per))));
     const uint32_t tn = W % 8 == 0 ? 8 : 4;
-    // CPU devices: tiles of 4 rows x tn pixels x 8 channels where an image has at least
-    // 8 of them, else single rows. On lavapipe the 8 lanes of a SIMD vector must be 8
-    // tiles that share the weights' addresses: 4-row tiles then reach 55-67 GFLOP/s
-    // against 37-44 for single rows (16x16 to 128x128 images), but at 8x8 they leave
-    // only 2 tiles per image and the lanes spread over channels (15 against 37).
+    // CPU devices: tiles of 4 rows x tn pixels x 8 channels where the samples of a
+    // dispatch have at least 8 of them, else single rows. On lavapipe the 8 lanes of
+    // a SIMD vector must be 8 tiles that share the weights' addresses: 4-row tiles
+    // then reach 55-67 GFLOP/s against 37-44 for single rows (16x16 to 128x128
+    // images), but one 8x8 image has only 2 and the lanes spread over channels (15
+    // against 37).
     // GPUs keep single rows: 64 accumulators a thread would cost occupancy.
-    const uint32_t rows = d.cpu_device() && ceil_div(H, 4) * (W / tn) >= 8 ? 4 : 1, co4 = 2;
-    // 32 invocations per workgroup, on channels rather than idle pixel tiles for small images
+    const uint32_t rows = d.cpu_device() && ceil_div(H, 4) * (W / tn) * batch_chunk >= 8 ? 4 : 1, co4 = 2;
     const uint64_t tiles_per_image = static_cast<uint64_t>(ceil_div(H, rows)) * static_cast<uint64_t>(W / tn);
-    uint32_t wg_x = 8;
-    while (wg_x > 1 && wg_x / 2 >= tiles_per_image) wg_x /= 2;
-    const uint32_t wg_y = 32 / wg_x;
     for (int64_t b0 = 0; b0 < B; b0 += batch_chunk) {
       const int64_t nb = std::min(batch_chunk, B - b0);
+      // 32 invocations per workgroup, on channels rather than idle tiles for small images
+      const uint64_t tiles = tiles_per_image * static_cast<uint64_t>(nb);
+      uint32_t wg_x = 8;
+      while (wg_x > 1 && wg_x / 2 >= tiles) wg_x /= 2;
+      const uint32_t wg_y = 32 / wg_x;
       auto wx = d.window_vec4(x, static_cast<uint64_t>(b0) * x_per, static_cast<uint64_t>(nb) * x_per);
       auto ww = d.window_vec4(wt, 0, static_cast<uint64_t>(wt.numel()));
       check(wx && ww, "conv2d_3x3: operands are not texel-aligned (internal error)");
@@ -136,10 +138,10 @@ class Conv3x3Vec4Node : public Op {
         int32_t x_off4, x_sb4, w_off4;
         int32_t bias_off, r_off, y_off, y_sb;
         float div;
+        int32_t samples;
       } push{i32(Ci), i32(H), i32(W), i32(Co), i32(wx->shift / 4), i32(x_per / 4), i32(ww->shift / 4),
-             i32(wb.shift), i32(wr.shift), i32(wy.shift), i32(y_per), output_scale_};
-      std::array<uint32_t, 3> groups{ceil_div(tiles_per_image, wg_x), ceil_div(Co / (4 * co4), wg_y),
-                                     static_cast<uint32_t>(nb)};
+             i32(wb.shift), i32(wr.shift), i32(wy.shift), i32(y_per), output_scale_, i32(nb)};
+      std::array<uint32_t, 3> groups{ceil_div(tiles, wg_x), ceil_div(Co / (4 * co4), wg_y), 1};
       // CPU devices, fp32 outputs: input channels in slices of kCpuChannelSlice, each
       // dispatch adding to Y, so the slice's weights and input rows stay in cache
       // (lavapipe: 22-28 -> 40-45 GFLOP/s at 640-1280 channels). An fp16 Y would round
