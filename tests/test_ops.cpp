@@ -178,6 +178,8 @@ TEST_P(OpTest, Conv2dAnyKernelStridePadding) {
       {{1, 5, 10, 32}, 16, 3, {1, 1, 1, 1}, true, true},   // 4-row tiles, the last one half outside the image
       {{2, 3, 9, 36}, 8, 3, {1, 1, 1, 1}, false, false},  // 4-row tiles of 4 pixels, batch 2
       {{1, 160, 8, 32}, 8, 3, {1, 1, 1, 1}, true, true},   // 4-row tiles over 2 channel slices
+      {{8, 6, 4, 4}, 8, 3, {1, 1, 1, 1}, true, true},      // 4-row tiles from 8 samples of the 4x4 level
+      {{5, 4, 6, 8}, 16, 3, {1, 1, 1, 1}, true, false},    // 4-row tiles over samples, half outside
   };
   for (const C& c : cases) {
     reset();
