@@ -180,6 +180,11 @@ TEST_P(OpTest, Conv2dAnyKernelStridePadding) {
       {{1, 160, 8, 32}, 8, 3, {1, 1, 1, 1}, true, true},   // 4-row tiles over 2 channel slices
       {{8, 6, 4, 4}, 8, 3, {1, 1, 1, 1}, true, true},      // 4-row tiles from 8 samples of the 4x4 level
       {{5, 4, 6, 8}, 16, 3, {1, 1, 1, 1}, true, false},    // 4-row tiles over samples, half outside
+      {{2, 6, 16, 16}, 8, 3, {2, 2, 1, 1}, true, true},    // vec4 3x3 stride 2 (U-Net downsample), 8-pixel tiles
+      {{1, 5, 8, 24}, 16, 3, {2, 2, 1, 1}, false, false},  // stride 2, 4-pixel tiles (12 output columns)
+      {{1, 3, 40, 64}, 8, 3, {2, 2, 1, 1}, true, false},   // stride 2, 4-row tiles
+      {{1, 4, 34, 32}, 8, 3, {2, 2, 0, 0, 1, 1}, true, true},  // the VAE's pad, 4-row tiles, the last one partial
+      {{1, 140, 8, 16}, 16, 3, {2, 2, 1, 1}, true, false}, // stride 2 over 2 channel slices
   };
   for (const C& c : cases) {
     reset();

@@ -87,13 +87,13 @@ class Conv2dNode : public Op {
 
 constexpr int64_t kCpuChannelSlice = 128;
 
-// 3x3 / stride 1 / pad 1 over rows of whole vec4 texels (W % 4 == 0; shaders/conv3x3_vec4.comp),
-// with the weights transposed once to [Ci*9, Co].
+// 3x3, stride 1 or 2, over rows of whole vec4 texels (shaders/conv3x3_vec4.comp), with
+// the weights transposed once to [Ci*9, Co]. `pad` is the top and left padding.
 class Conv3x3Vec4Node : public Op {
  public:
-  Conv3x3Vec4Node(bool bias, bool residual, float output_scale)
-      : bias_(bias), residual_(residual), output_scale_(output_scale) {}
-  std::string name() const override { return "conv2d_3x3"; }
+  Conv3x3Vec4Node(int stride, int pad, bool bias, bool residual, float output_scale)
+      : stride_(stride), pad_(pad), bias_(bias), residual_(residual), output_scale_(output_scale) {}
+  std::string name() const override { return stride_ == 1 ? "conv2d_3x3" : "conv2d_3x3_s2"; }
   double flops(std::span<const TensorRef> in, const TensorRef& out) const override {
     return 2.0 * static_cast<double>(out.numel()) * static_cast<double>(in[1].shape[0]);
   }
@@ -102,14 +102,15 @@ class Conv3x3Vec4Node : public Op {
     const TensorRef& bias = bias_ ? in[2] : in[0];
     const TensorRef& res = residual_ ? in[bias_ ? 3 : 2] : in[0];
     const int64_t B = x.shape[0], Ci = x.shape[1], H = x.shape[2], W = x.shape[3], Co = out.shape[1];
-    const uint64_t x_per = static_cast<uint64_t>(Ci * H * W), y_per = static_cast<uint64_t>(Co * H * W);
+    const int64_t Ho = out.shape[2], Wo = out.shape[3];
+    const uint64_t x_per = static_cast<uint64_t>(Ci * H * W), y_per = static_cast<uint64_t>(Co * Ho * Wo);
     // a binding counts vec4 texels for x and the weights, elements for the output
     const uint64_t limit = d.max_binding_elements() - 64;
     check(x_per / 4 <= limit && y_per <= limit && static_cast<uint64_t>(wt.numel()) / 4 <= limit,
           "conv2d_3x3: one sample of ", x.shape, " -> ", out.shape, " exceeds the device's binding limit");
     const int64_t batch_chunk = std::max<int64_t>(1, std::min<int64_t>(B, static_cast<int64_t>(
                                                          std::min(limit * 4 / x_per, limit / y_per))));
-    const uint32_t tn = W % 8 == 0 ? 8 : 4;
+    const uint32_t tn = Wo % 8 == 0 ? 8 : 4;
     // CPU devices: tiles of 4 rows x tn pixels x 8 channels where the samples of a
     // dispatch have at least 8 of them, else single rows. On lavapipe the 8 lanes of
     // a SIMD vector must be 8 tiles that share the weights' addresses: 4-row tiles
@@ -117,8 +118,8 @@ class Conv3x3Vec4Node : public Op {
     // images), but one 8x8 image has only 2 and the lanes spread over channels (15
     // against 37).
     // GPUs keep single rows: 64 accumulators a thread would cost occupancy.
-    const uint32_t rows = d.cpu_device() && ceil_div(H, 4) * (W / tn) * batch_chunk >= 8 ? 4 : 1, co4 = 2;
-    const uint64_t tiles_per_image = static_cast<uint64_t>(ceil_div(H, rows)) * static_cast<uint64_t>(W / tn);
+    const uint32_t rows = d.cpu_device() && ceil_div(Ho, 4) * (Wo / tn) * batch_chunk >= 8 ? 4 : 1, co4 = 2;
+    const uint64_t tiles_per_image = static_cast<uint64_t>(ceil_div(Ho, rows)) * static_cast<uint64_t>(Wo / tn);
     for (int64_t b0 = 0; b0 < B; b0 += batch_chunk) {
       const int64_t nb = std::min(batch_chunk, B - b0);
       // 32 invocations per workgroup, on channels rather than idle tiles for small images
@@ -138,9 +139,9 @@ class Conv3x3Vec4Node : public Op {
         int32_t x_off4, x_sb4, w_off4;
         int32_t bias_off, r_off, y_off, y_sb;
         float div;
-        int32_t samples;
-      } push{i32(Ci), i32(H), i32(W), i32(Co), i32(wx->shift / 4), i32(x_per / 4), i32(ww->shift / 4),
-             i32(wb.shift), i32(wr.shift), i32(wy.shift), i32(y_per), output_scale_, i32(nb)};
+        int32_t samples, Ho, Wo;
+      } push{i32(Ci), i32(H), i32(W), i32(Co), i32(wx->shift / 4), i32(x_per / 4), i32(ww->shift / 4), i32(wb.shift),
+             i32(wr.shift), i32(wy.shift), i32(y_per), output_scale_, i32(nb), i32(Ho), i32(Wo)};
       std::array<uint32_t, 3> groups{ceil_div(tiles, wg_x), ceil_div(Co / (4 * co4), wg_y), 1};
       // CPU devices, fp32 outputs: input channels in slices of kCpuChannelSlice, each
       // dispatch adding to Y, so the slice's weights and input rows stay in cache
@@ -155,13 +156,15 @@ class Conv3x3Vec4Node : public Op {
         p.w_off4 = i32(ww->shift / 4 + c0 * 9 * Co / 4);
         p.div = last ? output_scale_ : 1.0f;
         if (!first) p.r_off = i32(wy.shift);
-        d.dispatch("conv3x3_vec4", {wg_x, wg_y, first && bias_ ? 1u : 0u, first ? (residual_ ? 1u : 0u) : 1u, tn, rows, co4},
+        d.dispatch("conv3x3_vec4", {wg_x, wg_y, first && bias_ ? 1u : 0u, first ? (residual_ ? 1u : 0u) : 1u, tn, rows, co4,
+                                    static_cast<uint32_t>(stride_), static_cast<uint32_t>(pad_)},
                    {*wx, *ww, wb, first ? wr : wy}, wy, p, groups, name());
       }
     }
   }
 
  private:
+  int stride_, pad_;
   bool bias_, residual_;
   float output_scale_;
 };
@@ -187,13 +190,19 @@ Value conv2d(Value x, Value weight, Value bias, const Conv2dParams& p, Value res
   if (weight.dim(2) == 1 && weight.dim(3) == 1 && p.stride_h == 1 && p.stride_w == 1 && p.pad_h == 0 && p.pad_w == 0 &&
       p.bottom() == 0 && p.right() == 0)
     return conv1x1_as_gemm(x, weight, bias, residual, output_scale);
-  const bool fast = weight.dim(2) == 3 && weight.dim(3) == 3 && p.stride_h == 1 && p.stride_w == 1 && p.pad_h == 1 &&
-                    p.pad_w == 1 && p.bottom() == 1 && p.right() == 1 && x.dim(3) % 4 == 0 && weight.dim(0) % 8 == 0;
+  // the vec4 kernel: 3x3, stride 1 with padding 1, or stride 2 with padding 1 or the VAE's
+  // (0, 1, 0, 1); input and output rows of whole texels, channels in eights
+  const int s = p.stride_h, pad = p.pad_h;
+  const bool fast = weight.dim(2) == 3 && weight.dim(3) == 3 && p.stride_w == s && p.pad_w == pad &&
+                    p.bottom() == 1 && p.right() == 1 && (s == 1 ? pad == 1 : s == 2 && (pad == 0 || pad == 1)) &&
+                    x.dim(3) % 4 == 0 && OW % 4 == 0 && weight.dim(0) % 8 == 0;
   std::optional<Value> wt = fast ? transposed_param(weight) : std::nullopt;
   std::vector<Value> inputs{x, wt ? *wt : weight};
   if (bias) inputs.push_back(bias);
   if (residual) inputs.push_back(residual);
-  if (wt) return add_node<Conv3x3Vec4Node>(g, inputs, out, static_cast<bool>(bias), static_cast<bool>(residual), output_scale);
+  if (wt)
+    return add_node<Conv3x3Vec4Node>(g, inputs, out, s, pad, static_cast<bool>(bias), static_cast<bool>(residual),
+                                     output_scale);
   return add_node<Conv2dNode>(g, inputs, out, p, static_cast<bool>(bias), static_cast<bool>(residual), output_scale);
 }
 
