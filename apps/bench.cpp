@@ -28,6 +28,13 @@ namespace diffcalib::app {
 
 namespace {
 
+// The median; for an even count, the mean of the middle two.
+double median(std::vector<double> v) {
+  std::sort(v.begin(), v.end());
+  const size_t n = v.size();
+  return n == 0 ? 0.0 : n % 2 ? v[n / 2] : (v[n / 2 - 1] + v[n / 2]) / 2;
+}
+
 struct BenchOptions {
   std::string model, processing_res;
   int ensemble = 1, steps = 2;
@@ -95,8 +102,7 @@ double blas_gemm_ms(int64_t M, int64_t N, int64_t K, int reps) {
     auto t1 = std::chrono::steady_clock::now();
     if (r) times.push_back(std::chrono::duration<double, std::milli>(t1 - t0).count());
   }
-  std::sort(times.begin(), times.end());
-  return times[times.size() / 2];
+  return median(times);
 #else
   (void)M, (void)N, (void)K, (void)reps;
   return 0;
@@ -157,8 +163,7 @@ Result run_case(Runtime& rt, const Case& c, DType dt, int reps) {
     for (auto& [label, ms] : ex.timings()) gpu += ms;
     if (i) times.push_back(gpu > 0 ? gpu : std::chrono::duration<double, std::milli>(t1 - t0).count());
   }
-  std::sort(times.begin(), times.end());
-  r.ms = times[times.size() / 2];
+  r.ms = median(times);
   r.gflop = ex.flops() * 1e-9;
   if (gm) r.blas_ms = blas_gemm_ms(gm, gn, gk, reps);
   return r;
@@ -206,14 +211,16 @@ void run_model_bench(const BenchOptions& o) {
   const double gflop = pipe.unet_flops(o.ensemble, H / f, W / f) * 1e-9;
   const double setup_ms = std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t_setup).count();
   if (o.unet_only) {
-    // U-Net calls alone on random latents, the whole ensemble in one batch (no memory plan)
-    std::vector<double> steps = pipe.time_unet(o.ensemble, H / f, W / f, o.steps);
-    std::vector<double> sorted = steps;
-    std::sort(sorted.begin(), sorted.end());
-    const double step = sorted[sorted.size() / 2];
+    // U-Net calls alone on random latents, the whole ensemble in one batch (no memory plan),
+    // after one untimed warm-up call (first touch of the memory, lazy driver work)
+    std::vector<double> steps = pipe.time_unet(o.ensemble, H / f, W / f, o.steps + 1);
+    const double warmup = steps.front();
+    steps.erase(steps.begin());
+    const double step = median(steps);
     nlohmann::json j = {{"device", rt.context().info().name}, {"precision", o.precision},
                         {"processing_res", std::to_string(W) + "x" + std::to_string(H)}, {"ensemble", o.ensemble},
-                        {"steps", o.steps}, {"setup_ms", setup_ms}, {"unet_step_ms", step}, {"unet_steps_ms", steps},
+                        {"steps", o.steps}, {"setup_ms", setup_ms}, {"warmup_ms", warmup}, {"unet_step_ms", step},
+                        {"unet_steps_ms", steps},
                         {"peak_device_bytes", rt.allocator().stats().peak}, {"unet_gflop", gflop},
                         {"unet_gflops_per_s", gflop / (step * 1e-3)}};
     if (o.profile) add_profile(j, pipe);
@@ -225,9 +232,7 @@ void run_model_bench(const BenchOptions& o) {
   auto t1 = std::chrono::steady_clock::now();
   calib::solve_4dof(r.incident);  // timed, result unused
   auto t2 = std::chrono::steady_clock::now();
-  std::vector<double> steps = r.step_ms;
-  std::sort(steps.begin(), steps.end());
-  const double step = steps[steps.size() / 2];
+  const double step = median(r.step_ms);
   nlohmann::json j = {{"device", rt.context().info().name}, {"precision", o.precision},
                       {"processing_res", std::to_string(W) + "x" + std::to_string(H)}, {"ensemble", o.ensemble},
                       {"steps", o.steps}, {"setup_ms", setup_ms}, {"vae_encode_ms", r.encode_ms},

@@ -5,6 +5,7 @@
 #include <OpenImageIO/imageio.h>
 #include <nlohmann/json.hpp>
 
+#include <algorithm>
 #include <array>
 #include <cmath>
 #include <cstring>
@@ -308,4 +309,34 @@ TEST_F(CalibrateCli, DemoCalibratesTheExampleWithTheShippedModel) {
   EXPECT_LT(e_b, 0.15) << r.out;
   EXPECT_TRUE(fs::exists(out / "intrinsics.json"));
   EXPECT_TRUE(fs::exists(out / "points.ply"));
+}
+
+// `diffcalib bench --model` prints one JSON object with the performance issue's
+// keys; the step time is the true median of the timed steps, and with
+// --unet-only the warm-up call is reported apart and left out of it.
+TEST(BenchCli, ModelBenchReportsTheContractKeysAndMedians) {
+  auto median = [](std::vector<double> v) {
+    std::sort(v.begin(), v.end());
+    return v.size() % 2 ? v[v.size() / 2] : (v[v.size() / 2 - 1] + v[v.size() / 2]) / 2;
+  };
+  CliRun r = run_cli("bench --model " + kGolden + " --processing-res 64x48 --ensemble 2 --steps 4 --json");
+  ASSERT_EQ(r.code, 0) << r.err;
+  nlohmann::json j = nlohmann::json::parse(r.out, nullptr, false);
+  ASSERT_FALSE(j.is_discarded()) << r.out;
+  for (const char* k : {"device", "precision", "vae_encode_ms", "unet_step_ms", "vae_decode_ms", "solve_ms", "total_ms",
+                        "peak_device_bytes", "unet_gflop", "unet_gflops_per_s"})
+    EXPECT_TRUE(j.contains(k)) << k << " missing from " << r.out;
+  ASSERT_EQ(j["unet_steps_ms"].size(), 4u);
+  EXPECT_DOUBLE_EQ(j["unet_step_ms"].get<double>(), median(j["unet_steps_ms"].get<std::vector<double>>()));
+  EXPECT_GT(j["unet_gflop"].get<double>(), 0);
+  EXPECT_NEAR(j["unet_gflops_per_s"].get<double>(), j["unet_gflop"].get<double>() / (j["unet_step_ms"].get<double>() * 1e-3),
+              1e-9 * j["unet_gflops_per_s"].get<double>());
+
+  r = run_cli("bench --model " + kGolden + " --processing-res 64x48 --ensemble 2 --steps 3 --unet-only --json");
+  ASSERT_EQ(r.code, 0) << r.err;
+  j = nlohmann::json::parse(r.out, nullptr, false);
+  ASSERT_FALSE(j.is_discarded()) << r.out;
+  ASSERT_EQ(j["unet_steps_ms"].size(), 3u);
+  EXPECT_GT(j["warmup_ms"].get<double>(), 0);
+  EXPECT_DOUBLE_EQ(j["unet_step_ms"].get<double>(), median(j["unet_steps_ms"].get<std::vector<double>>()));
 }

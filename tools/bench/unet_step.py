@@ -84,7 +84,7 @@ def main():
                     help="a folder of configs only: random weights on both sides (engine: --random-weights)")
     a = ap.parse_args()
     cmd = [a.engine, "bench", "--model", a.folder, "--processing-res", str(a.res), "--ensemble", str(a.batch),
-           "--steps", str(a.reps + 1), "--precision", a.precision, "--max-device-memory", a.max_device_memory, "--unet-only",
+           "--steps", str(a.reps), "--precision", a.precision, "--max-device-memory", a.max_device_memory, "--unet-only",
            "--json"] + (["--random-weights"] if a.random else [])
     engine = json.loads(subprocess.run(cmd, check=True, capture_output=True, text=True).stdout)
     torch_ms, threads = torch_step_ms(a.folder, a.res, a.batch, a.precision, a.reps, a.torch_device, a.random)
