@@ -185,6 +185,8 @@ TEST_P(OpTest, Conv2dAnyKernelStridePadding) {
       {{1, 3, 40, 64}, 8, 3, {2, 2, 1, 1}, true, false},   // stride 2, 4-row tiles
       {{1, 4, 34, 32}, 8, 3, {2, 2, 0, 0, 1, 1}, true, true},  // the VAE's pad, 4-row tiles, the last one partial
       {{1, 140, 8, 16}, 16, 3, {2, 2, 1, 1}, true, false}, // stride 2 over 2 channel slices
+      {{1, 20, 4, 4}, 32, 3, {1, 1, 1, 1}, true, true},    // single rows of 16 channels (the 4x4 level)
+      {{1, 140, 8, 8}, 48, 3, {1, 1, 1, 1}, false, true},  // single rows of 16 channels, 2 channel slices
   };
   for (const C& c : cases) {
     reset();

@@ -116,9 +116,13 @@ class Conv3x3Vec4Node : public Op {
     // a SIMD vector must be 8 tiles that share the weights' addresses: 4-row tiles
     // then reach 55-67 GFLOP/s against 37-44 for single rows (16x16 to 128x128
     // images), but one 8x8 image has only 2 and the lanes spread over channels (15
-    // against 37).
-    // GPUs keep single rows: 64 accumulators a thread would cost occupancy.
-    const uint32_t rows = d.cpu_device() && ceil_div(Ho, 4) * (Wo / tn) * batch_chunk >= 8 ? 4 : 1, co4 = 2;
+    // against 37). Single rows there take 16 channels where Co allows: more FMAs per
+    // gathered input fetch (one 4x4 image of 1280 channels: 13.8 -> 16.5 GFLOP/s;
+    // 8x8: 37 -> 42-44). GPUs keep single rows of 8 channels: 64 accumulators a
+    // thread would cost occupancy.
+    const bool cpu = d.cpu_device();
+    const uint32_t rows = cpu && ceil_div(Ho, 4) * (Wo / tn) * batch_chunk >= 8 ? 4 : 1;
+    const uint32_t co4 = cpu && rows == 1 && Co % 16 == 0 ? 4 : 2;
     const uint64_t tiles_per_image = static_cast<uint64_t>(ceil_div(Ho, rows)) * static_cast<uint64_t>(Wo / tn);
     for (int64_t b0 = 0; b0 < B; b0 += batch_chunk) {
       const int64_t nb = std::min(batch_chunk, B - b0);
