@@ -8,8 +8,8 @@
 // each input row the tile touches as S * TN / 4 + 2 vec4 texels (one either side)
 // and reuses them for the 3 kernel columns and every output row they feed; the
 // weights come pre-transposed to [Ci*9, Co] so 4 output channels of one tap are one
-// vec4 fetch. S = 1, ROWS = 1, TN = 8, CO4 = 2: 10 fetches feed 192 FMAs; ROWS = 4:
-// 42 fetches feed 1152 FMAs (conv2d.cpp says where each is used).
+// vec4 fetch. S = 1, TN = 8, CO4 = 2, per input channel: ROWS = 1, 30 fetches feed
+// 576 FMAs; ROWS = 4, 42 fetches feed 2304 (conv2d.cpp says where each is used).
 #include "common.glsl"
 layout(local_size_x_id = 0, local_size_y_id = 1) in;
 layout(constant_id = 2) const int HAS_BIAS = 1;
