@@ -10,6 +10,7 @@
 #include <sstream>
 
 #include "apps/commands.h"
+#include "apps/stats.h"
 #include "apps/options.h"
 #include "engine/error.h"
 #include "engine/graph/executor.h"
@@ -27,13 +28,6 @@ extern "C" void sgemm_(const char* ta, const char* tb, const int* m, const int* 
 namespace diffcalib::app {
 
 namespace {
-
-// The median; for an even count, the mean of the middle two.
-double median(std::vector<double> v) {
-  std::sort(v.begin(), v.end());
-  const size_t n = v.size();
-  return n == 0 ? 0.0 : n % 2 ? v[n / 2] : (v[n / 2 - 1] + v[n / 2]) / 2;
-}
 
 struct BenchOptions {
   std::string model, processing_res;
@@ -102,7 +96,7 @@ double blas_gemm_ms(int64_t M, int64_t N, int64_t K, int reps) {
     auto t1 = std::chrono::steady_clock::now();
     if (r) times.push_back(std::chrono::duration<double, std::milli>(t1 - t0).count());
   }
-  return median(times);
+  return median_of(times);
 #else
   (void)M, (void)N, (void)K, (void)reps;
   return 0;
@@ -163,7 +157,7 @@ Result run_case(Runtime& rt, const Case& c, DType dt, int reps) {
     for (auto& [label, ms] : ex.timings()) gpu += ms;
     if (i) times.push_back(gpu > 0 ? gpu : std::chrono::duration<double, std::milli>(t1 - t0).count());
   }
-  r.ms = median(times);
+  r.ms = median_of(times);
   r.gflop = ex.flops() * 1e-9;
   if (gm) r.blas_ms = blas_gemm_ms(gm, gn, gk, reps);
   return r;
@@ -216,7 +210,7 @@ void run_model_bench(const BenchOptions& o) {
     std::vector<double> steps = pipe.time_unet(o.ensemble, H / f, W / f, o.steps + 1);
     const double warmup = steps.front();
     steps.erase(steps.begin());
-    const double step = median(steps);
+    const double step = median_of(steps);
     nlohmann::json j = {{"device", rt.context().info().name}, {"precision", o.precision},
                         {"processing_res", std::to_string(W) + "x" + std::to_string(H)}, {"ensemble", o.ensemble},
                         {"steps", o.steps}, {"setup_ms", setup_ms}, {"warmup_ms", warmup}, {"unet_step_ms", step},
@@ -232,7 +226,7 @@ void run_model_bench(const BenchOptions& o) {
   auto t1 = std::chrono::steady_clock::now();
   calib::solve_4dof(r.incident);  // timed, result unused
   auto t2 = std::chrono::steady_clock::now();
-  const double step = median(r.step_ms);
+  const double step = median_of(r.step_ms);
   nlohmann::json j = {{"device", rt.context().info().name}, {"precision", o.precision},
                       {"processing_res", std::to_string(W) + "x" + std::to_string(H)}, {"ensemble", o.ensemble},
                       {"steps", o.steps}, {"setup_ms", setup_ms}, {"vae_encode_ms", r.encode_ms},

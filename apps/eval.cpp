@@ -20,6 +20,7 @@
 #include <sstream>
 
 #include "apps/commands.h"
+#include "apps/stats.h"
 #include "apps/options.h"
 #include "calib/metrics.h"
 #include "calib/solver.h"
@@ -327,14 +328,6 @@ std::optional<calib::CloudScore> score_reconstruction(const EvalOptions& o, cons
   const auto truth_cloud = calib::back_project(s.depth.data, truth_valid, s.truth, stride);
   if (predicted_cloud.empty() || truth_cloud.empty()) return std::nullopt;
   return calib::compare_clouds(predicted_cloud, truth_cloud, o.f_threshold);
-}
-
-double mean_of(std::vector<double> v) { return v.empty() ? 0 : std::accumulate(v.begin(), v.end(), 0.0) / static_cast<double>(v.size()); }
-double median_of(std::vector<double> v) {
-  if (v.empty()) return 0;
-  std::sort(v.begin(), v.end());
-  const size_t n = v.size();
-  return n % 2 ? v[n / 2] : 0.5 * (v[n / 2 - 1] + v[n / 2]);
 }
 
 json intrinsics_json(const calib::Intrinsics& k) {
