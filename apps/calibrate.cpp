@@ -85,9 +85,9 @@ class QuietStderr {
 struct ImageRun {
   std::string path, out_dir;
   io::LoadedImage img;
-  HostTensor rgb;  // [3, H, W] in [-1, 1] at the processing size
+  HostTensor rgb;  // [3, h, w] in [-1, 1]: the image as resized onto the canvas (its region of it)
   diffusion::RunResult run;
-  double aspect = 1;  // fy / fx that a square-pixel camera has after the resize
+  double aspect = 1;  // fy / fx that a square-pixel camera has after the resize (1 in a letterbox, up to rounding)
 };
 
 ImageRun infer(diffusion::Pipeline& pipe, const CalibrateOptions& o, const std::string& path, const std::string& out_dir) {
@@ -101,20 +101,27 @@ ImageRun infer(diffusion::Pipeline& pipe, const CalibrateOptions& o, const std::
   auto [W, H] = parse_size(o.processing_res, pipe.manifest().processing_res, "--processing-res");
   const int64_t f = pipe.vae_config().downscale();
   check(W % f == 0 && H % f == 0, "--processing-res ", W, "x", H, " must be a multiple of ", f);
-  r.rgb = io::resize_image(r.img.rgb, W, H);
-  for (float& v : r.rgb.data) v = v * 2.0f - 1.0f;
+  const diffusion::Region region = diffusion::fit_region(r.img.width, r.img.height, W, H, pipe.manifest().letterbox());
+  const HostTensor canvas = diffusion::frame_image(r.img.rgb, W, H, region);
   diffusion::RunOptions ro;
+  ro.region = region;
   ro.steps = o.steps;
   ro.ensemble = o.ensemble;
   ro.seed = o.seed;
   ro.max_batch = o.batch;
   if (!o.noise.empty()) ro.noise = io::read_npy(o.noise);
   if (!o.quiet)
-    std::fprintf(stderr, "%s: %lldx%lld -> %lldx%lld, %d members x %d steps\n", path.c_str(),
+    std::fprintf(stderr, "%s: %lldx%lld -> %lldx%lld%s, %d members x %d steps\n", path.c_str(),
                  static_cast<long long>(r.img.width), static_cast<long long>(r.img.height), static_cast<long long>(W),
-                 static_cast<long long>(H), o.ensemble, o.steps);
-  r.run = pipe.run(r.rgb, ro);
-  r.aspect = (static_cast<double>(H) / r.img.height) / (static_cast<double>(W) / r.img.width);
+                 static_cast<long long>(H),
+                 region.covers(W, H) ? ""
+                                     : (" (letterbox: " + std::to_string(region.width) + "x" +
+                                        std::to_string(region.height) + " at " + std::to_string(region.x) + "," +
+                                        std::to_string(region.y) + ")").c_str(),
+                 o.ensemble, o.steps);
+  r.run = pipe.run(canvas, ro);
+  r.rgb = diffusion::crop_chw(canvas, region);
+  r.aspect = (static_cast<double>(region.height) / r.img.height) / (static_cast<double>(region.width) / r.img.width);
   return r;
 }
 

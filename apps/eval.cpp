@@ -610,13 +610,12 @@ void run_eval(const EvalOptions& o) {
         auto [W, H] = parse_size(o.processing_res, pipe->manifest().processing_res, "--processing-res");
         const int64_t f = pipe->vae_config().downscale();
         check(W % f == 0 && H % f == 0, "--processing-res ", W, "x", H, " must be a multiple of ", f);
-        HostTensor rgb = io::resize_image(s.image.rgb, W, H);
-        for (float& v : rgb.data) v = v * 2.0f - 1.0f;
         diffusion::RunOptions ro;
         ro.steps = o.steps;
         ro.ensemble = o.ensemble;
         ro.seed = o.seed;
-        diffusion::RunResult run = pipe->run(rgb, ro);
+        ro.region = diffusion::fit_region(s.image.width, s.image.height, W, H, pipe->manifest().letterbox());
+        diffusion::RunResult run = pipe->run(diffusion::frame_image(s.image.rgb, W, H, *ro.region), ro);
         incident = std::move(run.incident);
         depth = std::move(run.depth);
       } else {

@@ -151,6 +151,40 @@ TEST_F(CalibrateCli, EveryOutputFileReadsBack) {
   EXPECT_NEAR(nlohmann::json::parse(se.out)["fx"].get<double>(), j["fx"].get<double>(), 1e-9);
 }
 
+// A letterbox model (diffcalib.json "resize": "letterbox"): the 64x48 image sits
+// in a 64x64 canvas; every output is the image's region, and the intrinsics are
+// solved there, so `solve` on the written map agrees with calibrate.
+TEST_F(CalibrateCli, LetterboxModelWritesTheImagesRegion) {
+  fs::path model = dir_ / "letterbox-model";
+  fs::create_directories(model);
+  for (const char* sub : {"unet", "vae", "scheduler"}) fs::create_directory_symlink(kGolden + sub, model / sub);
+  fs::copy_file(kGolden + "empty_text_embed.pt", model / "empty_text_embed.pt");
+  std::ifstream pcd(kGolden + "diffcalib_pcd.json");
+  nlohmann::json manifest = nlohmann::json::parse(pcd);
+  manifest["resize"] = "letterbox";
+  std::ofstream(model / "diffcalib.json") << manifest.dump();
+  fs::path out = dir_ / "out";
+  CliRun r = run_cli("calibrate " + kGolden + "pipeline_image.ppm --model " + model.string() +
+                     " --ensemble 2 --steps 2 --json --out " + out.string());
+  ASSERT_EQ(r.code, 0) << r.err;
+  EXPECT_NE(r.err.find("64x48 -> 64x64 (letterbox: 64x48 at 0,8)"), std::string::npos) << r.err;
+  nlohmann::json j = nlohmann::json::parse(r.out);
+  EXPECT_EQ(j["processing"]["width"], 64);
+  EXPECT_EQ(j["processing"]["height"], 48);
+  EXPECT_NEAR(j["fx"].get<double>(), j["processing"]["fx"].get<double>(), 1e-9);  // the region is the image's own size
+  EXPECT_EQ(io::read_npy((out / "incident.npy").string()).shape, (Shape{48, 64, 3}));
+  EXPECT_EQ(io::read_npy((out / "depth.npy").string()).shape, (Shape{48, 64}));
+  CliRun s = run_cli("solve " + (out / "incident.npy").string() + " --json");
+  ASSERT_EQ(s.code, 0) << s.err;
+  EXPECT_NEAR(nlohmann::json::parse(s.out)["fx"].get<double>(), j["fx"].get<double>(), 1e-9);
+  EXPECT_NEAR(nlohmann::json::parse(s.out)["cy"].get<double>(), j["cy"].get<double>(), 1e-9);
+
+  manifest["resize"] = "crop";
+  std::ofstream(model / "diffcalib.json") << manifest.dump();
+  expect_refused("calibrate " + kGolden + "pipeline_image.ppm --model " + model.string() + " --steps 1 --ensemble 1",
+                 "resize must be 'squash' or 'letterbox'");
+}
+
 TEST_F(CalibrateCli, SharedCameraGivesOneIntrinsicsForAllImages) {
   fs::copy_file(kGolden + "pipeline_image.ppm", dir_ / "a.ppm");
   fs::copy_file(kGolden + "pipeline_image.ppm", dir_ / "b.ppm");

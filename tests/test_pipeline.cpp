@@ -4,10 +4,14 @@
 
 #include <unistd.h>
 
+#include <algorithm>
+#include <array>
 #include <cmath>
 #include <filesystem>
+#include <random>
 
 #include "engine/diffusion/ddim.h"
+#include "engine/diffusion/framing.h"
 #include "engine/diffusion/noise.h"
 #include "engine/diffusion/pipeline.h"
 #include "engine/error.h"
@@ -258,4 +262,73 @@ TEST_F(PipelineTest, Fp16VaeOverflowFallsBackToFp32) {
   fell_back = false;
   const HostTensor normal = random_latent(4, h, w, 10);
   EXPECT_EQ(fp16.decode(normal.data, h, w, plan16, &fell_back), fp32.decode(normal.data, h, w, plan32));
+}
+
+// Letterbox framing (diffcalib.json "resize"): the region an image lands in, the
+// canvas the network sees, and the crops back. The numbers are the training
+// recipe's (tools/train/train.py fit_region) for the same sizes.
+TEST(Framing, RegionsAgreeWithTheTrainingRecipe) {
+  using diffusion::fit_region;
+  auto same = [](const diffusion::Region& r, std::array<int64_t, 4> want) {
+    return r.x == want[0] && r.y == want[1] && r.width == want[2] && r.height == want[3];
+  };
+  EXPECT_TRUE(same(fit_region(1920, 1080, 128, 128, false), {0, 0, 128, 128}));  // squash fills the canvas
+  EXPECT_TRUE(same(fit_region(1920, 1080, 128, 128, true), {0, 28, 128, 72}));
+  EXPECT_TRUE(same(fit_region(128, 85, 128, 128, true), {0, 21, 128, 85}));
+  EXPECT_TRUE(same(fit_region(96, 128, 128, 128, true), {16, 0, 96, 128}));
+  EXPECT_TRUE(same(fit_region(300, 300, 128, 128, true), {0, 0, 128, 128}));
+  EXPECT_TRUE(same(fit_region(1000, 3, 128, 128, true), {0, 63, 128, 1}));  // a side never rounds to 0
+  EXPECT_TRUE(same(fit_region(400, 100, 64, 48, true), {0, 16, 64, 16}));    // a non-square canvas: the tighter side
+  EXPECT_TRUE(same(fit_region(100, 400, 64, 48, true), {26, 0, 12, 48}));
+  EXPECT_THROW(fit_region(0, 10, 64, 64, true), Error);
+}
+
+TEST(Framing, CanvasHoldsTheImageInItsRegionAndGreyAround) {
+  std::mt19937 rng(5);
+  const HostTensor rgb = random_tensor({3, 6, 10}, rng, 0.0f, 1.0f);
+  const diffusion::Region g = diffusion::fit_region(10, 6, 10, 10, true);
+  ASSERT_EQ(g.y, 2);
+  const HostTensor canvas = diffusion::frame_image(rgb, 10, 10, g);
+  ASSERT_EQ(canvas.shape, (Shape{3, 10, 10}));
+  for (int64_t c = 0; c < 3; ++c)
+    for (int64_t y = 0; y < 10; ++y)
+      for (int64_t x = 0; x < 10; ++x) {
+        const float v = canvas.data[static_cast<size_t>((c * 10 + y) * 10 + x)];
+        if (y < 2 || y >= 8) EXPECT_EQ(v, 0.0f) << y;
+        else EXPECT_EQ(v, rgb.data[static_cast<size_t>((c * 6 + y - 2) * 10 + x)] * 2.0f - 1.0f);  // same size: not resampled
+      }
+  // the crops take the region back out, in either layout
+  EXPECT_EQ(diffusion::crop_chw(canvas, g).shape, (Shape{3, 6, 10}));
+  HostTensor hwc({10, 10, 2});
+  for (size_t i = 0; i < hwc.data.size(); ++i) hwc.data[i] = static_cast<float>(i);
+  const HostTensor cut = diffusion::crop_hwc(hwc, {3, 2, 4, 5});
+  ASSERT_EQ(cut.shape, (Shape{5, 4, 2}));
+  EXPECT_EQ(cut.data.front(), static_cast<float>((2 * 10 + 3) * 2));
+  EXPECT_EQ(cut.data.back(), static_cast<float>(((2 + 4) * 10 + 3 + 3) * 2 + 1));
+  EXPECT_THROW(diffusion::crop_hwc(hwc, {8, 0, 4, 4}), Error);
+}
+
+// A letterboxed run is the canvas run with its maps cropped to the region, and
+// the aligned depth is computed inside the region only.
+TEST_F(PipelineTest, LetterboxRegionCropsEveryMap) {
+  diffusion::Pipeline p(runtime(), kGolden, DType::f32, kGolden + "diffcalib_pcd.json");
+  HostTensor image = pipeline_image();  // 64 x 48
+  for (float& v : image.data) v = (v + 1.0f) / 2.0f;
+  const diffusion::Region g = diffusion::fit_region(64, 48, 64, 64, true);
+  const HostTensor canvas = diffusion::frame_image(image, 64, 64, g);
+  diffusion::RunOptions o;
+  o.ensemble = 2;
+  o.steps = 2;
+  const diffusion::RunResult whole = p.run(canvas, o);
+  o.region = g;
+  const diffusion::RunResult cut = p.run(canvas, o);
+  EXPECT_EQ(cut.incident.shape, (Shape{48, 64, 3}));
+  EXPECT_EQ(cut.incident.data, diffusion::crop_hwc(whole.incident, g).data);
+  EXPECT_EQ(cut.depth.data, diffusion::crop_hwc(whole.depth, g).data);
+  ASSERT_EQ(cut.member_incident.size(), 2u);
+  EXPECT_EQ(cut.member_incident[1].data, diffusion::crop_hwc(whole.member_incident[1], g).data);
+  ASSERT_EQ(cut.depth_aligned.shape, (Shape{48, 64}));
+  auto [lo, hi] = std::minmax_element(cut.depth_aligned.data.begin(), cut.depth_aligned.data.end());
+  EXPECT_EQ(*lo, 0.0f);  // min-max normalised over the region itself
+  EXPECT_EQ(*hi, 1.0f);
 }

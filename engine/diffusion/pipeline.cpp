@@ -71,6 +71,7 @@ Manifest Manifest::load(const std::string& path) {
   if (c.has("unet_output_order")) m.unet_output_order = c.strings("unet_output_order");
   m.depth_latent_init = c.string("depth_latent_init", "image_latent");
   m.processing_res = static_cast<int>(c.integer("processing_res", 768));
+  m.resize = c.string("resize", "squash");
   auto sorted = [](std::vector<std::string> v) {
     std::sort(v.begin(), v.end());
     return v;
@@ -82,6 +83,7 @@ Manifest Manifest::load(const std::string& path) {
   check(m.depth_latent_init == "image_latent" || m.depth_latent_init == "noise", path,
         ": depth_latent_init must be 'image_latent' or 'noise'");
   check(m.processing_res >= 8 && m.processing_res <= 8192, path, ": processing_res out of range");
+  check(m.resize == "squash" || m.resize == "letterbox", path, ": resize must be 'squash' or 'letterbox'");
   return m;
 }
 
@@ -443,7 +445,16 @@ RunResult Pipeline::run(const HostTensor& image, const RunOptions& o) {
     }
     r.depth.data[static_cast<size_t>(p)] = static_cast<float>(d / 3);
   }
-  r.depth_aligned = ensemble_depth(member_depth, H, W);
+  if (o.region && !o.region->covers(W, H)) {
+    const Region& g = *o.region;
+    r.incident = crop_hwc(r.incident, g);
+    r.depth = crop_hwc(r.depth, g);
+    for (HostTensor& m : r.member_incident) m = crop_hwc(m, g);
+    for (std::vector<float>& d : member_depth) d = crop_hwc(HostTensor({H, W}, std::move(d)), g).data;
+    r.depth_aligned = ensemble_depth(member_depth, g.height, g.width);
+  } else {
+    r.depth_aligned = ensemble_depth(member_depth, H, W);
+  }
   r.decode_ms = ms_since(t0);
   return r;
 }

@@ -10,6 +10,7 @@
 #include <vector>
 
 #include "engine/diffusion/ddim.h"
+#include "engine/diffusion/framing.h"
 #include "engine/diffusion/memory_plan.h"
 #include "engine/graph/executor.h"
 #include "engine/models/unet.h"
@@ -24,8 +25,10 @@ struct Manifest {
   std::string depth_latent_init = "image_latent";  // or "noise"
   std::vector<std::string> unet_output_order{"incident", "depth"};
   int processing_res = 768;
+  std::string resize = "squash";  // or "letterbox" (framing.h); the reference squashes
   static Manifest load(const std::string& path);  // defaults when the file does not exist
   bool depth_from_noise() const { return depth_latent_init == "noise"; }
+  bool letterbox() const { return resize == "letterbox"; }
   // Channels of --noise per member: 4 per latent that starts from noise.
   int noise_channels() const { return depth_from_noise() ? 8 : 4; }
 };
@@ -36,6 +39,9 @@ struct RunOptions {
   uint64_t seed = 42;
   std::optional<HostTensor> noise;  // [E, noise_channels, h, w], replaces the generator
   int max_batch = 0;                // members per U-Net batch; 0: as many as fit the memory budget
+  // The image's region of the canvas (a letterbox): every map of the result is
+  // cropped to it, and the aligned depth is computed inside it. Unset: the whole canvas.
+  std::optional<Region> region;
 };
 
 struct RunResult {
@@ -64,7 +70,8 @@ class Pipeline {
   Pipeline(Runtime& rt, const std::string& folder, DType precision, const std::string& manifest_path = "",
            bool random_weights = false);
   ~Pipeline();
-  // image: [3, H, W] in [-1, 1] at the processing size (a multiple of the VAE factor).
+  // image: [3, H, W] in [-1, 1] at the processing size (a multiple of the VAE factor),
+  // as frame_image makes it.
   RunResult run(const HostTensor& image, const RunOptions& o);
   const Manifest& manifest() const { return manifest_; }
   const models::VaeConfig& vae_config() const { return vae_cfg_; }

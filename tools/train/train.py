@@ -88,19 +88,36 @@ def incident_map(fx, fy, cx, cy, width, height):
     return (ray / ray.norm(dim=0, keepdim=True)).float()
 
 
-def normalise_depth(depth):
-    """Affine-invariant depth in [-1, 1] from the 2nd and 98th percentiles, as Marigold trains."""
-    lo, hi = torch.quantile(depth.flatten(), torch.tensor([0.02, 0.98], dtype=depth.dtype))
+def normalise_depth(depth, region=None):
+    """Affine-invariant depth in [-1, 1] from the 2nd and 98th percentiles, as Marigold trains;
+    region (x0, y0, w, h) limits the percentiles to the image's content (letterbox)."""
+    x0, y0, w, h = region if region else (0, 0, depth.shape[1], depth.shape[0])
+    content = depth[y0:y0 + h, x0:x0 + w]
+    lo, hi = torch.quantile(content.flatten(), torch.tensor([0.02, 0.98], dtype=depth.dtype))
     return ((depth - lo) / (hi - lo).clamp_min(1e-6) * 2 - 1).clamp(-1, 1)
 
 
-def augment(image, depth, cam, rng, enlarge_probability, res=PROCESSING_RES):
-    """Intrinsic augmentation then the square resize to res x res.
+def fit_region(w, h, res, fit):
+    """Where a w x h image lands on the res x res canvas: (x0, y0, cw, ch). "squash"
+    fills the canvas (the reference); "letterbox" keeps the aspect ratio, the long
+    side spanning the canvas, centred. Rounding as the engine's io::fit_region."""
+    if fit == "squash":
+        return 0, 0, res, res
+    scale = res / max(w, h)
+    cw, ch = max(1, math.floor(w * scale + 0.5)), max(1, math.floor(h * scale + 0.5))
+    return (res - cw) // 2, (res - ch) // 2, cw, ch
+
+
+def augment(image, depth, cam, rng, enlarge_probability, res=PROCESSING_RES, fit="squash"):
+    """Intrinsic augmentation then the resize to the res x res canvas.
 
     Enlarge by s in [1, 2] and crop back to the original size, the crop placed
     so the principal point stays within 8% of the centre (the generator's own
-    range); then resample to res x res as the engine does. Returns image in
-    [-1, 1] [3, res, res], incident [3, res, res], depth [3, res, res] and K."""
+    range); then resample onto the canvas as the engine does (fit_region). A
+    letterbox's padding is 0 in the image and the content's edge in depth; the
+    incident map covers the whole canvas (its rays follow K past the content).
+    Returns image in [-1, 1] [3, res, res], incident [3, res, res], depth
+    [3, res, res] and K on the canvas."""
     h, w = depth.shape
     s = rng.uniform(1.0, 2.0) if rng.random() < enlarge_probability else 1.0
     fx, fy, cx, cy = cam["fx"] * s, cam["fy"] * s, cam["cx"] * s, cam["cy"] * s
@@ -109,18 +126,24 @@ def augment(image, depth, cam, rng, enlarge_probability, res=PROCESSING_RES):
     ox = rng.uniform(ox_lo, ox_hi) if ox_hi > ox_lo else 0.0
     oy = rng.uniform(oy_lo, oy_hi) if oy_hi > oy_lo else 0.0
     cx, cy = cx - ox, cy - oy
-    # target pixel centre (i + 0.5) * w / res in the crop -> (x + ox) / s in the original
-    xs = ((torch.arange(res, dtype=torch.float32) + 0.5) * w / res + ox) / s
-    ys = ((torch.arange(res, dtype=torch.float32) + 0.5) * h / res + oy) / s
+    x0, y0, cw, ch = fit_region(w, h, res, fit)
+    # canvas pixel centre i + 0.5 -> (i + 0.5 - x0) * w / cw in the crop (clamped to the
+    # content) -> (x + ox) / s in the original
+    xs = ((torch.arange(res, dtype=torch.float32) + 0.5 - x0).clamp(0.5, cw - 0.5) * w / cw + ox) / s
+    ys = ((torch.arange(res, dtype=torch.float32) + 0.5 - y0).clamp(0.5, ch - 0.5) * h / ch + oy) / s
     grid = torch.stack(torch.meshgrid(2 * xs / w - 1, 2 * ys / h - 1, indexing="xy"), dim=-1)[None]
     img = torch.from_numpy(image).permute(2, 0, 1)[None]
-    img = F.grid_sample(img, grid, mode="bicubic", padding_mode="border", align_corners=False)[0].clamp(0, 1)
+    img = F.grid_sample(img, grid, mode="bicubic", padding_mode="border", align_corners=False)[0].clamp(0, 1) * 2 - 1
+    if (cw, ch) != (res, res):
+        pad = torch.ones(res, res, dtype=torch.bool)
+        pad[y0:y0 + ch, x0:x0 + cw] = False
+        img[:, pad] = 0.0
     dep = F.grid_sample(torch.from_numpy(depth)[None, None], grid, mode="nearest", padding_mode="border",
                         align_corners=False)[0, 0]
-    sx, sy = res / w, res / h
-    K = (fx * sx, fy * sy, cx * sx, cy * sy)
+    sx, sy = cw / w, ch / h
+    K = (fx * sx, fy * sy, cx * sx + x0, cy * sy + y0)
     inc = incident_map(*K, res, res)
-    return img * 2 - 1, inc, normalise_depth(dep)[None].expand(3, res, res), K
+    return img, inc, normalise_depth(dep, (x0, y0, cw, ch))[None].expand(3, res, res), K
 
 
 # ---------------------------------------------------------------- stages
@@ -151,7 +174,7 @@ def train_vae(args):
         batch = []
         for _ in range(args.vae_batch):
             image, depth, cam = data.load(int(rng.integers(len(data))))
-            img, inc, dep, _ = augment(image, depth, cam, rng, 0.5)
+            img, inc, dep, _ = augment(image, depth, cam, rng, 0.5, fit=args.fit)
             x0, y0 = rng.integers(0, PROCESSING_RES - crop + 1, size=2)
             # the three modalities share the autoencoder; incident and depth are what it must decode well
             which = rng.choice(3, p=[0.25, 0.5, 0.25])
@@ -229,7 +252,7 @@ def tune_decoder(args):
         xs = []
         for _ in range(args.vae_batch):
             image, depth, cam = data.load(int(rng.integers(len(data) - 300)))
-            _, inc, dep, _ = augment(image, depth, cam, rng, 0.5)
+            _, inc, dep, _ = augment(image, depth, cam, rng, 0.5, fit=args.fit)
             xs.append(inc if rng.random() < 0.7 else dep)
         x = torch.stack(xs)
         with torch.no_grad():
@@ -254,8 +277,13 @@ def tune_decoder(args):
 
 def encode_latents(args):
     """Caches [N, 3, 4, h, w] fp16 latents (image, incident, depth), scaled by 0.18215."""
-    path = os.path.join(args.work, "latents.pt")
+    path, meta_path = os.path.join(args.work, "latents.pt"), os.path.join(args.work, "latents.json")
+    meta = {"fit": args.fit, "variants": args.variants}
     if os.path.exists(path):
+        # latents made before the fit was recorded were squashed
+        done = json.load(open(meta_path)) if os.path.exists(meta_path) else {"fit": "squash"}
+        if done["fit"] != args.fit:
+            sys.exit(f"{path} holds --fit {done['fit']} latents, not {args.fit}: use another --work")
         return torch.load(path)
     data = Dataset(args.data)
     vae = load_vae(args)
@@ -274,7 +302,7 @@ def encode_latents(args):
         for k in range(c0, min(total, c0 + chunk)):
             image, depth, cam = data.load(k % len(data))
             rng_k = np.random.default_rng([7, k])
-            img, inc, dep, _ = augment(image, depth, cam, rng_k, 0.0 if k < len(data) else 1.0)
+            img, inc, dep, _ = augment(image, depth, cam, rng_k, 0.0 if k < len(data) else 1.0, fit=args.fit)
             items.append(torch.stack([img, inc, dep]))
         x = torch.stack(items)  # [B, 3, 3, H, W]
         with torch.no_grad():
@@ -285,6 +313,8 @@ def encode_latents(args):
         log(f"encode {min(total, c0 + chunk)}/{total} ({time.time() - start:.0f} s)")
     latents = torch.cat(chunks)
     save_checkpoint(path, latents)
+    with open(meta_path, "w") as f:
+        json.dump(meta, f)
     return latents
 
 
@@ -409,7 +439,7 @@ def export(args):
     with open(os.path.join(tmp, "diffcalib.json"), "w") as f:
         json.dump({"unet_input_order": ["rgb", "incident", "depth"], "depth_latent_init": "noise",
                    "unet_output_order": ["incident", "depth"], "processing_res": PROCESSING_RES,
-                   "trained_steps": state["step"]}, f, indent=2)
+                   "resize": args.fit, "trained_steps": state["step"]}, f, indent=2)
     if os.path.exists(out):
         shutil.rmtree(out)
     os.replace(tmp, out)
@@ -440,6 +470,9 @@ def main():
     p.add_argument("--incident-weight", type=float, default=20.0,
                    help="weight of the incident latent's 4 channels in the U-Net loss against depth's 4")
     p.add_argument("--ema", type=float, default=0.999)
+    p.add_argument("--fit", choices=["squash", "letterbox"], default="letterbox",
+                   help="how images meet the square processing size: squash as the reference does, "
+                        "or letterbox (aspect kept, padded), which diffcalib.json's \"resize\" tells the engine")
     args = p.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
