@@ -414,6 +414,8 @@ def train_unet(args):
         if step % 100 == 0 or step == args.unet_steps:
             save_checkpoint(ckpt, {"model": unet.state_dict(), "embed": embed.detach(), "opt": opt.state_dict(),
                                    "ema": ema, "step": step})
+            if args.keep_every and step % args.keep_every == 0:
+                shutil.copyfile(ckpt, os.path.join(args.work, f"unet-step{step}.ckpt"))
 
 
 def export(args):
@@ -470,6 +472,8 @@ def main():
     p.add_argument("--incident-weight", type=float, default=20.0,
                    help="weight of the incident latent's 4 channels in the U-Net loss against depth's 4")
     p.add_argument("--ema", type=float, default=0.999)
+    p.add_argument("--keep-every", type=int, default=0,
+                   help="also keep the U-Net checkpoint of every N-th step as unet-stepN.ckpt (N a multiple of 100)")
     p.add_argument("--fit", choices=["squash", "letterbox"], default="letterbox",
                    help="how images meet the square processing size: squash as the reference does, "
                         "or letterbox (aspect kept, padded), which diffcalib.json's \"resize\" tells the engine")
