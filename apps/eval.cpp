@@ -360,7 +360,29 @@ struct DatasetResult {
     if (!chamfer.empty())
       j["reconstruction"] = {{"images", chamfer.size()}, {"chamfer_l1_mean", mean_of(chamfer)}, {"chamfer_l1_median", median_of(chamfer)},
                              {"f_score_mean", mean_of(fscore)}, {"f_score_median", median_of(fscore)}};
+    if (json a = by_aspect(); a.size() > 1) j["by_aspect"] = a;
     return j;
+  }
+  // Mean errors per image aspect ratio (W/H to two decimals): a squashing
+  // pipeline's 4-DoF error depends on it (models/diffcalib-default/README.md).
+  json by_aspect() const {
+    std::map<std::string, std::vector<const SampleResult*>> groups;
+    char key[32];
+    for (const auto& s : samples) {
+      std::snprintf(key, sizeof(key), "%.2f", static_cast<double>(s.truth.width) / static_cast<double>(s.truth.height));
+      groups[key].push_back(&s);
+    }
+    json out = json::object();
+    for (const auto& [aspect, members] : groups) {
+      json g = {{"images", members.size()}};
+      for (const auto& solver : solver_names()) {
+        std::vector<double> ef, eb;
+        for (const SampleResult* s : members) ef.push_back(s->solvers.at(solver).e_f), eb.push_back(s->solvers.at(solver).e_b);
+        g[solver] = {{"e_f_mean", mean_of(ef)}, {"e_b_mean", mean_of(eb)}};
+      }
+      out[aspect] = g;
+    }
+    return out;
   }
   json to_json() const {
     json samples_json = json::array();
@@ -516,6 +538,21 @@ std::string html_report(const json& settings, const std::vector<DatasetResult>& 
       h << buf;
     }
     h << "</table>";
+    if (m.contains("by_aspect")) {
+      h << "<table><tr><th>W/H</th><th>images</th>";
+      for (const auto& n : d.solver_names()) h << "<th>" << n << " e_f mean</th><th>" << n << " e_b mean</th>";
+      h << "</tr>";
+      for (const auto& [aspect, g] : m["by_aspect"].items()) {
+        h << "<tr><td>" << aspect << "</td><td>" << g["images"].get<int>() << "</td>";
+        for (const auto& n : d.solver_names()) {
+          std::snprintf(buf, sizeof(buf), "<td>%.4f</td><td>%.4f</td>", g[n]["e_f_mean"].get<double>(),
+                        g[n]["e_b_mean"].get<double>());
+          h << buf;
+        }
+        h << "</tr>";
+      }
+      h << "</table>";
+    }
     if (m.contains("reconstruction")) {
       const json& r = m["reconstruction"];
       std::snprintf(buf, sizeof(buf),

@@ -342,6 +342,16 @@ class EvalCli : public TempDirTest {
     EXPECT_DOUBLE_EQ(d["samples"][0]["reconstruction"]["f_score"].get<double>(), 1.0);
     EXPECT_GT(d["samples"][1]["reconstruction"]["chamfer_l1"].get<double>(), 0.01);
     EXPECT_TRUE(d["metrics"].contains("1dof"));
+    // by aspect ratio: a group per W/H (the two scenes have 3:4 and 2:3 images)
+    char a0[32], a1[32];
+    std::snprintf(a0, sizeof(a0), "%.2f", static_cast<double>(truth_[0].width) / static_cast<double>(truth_[0].height));
+    std::snprintf(a1, sizeof(a1), "%.2f", static_cast<double>(truth_[1].width) / static_cast<double>(truth_[1].height));
+    ASSERT_STRNE(a0, a1);
+    ASSERT_TRUE(d["metrics"].contains("by_aspect"));
+    EXPECT_EQ(d["metrics"]["by_aspect"].size(), 2u);
+    EXPECT_EQ(d["metrics"]["by_aspect"][a0]["images"], 1);
+    EXPECT_NEAR(d["metrics"]["by_aspect"][a0]["4dof"]["e_f_mean"].get<double>(), 0.0, 1e-5);
+    EXPECT_NEAR(d["metrics"]["by_aspect"][a1]["4dof"]["e_f_mean"].get<double>(), 0.1, 1e-5);
   }
   std::vector<calib::Intrinsics> truth_;
 };
