@@ -7,6 +7,7 @@
 #include "apps/commands.h"
 #include "apps/options.h"
 #include "engine/diffusion/memory_plan.h"
+#include "engine/diffusion/pipeline.h"
 #include "engine/error.h"
 #include "engine/graph/planner.h"
 #include "engine/io/config.h"
@@ -80,9 +81,8 @@ void print_model(const InfoOptions& o) {
   const DType dt = o.precision == "fp16" ? DType::f16 : DType::f32;
   auto ucfg = models::UNetConfig::parse(io::Config::load((dir / "unet" / "config.json").string()));
   auto vcfg = models::VaeConfig::parse(io::Config::load((dir / "vae" / "config.json").string()));
-  int64_t default_res = 768;
-  if (fs::exists(dir / "diffcalib.json"))
-    default_res = io::Config::load((dir / "diffcalib.json").string()).integer("processing_res", 768);
+  const diffusion::Manifest manifest = diffusion::Manifest::load((dir / "diffcalib.json").string());
+  const int64_t default_res = manifest.processing_res;
   auto [W, H] = parse_size(o.processing_res, default_res, "--processing-res");
   const int64_t f = vcfg.downscale();
   check(W % f == 0 && H % f == 0, "processing size ", W, "x", H, " must be a multiple of the VAE's factor ", f);
@@ -98,6 +98,15 @@ void print_model(const InfoOptions& o) {
   };
 
   std::printf("model: %s\n", o.dir.c_str());
+  auto joined = [](const std::vector<std::string>& v) {
+    std::string out;
+    for (const auto& x : v) out += (out.empty() ? "" : ", ") + x;
+    return out;
+  };
+  std::printf("manifest: U-Net input %s, output %s; depth latent from %s; processing %d px, %s\n",
+              joined(manifest.unet_input_order).c_str(), joined(manifest.unet_output_order).c_str(),
+              manifest.depth_from_noise() ? "noise" : "the image latent", manifest.processing_res,
+              manifest.letterbox() ? "letterboxed (aspect kept)" : "squashed (aspect not kept)");
   std::printf("U-Net (UNet2DConditionModel): in %lld, out %lld, cross-attention %lld, %s projection, groups %d\n",
               static_cast<long long>(ucfg.in_channels), static_cast<long long>(ucfg.out_channels),
               static_cast<long long>(ucfg.cross_attention_dim), ucfg.use_linear_projection ? "linear" : "conv",

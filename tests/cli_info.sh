@@ -16,6 +16,9 @@ expect_line "20 heads x 64" info "$src/tests/data/sd21-config"
 # the golden model: the count diffusers reported (tests/golden/manifest.json)
 expect_line "U-Net 1,090,152" info "$src/tests/golden" --processing-res 64
 expect_line "latent 8x8), ensemble batch 3" info "$src/tests/golden" --processing-res 64 --batch 3
+# the folder's diffcalib.json as the pipeline reads it
+expect_line "manifest: U-Net input rgb, depth, incident, output incident, depth; depth latent from the image latent; processing 768 px, squashed" info "$src/tests/data/sd21-config"
+expect_line "processing 128 px" info "$src/models/diffcalib-default"
 # bad input: one line, non-zero
 err=$("$bin" info "$src/tests/golden" --processing-res 60 2>&1 >/dev/null) && { echo "FAIL: 60 accepted"; status=1; }
 case "$err" in *"multiple of the VAE's factor 8"*) echo "ok: --processing-res 60 refused" ;; *) echo "FAIL: $err"; status=1 ;; esac
