@@ -317,8 +317,8 @@ TEST_F(CalibrateCli, ProcessesShareOnePipelineCache) {
 
 // The README's demo: `diffcalib calibrate examples/street.png` with no --model
 // uses the shipped model and prints intrinsics for the example (true camera in
-// examples/cameras.json). The shipped model is weak (held-out 4-DoF e_f 0.37,
-// models/diffcalib-default/README.md; on this image it gives e_f 0.63, e_b 0.04),
+// examples/cameras.json). The shipped model is weak (held-out 4-DoF e_f 0.26,
+// models/diffcalib-default/README.md; on this image it gives e_f 0.42, e_b 0.04),
 // so the bounds are sanity bounds: a missing model, a broken pipeline, solver or
 // rescale to the input size (NaN, a focal off by the resize, a principal point
 // off the image) fails them; the model's own error does not.
