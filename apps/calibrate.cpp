@@ -88,6 +88,9 @@ struct ImageRun {
   HostTensor rgb;  // [3, h, w] in [-1, 1]: the image as resized onto the canvas (its region of it)
   diffusion::RunResult run;
   double aspect = 1;  // fy / fx that a square-pixel camera has after the resize (1 in a letterbox, up to rounding)
+  bool letterbox = false;
+  int64_t canvas_w = 0, canvas_h = 0;
+  diffusion::Region region;  // where the image sits on the canvas
 };
 
 ImageRun infer(diffusion::Pipeline& pipe, const CalibrateOptions& o, const std::string& path, const std::string& out_dir) {
@@ -121,6 +124,9 @@ ImageRun infer(diffusion::Pipeline& pipe, const CalibrateOptions& o, const std::
                  o.ensemble, o.steps);
   r.run = pipe.run(canvas, ro);
   r.rgb = diffusion::crop_chw(canvas, region);
+  r.letterbox = pipe.manifest().letterbox();
+  r.canvas_w = W, r.canvas_h = H;
+  r.region = region;
   r.aspect = (static_cast<double>(region.height) / r.img.height) / (static_cast<double>(region.width) / r.img.width);
   return r;
 }
@@ -156,6 +162,10 @@ void write_result(const CalibrateOptions& o, const ImageRun& ir, const calib::So
   j["inlier_ratio_x"] = s.inlier_ratio_x;
   j["inlier_ratio_y"] = s.inlier_ratio_y;
   j["processing"] = intrinsics_json(s.k);
+  // how the image met the network's canvas: the processing intrinsics are the region's
+  j["framing"] = {{"resize", ir.letterbox ? "letterbox" : "squash"},
+                  {"canvas", {ir.canvas_w, ir.canvas_h}},
+                  {"region", {ir.region.x, ir.region.y, ir.region.width, ir.region.height}}};
   j["ensemble"] = {{"members", o.ensemble}, {"fx_std", stdev(sx, sxx)}, {"fy_std", stdev(sy, syy)}};
   j["steps"] = o.steps;
   j["seed"] = o.noise.empty() ? nlohmann::json(o.seed) : nlohmann::json(nullptr);

@@ -87,6 +87,8 @@ TEST_F(CalibrateCli, EveryOutputFileReadsBack) {
     EXPECT_TRUE(j.contains(key)) << key;
   EXPECT_EQ(j["width"], 64);
   EXPECT_EQ(j["processing"]["height"], 48);
+  EXPECT_EQ(j["framing"]["resize"], "squash");
+  EXPECT_EQ(j["framing"]["region"], nlohmann::json::array({0, 0, 64, 48}));
   HostTensor incident = io::read_npy((out / "incident.npy").string());
   ASSERT_EQ(incident.shape, (Shape{48, 64, 3}));
   HostTensor exr = io::read_image_data((out / "incident.exr").string());
@@ -171,6 +173,9 @@ TEST_F(CalibrateCli, LetterboxModelWritesTheImagesRegion) {
   nlohmann::json j = nlohmann::json::parse(r.out);
   EXPECT_EQ(j["processing"]["width"], 64);
   EXPECT_EQ(j["processing"]["height"], 48);
+  EXPECT_EQ(j["framing"]["resize"], "letterbox");
+  EXPECT_EQ(j["framing"]["canvas"], nlohmann::json::array({64, 64}));
+  EXPECT_EQ(j["framing"]["region"], nlohmann::json::array({0, 8, 64, 48}));
   EXPECT_NEAR(j["fx"].get<double>(), j["processing"]["fx"].get<double>(), 1e-9);  // the region is the image's own size
   EXPECT_EQ(io::read_npy((out / "incident.npy").string()).shape, (Shape{48, 64, 3}));
   EXPECT_EQ(io::read_npy((out / "depth.npy").string()).shape, (Shape{48, 64}));
