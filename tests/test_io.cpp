@@ -99,16 +99,25 @@ TEST_F(IoTest, TorchReaderRefusesTruncatedAndForeignFiles) {
   expect_error([&] { io::open_torch(write("text.bin", std::string(100, 'x'))); }, "not a zip archive");
 }
 
-TEST_F(IoTest, OfficialEmptyTextEmbeddingLoads) {
-  // The official DiffCalib file (fp16 [1, 2, 1024] pickled on cuda:0) lives beside the
-  // project, not in it (not ours to commit): ../shared/reference/empty_text_embed.pt.
-  const std::string path = std::string(DIFFCALIB_SOURCE_DIR) + "/../shared/reference/empty_text_embed.pt";
-  if (!fs::exists(path)) GTEST_SKIP() << "the official file is not beside this checkout (" << path << ")";
-  auto t = io::open_torch(path);
+// The official DiffCalib empty_text_embed.pt is an fp16 [1, 2, 1024] tensor pickled
+// on cuda:0. tests/golden/cuda_half_embed.pt has exactly that layout (the same
+// data.pkl bytes but the archive name; tools/golden/make_cuda_half_pickle.py) with
+// values of our own, so the format is tested everywhere. The official file itself
+// lives beside the project, not in it (not ours to commit); where a checkout has it
+// (../shared/reference/), its known values are checked too.
+TEST_F(IoTest, OfficialEmbeddingFormatLoads) {
+  auto t = io::open_torch(kGolden + "cuda_half_embed.pt");
   ASSERT_TRUE(t->contains(""));
   EXPECT_EQ(t->at("").shape, (Shape{1, 2, 1024}));
   EXPECT_EQ(t->at("").type, io::StoredType::f16);
-  std::vector<float> v = t->load("");
+  EXPECT_EQ(t->load(""), io::read_npy(kGolden + "cuda_half_embed.npy").data);
+
+  const std::string official = std::string(DIFFCALIB_SOURCE_DIR) + "/../shared/reference/empty_text_embed.pt";
+  if (!fs::exists(official)) return;
+  auto o = io::open_torch(official);
+  ASSERT_TRUE(o->contains(""));
+  EXPECT_EQ(o->at("").shape, (Shape{1, 2, 1024}));
+  std::vector<float> v = o->load("");
   EXPECT_NEAR(v[0], -0.31348, 1e-4);
   EXPECT_NEAR(v[1], -0.44751, 1e-4);
   EXPECT_NEAR(v[1024], 1.40918, 1e-4);
