@@ -102,10 +102,7 @@ ImageRun infer(diffusion::Pipeline& pipe, const CalibrateOptions& o, const std::
     r.img = io::load_image(path, static_cast<uint64_t>(o.max_pixels));
   }
   auto [W, H] = parse_size(o.processing_res, pipe.manifest().processing_res, "--processing-res");
-  const int64_t f = pipe.vae_config().downscale();
-  check(W % f == 0 && H % f == 0, "--processing-res ", W, "x", H, " must be a multiple of ", f);
-  const diffusion::Region region = diffusion::fit_region(r.img.width, r.img.height, W, H, pipe.manifest().letterbox());
-  const HostTensor canvas = diffusion::frame_image(r.img.rgb, W, H, region);
+  const auto [canvas, region] = pipe.frame(r.img.rgb, W, H);
   diffusion::RunOptions ro;
   ro.region = region;
   ro.steps = o.steps;

@@ -645,14 +645,13 @@ void run_eval(const EvalOptions& o) {
       HostTensor incident, depth;
       if (pipe) {
         auto [W, H] = parse_size(o.processing_res, pipe->manifest().processing_res, "--processing-res");
-        const int64_t f = pipe->vae_config().downscale();
-        check(W % f == 0 && H % f == 0, "--processing-res ", W, "x", H, " must be a multiple of ", f);
+        const auto [canvas, region] = pipe->frame(s.image.rgb, W, H);
         diffusion::RunOptions ro;
         ro.steps = o.steps;
         ro.ensemble = o.ensemble;
         ro.seed = o.seed;
-        ro.region = diffusion::fit_region(s.image.width, s.image.height, W, H, pipe->manifest().letterbox());
-        diffusion::RunResult run = pipe->run(diffusion::frame_image(s.image.rgb, W, H, *ro.region), ro);
+        ro.region = region;
+        diffusion::RunResult run = pipe->run(canvas, ro);
         incident = std::move(run.incident);
         depth = std::move(run.depth);
       } else {

@@ -318,6 +318,16 @@ std::vector<float> Pipeline::decode(const std::vector<float>& z, int64_t h, int6
   return out;
 }
 
+Pipeline::Framed Pipeline::frame(const HostTensor& rgb, int64_t W, int64_t H) const {
+  const int64_t f = vae_cfg_.downscale();
+  check(W % f == 0 && H % f == 0, "--processing-res ", W, "x", H, " must be a multiple of ", f);
+  check(rgb.shape.size() == 3 && rgb.shape[0] == 3, "frame: image must be [3, H, W], not ", rgb.shape);
+  Framed out;
+  out.region = fit_region(rgb.shape[2], rgb.shape[1], W, H, manifest_.letterbox());
+  out.canvas = frame_image(rgb, W, H, out.region);
+  return out;
+}
+
 RunResult Pipeline::run(const HostTensor& image, const RunOptions& o) {
   check(image.shape.size() == 3 && image.shape[0] == 3, "pipeline: image must be [3, H, W], not ", image.shape);
   const int64_t H = image.shape[1], W = image.shape[2], f = vae_cfg_.downscale();

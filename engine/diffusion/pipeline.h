@@ -73,6 +73,13 @@ class Pipeline {
   // image: [3, H, W] in [-1, 1] at the processing size (a multiple of the VAE factor),
   // as frame_image makes it.
   RunResult run(const HostTensor& image, const RunOptions& o);
+  // An image ([3, h, w] in [0, 1]) framed on a W x H canvas as the manifest's
+  // `resize` says: the network input and the image's region of it (framing.h).
+  struct Framed {
+    HostTensor canvas;
+    Region region;
+  };
+  Framed frame(const HostTensor& rgb, int64_t W, int64_t H) const;
   const Manifest& manifest() const { return manifest_; }
   const models::VaeConfig& vae_config() const { return vae_cfg_; }
   // Floating-point operations of one U-Net call at this batch and latent size (builds it if needed).
