@@ -14,9 +14,11 @@ function(diffcalib_embed_shaders target shader_dir)
     foreach(variant f32 f16)
       if(variant STREQUAL "f32")
         set(fmt r32f)
+        set(fmt4 rgba32f)
         set(half 0)
       else()
         set(fmt r16f)
+        set(fmt4 rgba16f)
         set(half 1)
       endif()
       set(var "spv_${stem}_${variant}")
@@ -24,7 +26,7 @@ function(diffcalib_embed_shaders target shader_dir)
       add_custom_command(
         OUTPUT ${header}
         COMMAND ${GLSLANG_VALIDATOR} -V --target-env vulkan1.1 -I${shader_dir}
-                -DOUT_FORMAT=${fmt} -DOUT_HALF=${half} --vn ${var} -o ${header} ${comp}
+                -DOUT_FORMAT=${fmt} -DOUT4_FORMAT=${fmt4} -DOUT_HALF=${half} --vn ${var} -o ${header} ${comp}
         DEPENDS ${comp} ${headers}
         COMMENT "SPIR-V ${stem} (${variant})" VERBATIM)
       list(APPEND generated ${header})

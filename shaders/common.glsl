@@ -4,6 +4,9 @@
 
 #define INPUT(b, name) layout(set = 0, binding = b) uniform samplerBuffer name
 #define OUTPUT(b, name) layout(set = 0, binding = b, OUT_FORMAT) uniform writeonly imageBuffer name
+// An output written 4 elements per store (an RGBA view: Dispatcher::window_vec4);
+// texel i holds elements 4i..4i+3. One imageStore then does the work of four.
+#define OUTPUT4(b, name) layout(set = 0, binding = b, OUT4_FORMAT) uniform writeonly imageBuffer name
 
 #define LOAD(buf, i) texelFetch(buf, int(i)).x
 // fp16 outputs: a value past fp16's range becomes NaN, not the largest half (some
@@ -12,8 +15,10 @@
 #if OUT_HALF
 float fp16_checked(float v) { return abs(v) <= 65504.0 ? v : uintBitsToFloat(0x7fc00000u); }
 #define STORE(buf, i, v) imageStore(buf, int(i), vec4(fp16_checked(v)))
+#define STORE4(buf, i, v) imageStore(buf, int(i), vec4(fp16_checked((v).x), fp16_checked((v).y), fp16_checked((v).z), fp16_checked((v).w)))
 #else
 #define STORE(buf, i, v) imageStore(buf, int(i), vec4(v))
+#define STORE4(buf, i, v) imageStore(buf, int(i), (v))
 #endif
 
 // 1-D kernels use workgroups of WG1 invocations and loop over their items with a

@@ -205,14 +205,30 @@ TEST_P(OpTest, Conv2dAnyKernelStridePadding) {
 }
 
 TEST_P(OpTest, GroupNormWithAndWithoutSilu) {
-  for (auto [s, groups] : std::vector<std::pair<Shape, int>>{{{1, 4, 3, 3}, 2}, {{2, 64, 5, 7}, 32}, {{3, 96, 1, 1}, 32}, {{1, 32, 33, 17}, 8}, {{1, 16, 128, 128}, 16}, {{1, 32, 128, 128}, 8}}) {  // the last: slices past the loop limit
+  // H * W % 4 != 0 runs the one-kernel GroupNorm; the others the three steps over
+  // texels: one chunk per slice (2 x 64 x 6 x 10), chunks ending mid-channel and a
+  // short last chunk (1 x 24 x 36 x 36: 16 chunks of 64 texels, the last of 12),
+  // 64 and 128 chunks per slice, and values far from 0 (the sums of squares)
+  struct Case {
+    Shape s;
+    int groups;
+    float lo = -3.0f, hi = 5.0f;
+  };
+  for (const Case& c : std::vector<Case>{{{1, 4, 3, 3}, 2}, {{2, 64, 5, 7}, 32}, {{3, 96, 1, 1}, 32}, {{1, 32, 33, 17}, 8},
+                                         {{2, 64, 6, 10}, 32}, {{1, 24, 36, 36}, 8}, {{1, 16, 128, 128}, 16},
+                                         {{1, 32, 128, 128}, 8}, {{2, 32, 16, 16}, 8, 1000.0f, 1001.0f}}) {
+    const Shape& s = c.s;
+    const int groups = c.groups;
     for (bool silu : {false, true}) {
       reset();
-      HostTensor x = random_tensor(s, rng, -3.0f, 5.0f);
+      HostTensor x = random_tensor(s, rng, c.lo, c.hi);
       Value y = ops::group_norm(in("x", x), groups, param("g", random_tensor({s[1]}, rng)), param("b", random_tensor({s[1]}, rng)),
                                 1e-5f, silu);
       HostTensor got = run_one(y);
       Tol t = tol({1e-5, 1e-6}, {2e-3, 1e-5});
+      // around 1000, the fp32 mean alone is off by up to half an ulp (3e-5), which
+      // rstd (3.5) makes 1e-4 in y; a sum of squares that cancelled would be off by O(1)
+      if (c.lo >= 1000.0f) t.atol = std::max(t.atol, 2e-4);
       expect_close(got, ops::ref::group_norm(host("x"), groups, host("g"), host("b"), 1e-5f, silu), t.rtol, t.atol,
                    "group_norm " + to_string(s));
     }

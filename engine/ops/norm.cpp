@@ -45,6 +45,103 @@ class GroupNormNode : public Op {
   bool silu_;
 };
 
+// GroupNorm in three steps over vec4 texels, for H * W % 4 == 0 (shaders/group_norm_
+// {stats,merge,apply}.comp): chunk statistics, their merge per slice, the affine
+// output. Every step spreads a slice over many invocations, where the one-kernel
+// GroupNormNode gives each slice one invocation (CPU devices) or one workgroup. On
+// lavapipe, GroupNorm + SiLU of 1 x 256 x 256 x 256 in 32 groups (the VAE decoder's
+// last level at 256 x 256): 216 ms -> 50 ms, 10 x 64 x 16 x 16: 2.0 -> 0.6 ms.
+struct GnChunks {
+  uint64_t slice4 = 0;     // texels per (sample, group) slice
+  uint64_t chunk4 = 0;     // texels per chunk (a slice's last chunk may be shorter)
+  uint64_t per_slice = 0;  // chunks per slice
+};
+
+GnChunks gn_chunks(int64_t B, int64_t C, int64_t HW, int groups) {
+  GnChunks c;
+  c.slice4 = static_cast<uint64_t>(C / groups * HW / 4);
+  // about 1,024 chunks in all (16 workgroups of 64 on a CPU device), 64 to 1,024 texels each
+  const uint64_t total4 = static_cast<uint64_t>(B * groups) * c.slice4;
+  c.chunk4 = std::min(c.slice4, std::clamp<uint64_t>((total4 + 1023) / 1024, 64, 1024));
+  c.per_slice = (c.slice4 + c.chunk4 - 1) / c.chunk4;
+  return c;
+}
+
+class GroupNormStatsNode : public Op {
+ public:
+  explicit GroupNormStatsNode(GnChunks c) : c_(c) {}
+  std::string name() const override { return "group_norm_stats"; }
+  void record(Dispatcher& d, std::span<const TensorRef> in, const TensorRef& out) const override {
+    const uint64_t slice = 4 * c_.slice4, slices = static_cast<uint64_t>(out.numel()) / (2 * c_.per_slice);
+    for_chunks(slices, d.slices_per_binding(slice, name()), [&](uint64_t first, uint64_t n) {
+      auto wx = d.window_vec4(in[0], first * slice, n * slice);
+      check(wx.has_value(), name(), ": input not texel-aligned (internal error)");
+      Window ws = d.window(out, first * 2 * c_.per_slice, n * 2 * c_.per_slice);
+      const uint64_t chunks = n * c_.per_slice;
+      struct {
+        uint32_t slice4, chunk4, per_slice, chunks, x_off4, s_off;
+      } push{u32(c_.slice4), u32(c_.chunk4), u32(c_.per_slice), u32(chunks), wx->shift / 4, ws.shift};
+      const bool per_lane = d.cpu_device();
+      const uint32_t groups = per_lane ? ceil_div(chunks, 64) : u32(chunks);
+      check(groups <= d.limits().max_workgroup_count[0], name(), ": too many chunks");
+      d.dispatch("group_norm_stats", {64u, per_lane ? 1u : 0u}, {*wx}, ws, push, {groups, 1, 1}, name());
+    });
+  }
+
+ private:
+  GnChunks c_;
+};
+
+class GroupNormMergeNode : public Op {
+ public:
+  GroupNormMergeNode(GnChunks c, float eps) : c_(c), eps_(eps) {}
+  std::string name() const override { return "group_norm_merge"; }
+  void record(Dispatcher& d, std::span<const TensorRef> in, const TensorRef& out) const override {
+    const uint64_t slices = static_cast<uint64_t>(out.numel()) / 2;
+    Window ws = d.whole(in[0]), wr = d.whole(out);
+    struct {
+      uint32_t slice4, chunk4, per_slice, slices, s_off, r_off;
+      float eps;
+    } push{u32(c_.slice4), u32(c_.chunk4), u32(c_.per_slice), u32(slices), ws.shift, wr.shift, eps_};
+    d.dispatch("group_norm_merge", {}, {ws}, wr, push, d.groups_1d(slices, 64), name());
+  }
+
+ private:
+  GnChunks c_;
+  float eps_;
+};
+
+class GroupNormApplyNode : public Op {
+ public:
+  GroupNormApplyNode(GnChunks c, int groups, bool silu) : c_(c), groups_(groups), silu_(silu) {}
+  std::string name() const override { return silu_ ? "group_norm_silu" : "group_norm"; }
+  void record(Dispatcher& d, std::span<const TensorRef> in, const TensorRef& out) const override {
+    const int64_t B = out.shape[0], C = out.shape[1], HW = out.numel() / (B * C);
+    const uint64_t slice = 4 * c_.slice4, slices = static_cast<uint64_t>(B * groups_);
+    for_chunks(slices, d.slices_per_binding(slice, name()), [&](uint64_t first, uint64_t n) {
+      auto wx = d.window_vec4(in[0], first * slice, n * slice);
+      Window wr = d.window(in[1], first * 2, n * 2), wg = d.whole(in[2]), wb = d.whole(in[3]);
+      auto wy = d.window_vec4(out, first * slice, n * slice);
+      check(wx.has_value() && wy.has_value(), name(), ": tensors not texel-aligned (internal error)");
+      const uint64_t chunks = n * c_.per_slice;
+      struct {
+        uint32_t slice4, chunk4, per_slice, chunks, hw4, cpg, G, slice0;
+        uint32_t x_off4, r_off, g_off, b_off, y_off4;
+      } push{u32(c_.slice4), u32(c_.chunk4), u32(c_.per_slice), u32(chunks), u32(HW / 4), u32(C / groups_),
+             u32(groups_), u32(first), wx->shift / 4, wr.shift, wg.shift, wb.shift, wy->shift / 4};
+      const bool per_lane = d.cpu_device();
+      const auto groups = per_lane ? std::array<uint32_t, 3>{ceil_div(chunks, 64), 1, 1} : d.groups_1d(n * c_.slice4, 256);
+      d.dispatch("group_norm_apply", {per_lane ? 64u : 256u, silu_ ? 1u : 0u, per_lane ? 1u : 0u}, {*wx, wr, wg, wb}, *wy,
+                 push, groups, name());
+    });
+  }
+
+ private:
+  GnChunks c_;
+  int groups_;
+  bool silu_;
+};
+
 class LayerNormNode : public Op {
  public:
   explicit LayerNormNode(float eps) : eps_(eps) {}
@@ -79,7 +176,14 @@ Value group_norm(Value x, int groups, Value gamma, Value beta, float eps, bool t
         " do not split into ", groups, " groups");
   check_affine("group_norm", gamma, x.dim(1), "weight");
   check_affine("group_norm", beta, x.dim(1), "bias");
-  return add_node<GroupNormNode>(g, {x, gamma, beta}, x.shape(), groups, eps, then_silu);
+  const int64_t B = x.dim(0), C = x.dim(1), HW = numel(x.shape()) / (B * C);
+  if (HW % 4 != 0) return add_node<GroupNormNode>(g, {x, gamma, beta}, x.shape(), groups, eps, then_silu);
+  const GnChunks c = gn_chunks(B, C, HW, groups);
+  const int64_t slices = B * groups;
+  Value stats = g.add(std::make_unique<GroupNormStatsNode>(c), {x}, {slices * static_cast<int64_t>(c.per_slice), 2},
+                      DType::f32);
+  Value rstd = g.add(std::make_unique<GroupNormMergeNode>(c, eps), {stats}, {slices, 2}, DType::f32);
+  return add_node<GroupNormApplyNode>(g, {x, rstd, gamma, beta}, x.shape(), c, groups, then_silu);
 }
 
 Value layer_norm(Value x, Value gamma, Value beta, float eps) {
