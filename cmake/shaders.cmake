@@ -1,5 +1,5 @@
 # Compiles every shaders/*.comp to SPIR-V with glslangValidator, once per output
-# storage format (fp32 and fp16), and embeds the words in a static library with a
+# binding (fp32 and fp16 storage texel buffers, an fp32 storage buffer), and embeds the words in a static library with a
 # name -> code registry (engine/vk/shader_registry.h). No shader file is read at run time.
 function(diffcalib_embed_shaders target shader_dir)
   file(GLOB comps CONFIGURE_DEPENDS ${shader_dir}/*.comp)
@@ -11,22 +11,26 @@ function(diffcalib_embed_shaders target shader_dir)
   set(includes "")
   foreach(comp ${comps})
     get_filename_component(stem ${comp} NAME_WE)
-    foreach(variant f32 f16)
-      if(variant STREQUAL "f32")
-        set(fmt r32f)
-        set(fmt4 rgba32f)
-        set(half 0)
-      else()
+    foreach(variant f32 f16 f32s)
+      set(storage 0)
+      if(variant STREQUAL "f16")
         set(fmt r16f)
         set(fmt4 rgba16f)
         set(half 1)
+      else()
+        set(fmt r32f)
+        set(fmt4 rgba32f)
+        set(half 0)
+        if(variant STREQUAL "f32s")
+          set(storage 1)
+        endif()
       endif()
       set(var "spv_${stem}_${variant}")
       set(header ${out_dir}/${stem}_${variant}.h)
       add_custom_command(
         OUTPUT ${header}
         COMMAND ${GLSLANG_VALIDATOR} -V --target-env vulkan1.1 -I${shader_dir}
-                -DOUT_FORMAT=${fmt} -DOUT4_FORMAT=${fmt4} -DOUT_HALF=${half} --vn ${var} -o ${header} ${comp}
+                -DOUT_FORMAT=${fmt} -DOUT4_FORMAT=${fmt4} -DOUT_HALF=${half} -DSTORAGE_OUT=${storage} --vn ${var} -o ${header} ${comp}
         DEPENDS ${comp} ${headers}
         COMMENT "SPIR-V ${stem} (${variant})" VERBATIM)
       list(APPEND generated ${header})

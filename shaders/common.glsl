@@ -1,12 +1,19 @@
 // Shared by every kernel: the binding convention (inputs are uniform texel
-// buffers, the output is a storage texel buffer whose format the build picks:
-// OUT_FORMAT = r32f or r16f) and small index helpers. Arithmetic is fp32.
+// buffers, the output a storage texel buffer whose format the build picks,
+// OUT_FORMAT = r32f or r16f, or an fp32 storage buffer) and small index helpers.
+// Arithmetic is fp32.
 
 #define INPUT(b, name) layout(set = 0, binding = b) uniform samplerBuffer name
+// OUTPUT4: an output written 4 elements per store (Dispatcher::window_vec4); texel
+// i holds elements 4i..4i+3. STORAGE_OUT = 1 (the fp32 "f32s" variant): the output
+// is a storage buffer, which lavapipe writes several times faster than a texel buffer.
+#if STORAGE_OUT
+#define OUTPUT(b, name) layout(std430, set = 0, binding = b) writeonly restrict buffer name##_block { float name[]; }
+#define OUTPUT4(b, name) layout(std430, set = 0, binding = b) writeonly restrict buffer name##_block { vec4 name[]; }
+#else
 #define OUTPUT(b, name) layout(set = 0, binding = b, OUT_FORMAT) uniform writeonly imageBuffer name
-// An output written 4 elements per store (an RGBA view: Dispatcher::window_vec4);
-// texel i holds elements 4i..4i+3. One imageStore then does the work of four.
 #define OUTPUT4(b, name) layout(set = 0, binding = b, OUT4_FORMAT) uniform writeonly imageBuffer name
+#endif
 
 #define LOAD(buf, i) texelFetch(buf, int(i)).x
 // fp16 outputs: a value past fp16's range becomes NaN, not the largest half (some
@@ -16,6 +23,9 @@
 float fp16_checked(float v) { return abs(v) <= 65504.0 ? v : uintBitsToFloat(0x7fc00000u); }
 #define STORE(buf, i, v) imageStore(buf, int(i), vec4(fp16_checked(v)))
 #define STORE4(buf, i, v) imageStore(buf, int(i), vec4(fp16_checked((v).x), fp16_checked((v).y), fp16_checked((v).z), fp16_checked((v).w)))
+#elif STORAGE_OUT
+#define STORE(buf, i, v) buf[int(i)] = (v)
+#define STORE4(buf, i, v) buf[int(i)] = (v)
 #else
 #define STORE(buf, i, v) imageStore(buf, int(i), vec4(v))
 #define STORE4(buf, i, v) imageStore(buf, int(i), (v))

@@ -330,9 +330,15 @@ TEST_F(SplitTest, OpsSplitWhenTensorsExceedOneBinding) {
   g.mark_output(att, "att");
   g.mark_output(cat, "cat");
   auto got = run(small, g, {{"x", x}}, {"gn", "up", "att", "cat"});
-  // Splitting changes no arithmetic: the same graph without splits gives the same bits.
+  // Splitting changes no arithmetic: the same graph without splits gives the same
+  // bits, and so does writing every output through texel buffers instead of the
+  // storage buffers fp32 outputs get
   auto whole = run(runtime(), g, {{"x", x}}, {"gn", "up", "att", "cat"});
-  for (const char* name : {"gn", "up", "att", "cat"}) EXPECT_EQ(got[name].data, whole[name].data) << name;
+  auto texel = run(texel_output_runtime(), g, {{"x", x}}, {"gn", "up", "att", "cat"});
+  for (const char* name : {"gn", "up", "att", "cat"}) {
+    EXPECT_EQ(got[name].data, whole[name].data) << name;
+    EXPECT_EQ(texel[name].data, whole[name].data) << name;
+  }
 
   HostTensor rc = ops::ref::conv2d(x, w, &b, ops::Conv2dParams::same(3));
   HostTensor rc2 = ops::ref::conv2d(rc, w2, nullptr, ops::Conv2dParams::same(3));

@@ -75,7 +75,7 @@ TEST(Vk, PipelineCacheIsWrittenAtomically) {
     o.cache_dir = dir.string();
     vk::Context ctx(o);
     vk::PipelineCache pc(ctx);
-    pc.get("unary", false, 1, std::vector<uint32_t>{1});
+    pc.get("unary", vk::Output::texel_f32, 1, std::vector<uint32_t>{1});
     pc.save();
   }
   size_t files = 0, temporaries = 0;
@@ -93,7 +93,7 @@ TEST(Vk, PipelineCacheIsWrittenAtomically) {
     o.cache_dir = dir.string();
     vk::Context ctx(o);
     vk::PipelineCache pc(ctx);
-    EXPECT_NO_THROW(pc.get("unary", false, 1, std::vector<uint32_t>{1}));
+    EXPECT_NO_THROW(pc.get("unary", vk::Output::texel_f32, 1, std::vector<uint32_t>{1}));
   }
   std::filesystem::remove_all(dir);
 }

@@ -54,13 +54,25 @@ std::map<uint64_t, std::unique_ptr<Runtime>>& small_runtimes() {
 
 std::vector<std::string> take_all_validation_messages() {
   std::vector<std::string> all = runtime().context().take_validation_messages();
-  auto more = gpu_kernel_runtime().context().take_validation_messages();
-  all.insert(all.end(), more.begin(), more.end());
+  for (Runtime* rt : {&gpu_kernel_runtime(), &texel_output_runtime()}) {
+    auto more = rt->context().take_validation_messages();
+    all.insert(all.end(), more.begin(), more.end());
+  }
   for (auto& [n, rt] : small_runtimes()) {
     auto m = rt->context().take_validation_messages();
     all.insert(all.end(), m.begin(), m.end());
   }
   return all;
+}
+
+Runtime& texel_output_runtime() {
+  static std::unique_ptr<Runtime> rt = [] {
+    RuntimeOptions o;
+    o.context.validation = validation_wanted();
+    o.context.storage_outputs = false;
+    return std::make_unique<Runtime>(o);
+  }();
+  return *rt;
 }
 
 Runtime& small_binding_runtime(uint64_t elements) {

@@ -25,6 +25,9 @@ std::unique_ptr<Runtime> budget_runtime(uint64_t max_device_memory);
 Runtime& gpu_kernel_runtime();
 // A runtime whose per-binding limit is `elements`, so ops must split their dispatches.
 Runtime& small_binding_runtime(uint64_t elements);
+// A runtime that writes every output through a storage texel buffer, never a
+// storage buffer (the path fp16 outputs and oversized windows take).
+Runtime& texel_output_runtime();
 
 // Fails the current test if the validation layer reported anything.
 class VulkanTest : public ::testing::Test {

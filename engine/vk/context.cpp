@@ -186,6 +186,8 @@ Context::Context(const ContextOptions& options) {
   check(kernels.empty() || kernels == "cpu" || kernels == "gpu", "kernel variants must be 'cpu' or 'gpu', not '",
         kernels, "'");
   cpu_kernels_ = kernels.empty() ? is_cpu() : kernels == "cpu";
+  storage_outputs_ = options.storage_outputs;
+  if (const char* env = std::getenv("DIFFCALIB_STORAGE_OUTPUTS")) storage_outputs_ = storage_outputs_ && std::string(env) != "0";
   cache_dir_ = options.cache_dir.empty() ? default_cache_dir() : (options.cache_dir == "-" ? "" : options.cache_dir);
 }
 
@@ -271,6 +273,7 @@ void Context::create_device() {
   limits_.max_storage_buffer_range = l.maxStorageBufferRange;
   limits_.max_texel_buffer_elements = l.maxTexelBufferElements;
   limits_.min_texel_offset_alignment = std::max<uint64_t>(l.minTexelBufferOffsetAlignment, 4);
+  limits_.min_storage_offset_alignment = std::max<uint64_t>(l.minStorageBufferOffsetAlignment, 4);
   for (int i = 0; i < 3; ++i) limits_.max_workgroup_count[i] = l.maxComputeWorkGroupCount[i];
   limits_.max_shared_memory = l.maxComputeSharedMemorySize;
   limits_.max_push_constants = l.maxPushConstantsSize;

@@ -35,6 +35,9 @@ struct ContextOptions {
   std::string kernels;
   // Overrides the per-binding element limit (tests use it to exercise split dispatches).
   uint64_t max_binding_elements = 0;
+  // fp32 outputs bound as storage buffers where they fit maxStorageBufferRange (see
+  // Dispatcher::dispatch); false, or DIFFCALIB_STORAGE_OUTPUTS=0: always storage texel buffers.
+  bool storage_outputs = true;
   // Where pipelines are cached; empty: $DIFFCALIB_CACHE_DIR, $XDG_CACHE_HOME/diffcalib, ~/.cache/diffcalib.
   // "-" disables the on-disk cache.
   std::string cache_dir;
@@ -44,6 +47,7 @@ struct DeviceLimits {
   uint64_t max_storage_buffer_range = 0;
   uint64_t max_texel_buffer_elements = 0;  // per binding, possibly lowered by options
   uint64_t min_texel_offset_alignment = 16;
+  uint64_t min_storage_offset_alignment = 16;
   uint64_t max_allocation_size = 0;
   uint32_t max_workgroup_count[3] = {};
   uint32_t max_shared_memory = 0;
@@ -77,6 +81,7 @@ class Context {
   bool is_cpu() const { return info_.type == VK_PHYSICAL_DEVICE_TYPE_CPU; }
   // Whether ops pick their CPU-device kernel variants (see ContextOptions::kernels).
   bool cpu_kernels() const { return cpu_kernels_; }
+  bool storage_outputs() const { return storage_outputs_; }
   const std::string& cache_dir() const { return cache_dir_; }
   const uint8_t* pipeline_cache_uuid() const { return cache_uuid_; }
 
@@ -106,6 +111,7 @@ class Context {
   uint8_t cache_uuid_[VK_UUID_SIZE] = {};
   std::string cache_dir_;
   bool cpu_kernels_ = false;
+  bool storage_outputs_ = true;
   std::mutex queue_mutex_;
   std::mutex messages_mutex_;
   std::vector<std::string> messages_;

@@ -100,12 +100,24 @@ void PipelineCache::save() {
   dirty_ = false;
 }
 
-VkDescriptorSetLayout PipelineCache::set_layout(int inputs) {
-  if (auto it = set_layouts_.find(inputs); it != set_layouts_.end()) return it->second;
+const char* variant_name(Output o) {
+  switch (o) {
+    case Output::texel_f32: return "f32";
+    case Output::texel_f16: return "f16";
+    case Output::storage_f32: return "f32s";
+  }
+  return "?";
+}
+
+VkDescriptorSetLayout PipelineCache::set_layout(int inputs, bool storage_output) {
+  const std::pair key{inputs, storage_output};
+  if (auto it = set_layouts_.find(key); it != set_layouts_.end()) return it->second;
   std::vector<VkDescriptorSetLayoutBinding> b(inputs + 1);
   for (int i = 0; i <= inputs; ++i) {
     b[i].binding = static_cast<uint32_t>(i);
-    b[i].descriptorType = i < inputs ? VK_DESCRIPTOR_TYPE_UNIFORM_TEXEL_BUFFER : VK_DESCRIPTOR_TYPE_STORAGE_TEXEL_BUFFER;
+    b[i].descriptorType = i < inputs        ? VK_DESCRIPTOR_TYPE_UNIFORM_TEXEL_BUFFER
+                          : storage_output ? VK_DESCRIPTOR_TYPE_STORAGE_BUFFER
+                                           : VK_DESCRIPTOR_TYPE_STORAGE_TEXEL_BUFFER;
     b[i].descriptorCount = 1;
     b[i].stageFlags = VK_SHADER_STAGE_COMPUTE_BIT;
   }
@@ -114,7 +126,7 @@ VkDescriptorSetLayout PipelineCache::set_layout(int inputs) {
   ci.pBindings = b.data();
   VkDescriptorSetLayout layout;
   check_vk(vkCreateDescriptorSetLayout(ctx_.device(), &ci, nullptr, &layout), "vkCreateDescriptorSetLayout");
-  set_layouts_[inputs] = layout;
+  set_layouts_[key] = layout;
 
   VkPushConstantRange range{VK_SHADER_STAGE_COMPUTE_BIT, 0, kPushConstantBytes};
   VkPipelineLayoutCreateInfo li{VK_STRUCTURE_TYPE_PIPELINE_LAYOUT_CREATE_INFO};
@@ -124,37 +136,37 @@ VkDescriptorSetLayout PipelineCache::set_layout(int inputs) {
   li.pPushConstantRanges = &range;
   VkPipelineLayout pl;
   check_vk(vkCreatePipelineLayout(ctx_.device(), &li, nullptr, &pl), "vkCreatePipelineLayout");
-  layouts_[inputs] = pl;
+  layouts_[key] = pl;
   return layout;
 }
 
-const Pipeline& PipelineCache::get(const std::string& shader, bool f16_output, int inputs,
+const Pipeline& PipelineCache::get(const std::string& shader, Output output, int inputs,
                                    std::span<const uint32_t> spec) {
   std::lock_guard lock(mutex_);
-  auto key = std::make_tuple(shader, f16_output, inputs, std::vector<uint32_t>(spec.begin(), spec.end()));
+  auto key = std::make_tuple(shader, output, inputs, std::vector<uint32_t>(spec.begin(), spec.end()));
   if (auto it = pipelines_.find(key); it != pipelines_.end()) return *it->second;
 
   VkShaderModule module = VK_NULL_HANDLE;
-  if (auto it = module_by_name_.find({shader, f16_output}); it != module_by_name_.end()) {
+  if (auto it = module_by_name_.find({shader, output}); it != module_by_name_.end()) {
     module = it->second;
   } else {
     const EmbeddedShader* found = nullptr;
     for (const auto& s : embedded_shaders())
-      if (shader == s.name && std::string(f16_output ? "f16" : "f32") == s.variant) found = &s;
+      if (shader == s.name && std::string(variant_name(output)) == s.variant) found = &s;
     check(found != nullptr, "no embedded shader named '", shader, "'");
     VkShaderModuleCreateInfo mi{VK_STRUCTURE_TYPE_SHADER_MODULE_CREATE_INFO};
     mi.codeSize = found->words * sizeof(uint32_t);
     mi.pCode = found->code;
     check_vk(vkCreateShaderModule(ctx_.device(), &mi, nullptr, &module), "vkCreateShaderModule");
     modules_.push_back(module);
-    module_by_name_[{shader, f16_output}] = module;
+    module_by_name_[{shader, output}] = module;
   }
 
   auto p = std::make_unique<Pipeline>();
   p->name = shader;
   p->inputs = inputs;
-  p->set_layout = set_layout(inputs);
-  p->layout = layouts_.at(inputs);
+  p->set_layout = set_layout(inputs, output == Output::storage_f32);
+  p->layout = layouts_.at({inputs, output == Output::storage_f32});
 
   std::vector<VkSpecializationMapEntry> entries(spec.size());
   for (size_t i = 0; i < spec.size(); ++i)

@@ -49,10 +49,11 @@ VkDescriptorSet Program::allocate_set(VkDescriptorSetLayout layout) {
     VkDescriptorPoolSize sizes[] = {
         {VK_DESCRIPTOR_TYPE_UNIFORM_TEXEL_BUFFER, kSetsPerPool * kMaxBindingsPerSet},
         {VK_DESCRIPTOR_TYPE_STORAGE_TEXEL_BUFFER, kSetsPerPool},
+        {VK_DESCRIPTOR_TYPE_STORAGE_BUFFER, kSetsPerPool},
     };
     VkDescriptorPoolCreateInfo ci{VK_STRUCTURE_TYPE_DESCRIPTOR_POOL_CREATE_INFO};
     ci.maxSets = kSetsPerPool;
-    ci.poolSizeCount = 2;
+    ci.poolSizeCount = 3;
     ci.pPoolSizes = sizes;
     VkDescriptorPool pool;
     check_vk(vkCreateDescriptorPool(ctx_.device(), &ci, nullptr, &pool), "vkCreateDescriptorPool");
@@ -130,19 +131,30 @@ void Program::dispatch(const Pipeline& p, std::span<const TensorBinding> inputs,
     views.push_back(view(in));
     reads.push_back({in.buffer, in.offset, in.offset + in.bytes()});
   }
-  views.push_back(view(output));
+  check(!output.storage || (output.offset % ctx_.limits().min_storage_offset_alignment == 0 &&
+                            output.bytes() <= ctx_.limits().max_storage_buffer_range),
+        p.name, ": storage-buffer output outside the device's offset alignment or range");
+  if (!output.storage) views.push_back(view(output));
+  const VkDescriptorBufferInfo out_buffer{output.buffer, output.offset, output.bytes()};
   hazard_barrier(reads, {output.buffer, output.offset, output.offset + output.bytes()});
 
   VkDescriptorSet set = allocate_set(p.set_layout);
-  std::vector<VkWriteDescriptorSet> writes(views.size());
-  for (size_t i = 0; i < views.size(); ++i) {
+  std::vector<VkWriteDescriptorSet> writes(inputs.size() + 1);
+  for (size_t i = 0; i < writes.size(); ++i) {
     writes[i] = {VK_STRUCTURE_TYPE_WRITE_DESCRIPTOR_SET};
     writes[i].dstSet = set;
     writes[i].dstBinding = static_cast<uint32_t>(i);
     writes[i].descriptorCount = 1;
-    writes[i].descriptorType =
-        i + 1 < views.size() ? VK_DESCRIPTOR_TYPE_UNIFORM_TEXEL_BUFFER : VK_DESCRIPTOR_TYPE_STORAGE_TEXEL_BUFFER;
-    writes[i].pTexelBufferView = &views[i];
+    if (i < inputs.size()) {
+      writes[i].descriptorType = VK_DESCRIPTOR_TYPE_UNIFORM_TEXEL_BUFFER;
+      writes[i].pTexelBufferView = &views[i];
+    } else if (output.storage) {
+      writes[i].descriptorType = VK_DESCRIPTOR_TYPE_STORAGE_BUFFER;
+      writes[i].pBufferInfo = &out_buffer;
+    } else {
+      writes[i].descriptorType = VK_DESCRIPTOR_TYPE_STORAGE_TEXEL_BUFFER;
+      writes[i].pTexelBufferView = &views[i];
+    }
   }
   vkUpdateDescriptorSets(ctx_.device(), static_cast<uint32_t>(writes.size()), writes.data(), 0, nullptr);
 

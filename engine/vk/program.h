@@ -27,6 +27,7 @@ struct TensorBinding {
   uint64_t elements = 0;
   bool f16 = false;
   bool vec4 = false;  // read as 4-component texels (RGBA views); elements then a multiple of 4
+  bool storage = false;  // an output bound as a storage buffer (the shader's "s" variant), not a texel view
   VkDeviceSize bytes() const { return elements * (f16 ? 2 : 4); }
 };
 
