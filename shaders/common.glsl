@@ -5,9 +5,14 @@
 
 #define INPUT(b, name) layout(set = 0, binding = b) uniform samplerBuffer name
 // OUTPUT4: an output written 4 elements per store (Dispatcher::window_vec4); texel
-// i holds elements 4i..4i+3. STORAGE_OUT = 1 (the fp32 "f32s" variant): the output
-// is a storage buffer, which lavapipe writes several times faster than a texel buffer.
-#if STORAGE_OUT
+// i holds elements 4i..4i+3. STORAGE_OUT = 1 (the "f32s" and "f16s" variants): the
+// output is a storage buffer, which lavapipe writes several times faster than a
+// texel buffer (fp16 ones need storageBuffer16BitAccess).
+#if STORAGE_OUT && OUT_HALF
+#extension GL_EXT_shader_16bit_storage : require
+#define OUTPUT(b, name) layout(std430, set = 0, binding = b) writeonly restrict buffer name##_block { float16_t name[]; }
+#define OUTPUT4(b, name) layout(std430, set = 0, binding = b) writeonly restrict buffer name##_block { f16vec4 name[]; }
+#elif STORAGE_OUT
 #define OUTPUT(b, name) layout(std430, set = 0, binding = b) writeonly restrict buffer name##_block { float name[]; }
 #define OUTPUT4(b, name) layout(std430, set = 0, binding = b) writeonly restrict buffer name##_block { vec4 name[]; }
 #else
@@ -21,6 +26,11 @@
 // the stage's output where the pipeline sees it and redoes the stage in fp32.
 #if OUT_HALF
 float fp16_checked(float v) { return abs(v) <= 65504.0 ? v : uintBitsToFloat(0x7fc00000u); }
+#endif
+#if OUT_HALF && STORAGE_OUT
+#define STORE(buf, i, v) buf[int(i)] = float16_t(fp16_checked(v))
+#define STORE4(buf, i, v) buf[int(i)] = f16vec4(vec4(fp16_checked((v).x), fp16_checked((v).y), fp16_checked((v).z), fp16_checked((v).w)))
+#elif OUT_HALF
 #define STORE(buf, i, v) imageStore(buf, int(i), vec4(fp16_checked(v)))
 #define STORE4(buf, i, v) imageStore(buf, int(i), vec4(fp16_checked((v).x), fp16_checked((v).y), fp16_checked((v).z), fp16_checked((v).w)))
 #elif STORAGE_OUT

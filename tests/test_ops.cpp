@@ -299,6 +299,36 @@ TEST_P(OpTest, TimestepEmbeddingMatchesDiffusers) {
 INSTANTIATE_TEST_SUITE_P(Precision, OpTest,
                          ::testing::Combine(::testing::Values(DType::f32, DType::f16), ::testing::Bool()), case_name);
 
+// fp16 outputs through storage buffers (float16_t stores) round to nearest even,
+// as PyTorch's .half(); lavapipe's R16F texel stores (the fallback) may round
+// differently, by at most one unit in the last place. Both turn an overflow into NaN.
+TEST(StorageOutputs, Fp16OutputsRoundToNearestEven) {
+  std::mt19937 rng(5);
+  HostTensor x = random_tensor({4, 1000}, rng, -4.0f, 4.0f);
+  for (float& v : x.data) v = round_to_half(v);
+  const float third = 1.0f / 3.0f;
+  Graph g(DType::f16);
+  Value xv = g.input("x", x.shape);
+  g.mark_output(ops::scale(xv, third), "y");
+  g.mark_output(ops::scale(xv, 3e4f), "big");
+  auto storage = run(runtime(), g, {{"x", x}}, {"y", "big"});
+  auto texel = run(texel_output_runtime(), g, {{"x", x}}, {"y", "big"});
+  int nans = 0;
+  for (size_t i = 0; i < x.data.size(); ++i) {
+    const float want = round_to_half(x.data[i] * third);
+    EXPECT_EQ(storage["y"].data[i], want) << i;
+    EXPECT_LE(std::abs(texel["y"].data[i] - want), std::abs(want) / 1024.0f + 6e-8f) << i;
+    const float big = x.data[i] * 3e4f;
+    if (std::abs(big) > 65504.0f) {
+      EXPECT_TRUE(std::isnan(storage["big"].data[i]) && std::isnan(texel["big"].data[i])) << i;
+      ++nans;
+    } else {
+      EXPECT_EQ(storage["big"].data[i], round_to_half(big)) << i;
+    }
+  }
+  EXPECT_GT(nans, 0);
+}
+
 // ---- tensors larger than one binding ----------------------------------------------------------
 
 class SplitTest : public VulkanTest {

@@ -48,15 +48,17 @@ void Dispatcher::dispatch(const std::string& shader, std::initializer_list<uint3
                           uint32_t push_bytes, std::array<uint32_t, 3> groups, const std::string& label) {
   const bool f16_out = output.binding.f16;
   check(!f16_out || limits().r16f_texel_write, shader, ": device cannot write fp16 texel buffers; use --precision fp32");
-  // fp32 outputs go to a storage buffer where the window allows one: lavapipe's
+  // Outputs go to a storage buffer where the window allows one: lavapipe's
   // texel-buffer stores cost several times a buffer store (GroupNorm of
-  // 1 x 256 x 256 x 256: 56 -> 25 ms; GEMMs and 3x3 convolutions 5-10 % faster).
-  // fp16 outputs, windows past maxStorageBufferRange and offsets off its alignment
-  // keep the storage texel buffer (the shader's other variant).
+  // 1 x 256 x 256 x 256: 56 -> 25 ms; attention scores 1.8x). Windows past
+  // maxStorageBufferRange or off its offset alignment, and fp16 outputs on devices
+  // without 16-bit storage buffers, keep the storage texel buffer (the shader's
+  // other variant).
   vk::TensorBinding out = output.binding;
-  out.storage = !f16_out && ctx_.storage_outputs() && out.bytes() <= limits().max_storage_buffer_range &&
-                out.offset % limits().min_storage_offset_alignment == 0;
-  const vk::Output kind = out.storage ? vk::Output::storage_f32 : f16_out ? vk::Output::texel_f16 : vk::Output::texel_f32;
+  out.storage = ctx_.storage_outputs() && (!f16_out || limits().storage16) &&
+                out.bytes() <= limits().max_storage_buffer_range && out.offset % limits().min_storage_offset_alignment == 0;
+  const vk::Output kind = out.storage ? (f16_out ? vk::Output::storage_f16 : vk::Output::storage_f32)
+                                      : (f16_out ? vk::Output::texel_f16 : vk::Output::texel_f32);
   const vk::Pipeline& p = pipelines_.get(shader, kind, static_cast<int>(inputs.size()),
                                          std::span<const uint32_t>(spec.begin(), spec.size()));
   std::vector<vk::TensorBinding> bindings;

@@ -318,6 +318,10 @@ void Context::create_device() {
 
   VkPhysicalDeviceFeatures2 enabled{VK_STRUCTURE_TYPE_PHYSICAL_DEVICE_FEATURES_2};
   enabled.features.shaderStorageImageWriteWithoutFormat = features2.features.shaderStorageImageWriteWithoutFormat;
+  // fp16 outputs through storage buffers (Dispatcher::dispatch)
+  VkPhysicalDevice16BitStorageFeatures enabled16{VK_STRUCTURE_TYPE_PHYSICAL_DEVICE_16BIT_STORAGE_FEATURES};
+  enabled16.storageBuffer16BitAccess = s16.storageBuffer16BitAccess;
+  enabled.pNext = &enabled16;
   VkDeviceCreateInfo ci{VK_STRUCTURE_TYPE_DEVICE_CREATE_INFO};
   ci.pNext = &enabled;
   ci.queueCreateInfoCount = 1;

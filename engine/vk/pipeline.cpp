@@ -105,6 +105,7 @@ const char* variant_name(Output o) {
     case Output::texel_f32: return "f32";
     case Output::texel_f16: return "f16";
     case Output::storage_f32: return "f32s";
+    case Output::storage_f16: return "f16s";
   }
   return "?";
 }
@@ -165,8 +166,8 @@ const Pipeline& PipelineCache::get(const std::string& shader, Output output, int
   auto p = std::make_unique<Pipeline>();
   p->name = shader;
   p->inputs = inputs;
-  p->set_layout = set_layout(inputs, output == Output::storage_f32);
-  p->layout = layouts_.at({inputs, output == Output::storage_f32});
+  p->set_layout = set_layout(inputs, is_storage(output));
+  p->layout = layouts_.at({inputs, is_storage(output)});
 
   std::vector<VkSpecializationMapEntry> entries(spec.size());
   for (size_t i = 0; i < spec.size(); ++i)

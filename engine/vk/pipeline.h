@@ -3,8 +3,8 @@
 //
 // Binding convention shared by every shader: bindings 0..n-1 are the inputs as
 // uniform texel buffers (samplerBuffer, R32F or R16F views), binding n is the
-// output: a storage texel buffer (imageBuffer) or, in the fp32 "storage" variant,
-// a storage buffer (shaders/common.glsl). Parameters are push constants.
+// output: a storage texel buffer (imageBuffer) or, in the "storage" variants, a
+// storage buffer (shaders/common.glsl). Parameters are push constants.
 #pragma once
 #include <vulkan/vulkan.h>
 
@@ -30,8 +30,9 @@ struct Pipeline {
 };
 
 // The output binding a shader variant writes: its SPIR-V variant in the registry.
-enum class Output { texel_f32, texel_f16, storage_f32 };
-const char* variant_name(Output o);  // "f32", "f16", "f32s"
+enum class Output { texel_f32, texel_f16, storage_f32, storage_f16 };
+const char* variant_name(Output o);  // "f32", "f16", "f32s", "f16s"
+inline bool is_storage(Output o) { return o == Output::storage_f32 || o == Output::storage_f16; }
 
 class PipelineCache {
  public:
