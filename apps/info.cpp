@@ -70,6 +70,9 @@ void print_devices(const InfoOptions& o) {
               l.r16f_texel_read ? "yes" : "no", l.r16f_texel_write ? "yes" : "no", l.timestamps ? "yes" : "no");
   std::printf("  kernels: %s\n", ctx.cpu_kernels() ? "CPU-device variants (register blocks, no shared memory)"
                                                    : "GPU variants (shared-memory tiles)");
+  std::printf("  outputs: %s\n", !ctx.storage_outputs() ? "storage texel buffers (DIFFCALIB_STORAGE_OUTPUTS=0)"
+                                  : l.storage16 ? "storage buffers up to the range above, fp32 and fp16"
+                                                : "storage buffers up to the range above for fp32, texel buffers for fp16");
 }
 
 void print_model(const InfoOptions& o) {

@@ -19,6 +19,9 @@ expect_line "latent 8x8), ensemble batch 3" info "$src/tests/golden" --processin
 # the folder's diffcalib.json as the pipeline reads it
 expect_line "manifest: U-Net input rgb, depth, incident, output incident, depth; depth latent from the image latent; processing 768 px, squashed" info "$src/tests/data/sd21-config"
 expect_line "processing 128 px" info "$src/models/diffcalib-default"
+# the device report says how outputs are bound, and the switch that forces texel buffers
+expect_line "outputs: storage buffers" info
+DIFFCALIB_STORAGE_OUTPUTS=0 expect_line "outputs: storage texel buffers" info
 # bad input: one line, non-zero
 err=$("$bin" info "$src/tests/golden" --processing-res 60 2>&1 >/dev/null) && { echo "FAIL: 60 accepted"; status=1; }
 case "$err" in *"multiple of the VAE's factor 8"*) echo "ok: --processing-res 60 refused" ;; *) echo "FAIL: $err"; status=1 ;; esac
