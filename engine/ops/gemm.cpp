@@ -116,6 +116,11 @@ void record_gemm(Dispatcher& d, const std::string& label, const GemmSpec& s, con
         // stay in cache (lavapipe, K 2880-8640: about 1.4x). fp32 outputs only: an
         // fp16 C would round every partial sum.
         const int64_t kc = out.dtype == DType::f32 && s.K > kCpuKSlice ? kCpuKSlice : s.K;
+        // C as vec4 texels where its rows are whole texels: two stores a row instead
+        // of eight (lavapipe, 1024 x 1024 x 64 scores: see the README)
+        std::optional<Window> wc4;
+        if (s.c.c == 1 && s.N % 4 == 0 && s.c.r % 4 == 0 && s.c.b % 4 == 0) wc4 = d.window_vec4(out, c_first, c_count);
+        if (wc4) push.c_off = i32(wc4->shift);
         for (int64_t k0 = 0; k0 < s.K; k0 += kc) {
           const bool first = k0 == 0, last = k0 + kc >= s.K;
           auto p = push;
@@ -124,8 +129,8 @@ void record_gemm(Dispatcher& d, const std::string& label, const GemmSpec& s, con
           p.b_off = i32(wb4->shift + k0 * (nt ? 1 : s.bm.r));
           p.div = last ? s.div : 1.0f;
           if (!first) p.r_off = i32(wc.shift);
-          d.dispatch("gemm_vec4", {8, 8, 8, 8, first ? bias_kind : 0u, first ? residual : 1u, nt, tm},
-                     {*wa4, *wb4, wbias, first ? wr : wc}, wc, p, groups, label);
+          d.dispatch(wc4 ? "gemm_vec4_o4" : "gemm_vec4", {8, 8, 8, 8, first ? bias_kind : 0u, first ? residual : 1u, nt, tm},
+                     {*wa4, *wb4, wbias, first ? wr : wc}, wc4 ? *wc4 : wc, p, groups, label);
         }
         continue;
       }

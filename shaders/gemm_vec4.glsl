@@ -1,0 +1,110 @@
+// The body of gemm_vec4.comp (VEC4_OUT 0) and gemm_vec4_o4.comp (VEC4_OUT 1, C
+// written as vec4 texels); see gemm_vec4.comp.
+// The fast GEMM for operands with A contiguous along K and B contiguous along N
+// (K and N multiples of 4), or with B transposed (NT = 1: B contiguous along K, as
+// K in Q K^T): A and B are read as vec4 texels (RGBA views), each
+// invocation accumulates a TM x 8 block of C in 2 * TM vec4 registers, and each step
+// of 4 k issues all its TM + 8 fetches before its 16 * TM vec4 FMAs. No shared memory, no
+// barriers: the kernel that reaches the texel-fetch limit on lavapipe (PERF-NOTES.md).
+// Same epilogue and push constants as gemm.comp; strides are in scalars.
+#include "common.glsl"
+layout(local_size_x_id = 0, local_size_y_id = 1) in;
+layout(constant_id = 4) const int BIAS = 0;      // 0 none, 1 per column n, 2 per row m
+layout(constant_id = 5) const int RESIDUAL = 0;
+layout(constant_id = 6) const int NT = 0;        // 1: B(k, n) at n * b_sn + k
+layout(constant_id = 7) const int TM = 8;        // rows of C per invocation (8 or 16)
+INPUT(0, A4);
+INPUT(1, B4);
+INPUT(2, BIASV);
+INPUT(3, R);
+#if VEC4_OUT
+OUTPUT4(4, C);  // C as vec4 texels: c_sn == 1, N, c_sm, c_sb and c_off multiples of 4
+#else
+OUTPUT(4, C);
+#endif
+layout(push_constant) uniform P {
+  int M, N, K;
+  int a_off, a_sb, a_sm, a_sk;
+  int b_off, b_sb, b_sk, b_sn;
+  int c_off, c_sb, c_sm, c_sn;
+  int bias_off, r_off;
+  float alpha, div;
+} p;
+
+void main() {
+  const int n0 = int(gl_WorkGroupID.x * gl_WorkGroupSize.x + gl_LocalInvocationID.x) * 8;
+  const int m0 = int(gl_WorkGroupID.y * gl_WorkGroupSize.y + gl_LocalInvocationID.y) * TM;
+  const int b = int(gl_WorkGroupID.z);
+  if (n0 >= p.N || m0 >= p.M) return;
+
+  int arow[TM];
+  [[unroll]] for (int i = 0; i < TM; ++i) arow[i] = (p.a_off + b * p.a_sb + min(m0 + i, p.M - 1) * p.a_sm) >> 2;
+  vec4 acc[TM][2];
+  [[unroll]] for (int i = 0; i < TM; ++i) acc[i][0] = acc[i][1] = vec4(0.0);
+
+  if (NT == 1) {
+    // 8 rows of A and 8 rows of B^T per step of 4 k: 16 fetches, 64 dot products
+    int brow[8];
+    [[unroll]] for (int j = 0; j < 8; ++j) brow[j] = (p.b_off + b * p.b_sb + min(n0 + j, p.N - 1) * p.b_sn) >> 2;
+    for (int k = 0; k < p.K; k += 4) {
+      vec4 a[TM], bt[8];
+      [[unroll]] for (int i = 0; i < TM; ++i) a[i] = texelFetch(A4, arow[i] + (k >> 2));
+      [[unroll]] for (int j = 0; j < 8; ++j) bt[j] = texelFetch(B4, brow[j] + (k >> 2));
+      [[unroll]] for (int i = 0; i < TM; ++i) {
+        acc[i][0] += vec4(dot(a[i], bt[0]), dot(a[i], bt[1]), dot(a[i], bt[2]), dot(a[i], bt[3]));
+        acc[i][1] += vec4(dot(a[i], bt[4]), dot(a[i], bt[5]), dot(a[i], bt[6]), dot(a[i], bt[7]));
+      }
+    }
+  } else {
+    const int last4 = (p.N >> 2) - 1;
+    const int bcol0 = ((p.b_off + b * p.b_sb) >> 2) + min(n0 >> 2, last4);
+    const int bcol1 = ((p.b_off + b * p.b_sb) >> 2) + min((n0 >> 2) + 1, last4);
+    const int bstep = p.b_sk >> 2;
+    for (int k = 0; k < p.K; k += 4) {
+      vec4 a[TM];
+      vec4 b0[4], b1[4];
+      [[unroll]] for (int i = 0; i < TM; ++i) a[i] = texelFetch(A4, arow[i] + (k >> 2));
+      [[unroll]] for (int kk = 0; kk < 4; ++kk) {
+        b0[kk] = texelFetch(B4, bcol0 + (k + kk) * bstep);
+        b1[kk] = texelFetch(B4, bcol1 + (k + kk) * bstep);
+      }
+      [[unroll]] for (int i = 0; i < TM; ++i) {
+        [[unroll]] for (int kk = 0; kk < 4; ++kk) {
+          acc[i][0] = fma(vec4(a[i][kk]), b0[kk], acc[i][0]);
+          acc[i][1] = fma(vec4(a[i][kk]), b1[kk], acc[i][1]);
+        }
+      }
+    }
+  }
+
+  [[unroll]] for (int i = 0; i < TM; ++i) {
+    int m = m0 + i;
+    if (m >= p.M) break;
+#if VEC4_OUT
+    // two vec4 stores a row (lavapipe: a vec4 store into a storage buffer costs less
+    // than four scalar ones)
+    [[unroll]] for (int h = 0; h < 2; ++h) {
+      int n = n0 + 4 * h;
+      if (n >= p.N) break;
+      vec4 v = acc[i][h] * p.alpha;
+      if (BIAS == 1) v += vec4(LOAD(BIASV, p.bias_off + n), LOAD(BIASV, p.bias_off + n + 1), LOAD(BIASV, p.bias_off + n + 2),
+                               LOAD(BIASV, p.bias_off + n + 3));
+      if (BIAS == 2) v += LOAD(BIASV, p.bias_off + m);
+      int c = b * p.c_sb + m * p.c_sm + n;
+      if (RESIDUAL == 1) v = vec4(LOAD(R, p.r_off + c), LOAD(R, p.r_off + c + 1), LOAD(R, p.r_off + c + 2), LOAD(R, p.r_off + c + 3)) + v;
+      STORE4(C, (p.c_off + c) >> 2, v / p.div);
+    }
+#else
+    [[unroll]] for (int j = 0; j < 8; ++j) {
+      int n = n0 + j;
+      if (n >= p.N) break;
+      float v = acc[i][j >> 2][j & 3] * p.alpha;
+      if (BIAS == 1) v += LOAD(BIASV, p.bias_off + n);
+      if (BIAS == 2) v += LOAD(BIASV, p.bias_off + m);
+      int c = b * p.c_sb + m * p.c_sm + n * p.c_sn;
+      if (RESIDUAL == 1) v = LOAD(R, p.r_off + c) + v;
+      STORE(C, p.c_off + c, v / p.div);
+    }
+#endif
+  }
+}
