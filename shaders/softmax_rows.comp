@@ -2,15 +2,15 @@
 #extension GL_GOOGLE_include_directive : require
 // Softmax over rows of N4 * 4 contiguous fp32 scores, in place (the input and the
 // output bind the same rows): one invocation per row, three passes of vec4 fetches
-// (row max, sum of exponentials, normalised write). Used by attention computed
+// (row max, sum of exponentials, normalised write, as vec4 stores). Used by attention computed
 // through GEMMs (engine/ops/attention.cpp); 3 * N4 stays under lavapipe's loop limit.
 #include "common.glsl"
 layout(local_size_x = 64) in;
 INPUT(0, X4);
-OUTPUT(1, Y);
+OUTPUT4(1, Y);
 layout(push_constant) uniform P {
   int rows, n4;
-  int x_off4, y_off;
+  int x_off4, y_off4;
 } p;
 
 void main() {
@@ -24,12 +24,6 @@ void main() {
   vec4 sum = vec4(0.0);
   for (int t = 0; t < p.n4; ++t) sum += exp(texelFetch(X4, base + t) - m);
   const float inv = 1.0 / (sum.x + sum.y + sum.z + sum.w);
-  const int o = p.y_off + r * p.n4 * 4;
-  for (int t = 0; t < p.n4; ++t) {
-    const vec4 e = exp(texelFetch(X4, base + t) - m) * inv;
-    STORE(Y, o + 4 * t, e.x);
-    STORE(Y, o + 4 * t + 1, e.y);
-    STORE(Y, o + 4 * t + 2, e.z);
-    STORE(Y, o + 4 * t + 3, e.w);
-  }
+  const int o = p.y_off4 + r * p.n4;
+  for (int t = 0; t < p.n4; ++t) STORE4(Y, o + t, exp(texelFetch(X4, base + t) - m) * inv);
 }

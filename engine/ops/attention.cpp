@@ -97,15 +97,15 @@ class ScoresNode : public Op {
     // the softmax, one invocation per row, in place
     const uint64_t rows_total = static_cast<uint64_t>(nb * heads_ * Qc), row = static_cast<uint64_t>(Nk);
     for_chunks(rows_total, d.slices_per_binding(row, name()), [&](uint64_t first, uint64_t n) {
-      Window wy = d.window(out, first * row, n * row);
+      // the same rows read and written as vec4 texels
       std::optional<Window> wx = d.window_vec4(out, first * row, n * row);
       check(wx.has_value(), name(), ": score rows are not texel-aligned");
       struct {
-        int32_t rows, n4, x_off4, y_off;
-      } push{i32(n), i32(Nk / 4), i32(wx->shift / 4), i32(wy.shift)};
+        int32_t rows, n4, x_off4, y_off4;
+      } push{i32(n), i32(Nk / 4), i32(wx->shift / 4), i32(wx->shift / 4)};
       const uint32_t groups = ceil_div(n, 64);
       const uint32_t gx = std::min<uint32_t>(groups, d.limits().max_workgroup_count[0]);
-      d.dispatch("softmax_rows", {}, {*wx}, wy, push, {gx, ceil_div(groups, gx), 1}, "attention_softmax");
+      d.dispatch("softmax_rows", {}, {*wx}, *wx, push, {gx, ceil_div(groups, gx), 1}, "attention_softmax");
     });
   }
 
