@@ -182,8 +182,8 @@ Value group_norm(Value x, int groups, Value gamma, Value beta, float eps, bool t
   const int64_t slices = B * groups;
   Value stats = g.add(std::make_unique<GroupNormStatsNode>(c), {x}, {slices * static_cast<int64_t>(c.per_slice), 2},
                       DType::f32);
-  Value rstd = g.add(std::make_unique<GroupNormMergeNode>(c, eps), {stats}, {slices, 2}, DType::f32);
-  return add_node<GroupNormApplyNode>(g, {x, rstd, gamma, beta}, x.shape(), c, groups, then_silu);
+  Value mean_rstd = g.add(std::make_unique<GroupNormMergeNode>(c, eps), {stats}, {slices, 2}, DType::f32);
+  return add_node<GroupNormApplyNode>(g, {x, mean_rstd, gamma, beta}, x.shape(), c, groups, then_silu);
 }
 
 Value layer_norm(Value x, Value gamma, Value beta, float eps) {
