@@ -26,13 +26,14 @@
 // the stage's output where the pipeline sees it and redoes the stage in fp32.
 #if OUT_HALF
 float fp16_checked(float v) { return abs(v) <= 65504.0 ? v : uintBitsToFloat(0x7fc00000u); }
+vec4 fp16_checked(vec4 v) { return vec4(fp16_checked(v.x), fp16_checked(v.y), fp16_checked(v.z), fp16_checked(v.w)); }
 #endif
 #if OUT_HALF && STORAGE_OUT
 #define STORE(buf, i, v) buf[int(i)] = float16_t(fp16_checked(v))
-#define STORE4(buf, i, v) buf[int(i)] = f16vec4(vec4(fp16_checked((v).x), fp16_checked((v).y), fp16_checked((v).z), fp16_checked((v).w)))
+#define STORE4(buf, i, v) buf[int(i)] = f16vec4(fp16_checked(vec4(v)))
 #elif OUT_HALF
 #define STORE(buf, i, v) imageStore(buf, int(i), vec4(fp16_checked(v)))
-#define STORE4(buf, i, v) imageStore(buf, int(i), vec4(fp16_checked((v).x), fp16_checked((v).y), fp16_checked((v).z), fp16_checked((v).w)))
+#define STORE4(buf, i, v) imageStore(buf, int(i), fp16_checked(vec4(v)))
 #elif STORAGE_OUT
 #define STORE(buf, i, v) buf[int(i)] = (v)
 #define STORE4(buf, i, v) buf[int(i)] = (v)
