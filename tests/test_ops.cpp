@@ -311,6 +311,9 @@ TEST(StorageOutputs, Fp16OutputsRoundToNearestEven) {
   Value xv = g.input("x", x.shape);
   g.mark_output(ops::scale(xv, third), "y");
   g.mark_output(ops::scale(xv, 3e4f), "big");
+  // the storage path must be the one runtime() takes (not so with DIFFCALIB_STORAGE_OUTPUTS=0)
+  ASSERT_TRUE(runtime().context().storage_outputs() && runtime().context().limits().storage16)
+      << "runtime() does not write fp16 outputs through storage buffers";
   auto storage = run(runtime(), g, {{"x", x}}, {"y", "big"});
   auto texel = run(texel_output_runtime(), g, {{"x", x}}, {"y", "big"});
   int nans = 0;
