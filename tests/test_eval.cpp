@@ -10,6 +10,7 @@
 #include <filesystem>
 #include <fstream>
 #include <random>
+#include <set>
 
 #include "calib/metrics.h"
 #include "calib/solver.h"
@@ -73,6 +74,20 @@ TEST(Synth, CamerasCoverTheStatedRanges) {
   EXPECT_GT(off_centre, 40);
   EXPECT_GT(rooms, 10);
   EXPECT_GT(streets, 10);
+}
+
+// A dataset's samples use consecutive seeds, so those must draw unrelated
+// numbers: a generator seeded as state = seed * increment gives seed s + 1 the
+// stream of seed s shifted by one draw, and about one neighbour in ten then
+// shared its principal point and most of its scene.
+TEST(Synth, NeighbouringSeedsShareNoDraws) {
+  std::set<double> values;
+  int drawn = 0;
+  for (uint64_t seed = 1000003; seed < 1000003 + 48; ++seed) {
+    const synth::Sample s = synth::render_sample(seed, small_options(16));
+    for (double v : {s.camera.fx, s.camera.cx, s.camera.cy, s.position[0], s.position[2]}) values.insert(v), ++drawn;
+  }
+  EXPECT_EQ(values.size(), static_cast<size_t>(drawn));
 }
 
 TEST(Synth, IncidentMapIsTheCamerasRays) {
