@@ -332,6 +332,32 @@ TEST(StorageOutputs, Fp16OutputsRoundToNearestEven) {
   EXPECT_GT(nans, 0);
 }
 
+// CPU devices add a 3x3 convolution's input channels in slices; an fp16 output must
+// still be rounded once, from fp32 partial sums (the workspace), not after every
+// slice. 520 channels make 5 slices: rounding each partial sum would leave many
+// outputs an ulp off the double reference rounded to fp16.
+TEST(Conv2dFp16, ChannelSlicesRoundOnce) {
+  std::mt19937 rng(8);
+  HostTensor x = random_tensor({1, 520, 4, 16}, rng), w = random_tensor({16, 520, 3, 3}, rng);
+  HostTensor b = random_tensor({16}, rng);
+  for (HostTensor* t : {&x, &w, &b})
+    for (float& v : t->data) v = round_to_half(v);
+  Graph g(DType::f16);
+  g.mark_output(ops::conv2d(g.input("x", x.shape, DType::f16), g.param("w", w, DType::f16),
+                            g.param("b", b, DType::f16), ops::Conv2dParams::same(3)),
+                "y");
+  const HostTensor y = run(runtime(), g, {{"x", x}}, {"y"}).at("y");
+  const HostTensor ref = ops::ref::conv2d(x, w, &b, ops::Conv2dParams::same(3));
+  size_t exact = 0;
+  for (size_t i = 0; i < ref.data.size(); ++i) {
+    const float want = round_to_half(ref.data[i]);
+    const float ulp = std::ldexp(1.0f, std::ilogb(std::max(std::abs(want), 6.1e-5f)) - 10);
+    EXPECT_LE(std::abs(y.data[i] - want), ulp) << i;
+    exact += y.data[i] == want;
+  }
+  EXPECT_GE(exact, ref.data.size() * 97 / 100);
+}
+
 // ---- tensors larger than one binding ----------------------------------------------------------
 
 class SplitTest : public VulkanTest {

@@ -91,8 +91,9 @@ constexpr int64_t kCpuChannelSlice = 128;
 // the weights transposed once to [Ci*9, Co]. `pad` is the top and left padding.
 class Conv3x3Vec4Node : public Op {
  public:
-  Conv3x3Vec4Node(int stride, int pad, bool bias, bool residual, float output_scale)
-      : stride_(stride), pad_(pad), bias_(bias), residual_(residual), output_scale_(output_scale) {}
+  Conv3x3Vec4Node(int stride, int pad, bool bias, bool residual, bool workspace, float output_scale)
+      : stride_(stride), pad_(pad), bias_(bias), residual_(residual), workspace_(workspace),
+        output_scale_(output_scale) {}
   std::string name() const override { return stride_ == 1 ? "conv2d_3x3" : "conv2d_3x3_s2"; }
   double flops(std::span<const TensorRef> in, const TensorRef& out) const override {
     return 2.0 * static_cast<double>(out.numel()) * static_cast<double>(in[1].shape[0]);
@@ -101,6 +102,7 @@ class Conv3x3Vec4Node : public Op {
     const TensorRef &x = in[0], &wt = in[1];
     const TensorRef& bias = bias_ ? in[2] : in[0];
     const TensorRef& res = residual_ ? in[bias_ ? 3 : 2] : in[0];
+    const TensorRef* acc = workspace_ ? &in.back() : nullptr;  // fp32, the output's shape
     const int64_t B = x.shape[0], Ci = x.shape[1], H = x.shape[2], W = x.shape[3], Co = out.shape[1];
     const int64_t Ho = out.shape[2], Wo = out.shape[3];
     const uint64_t x_per = static_cast<uint64_t>(Ci * H * W), y_per = static_cast<uint64_t>(Co * Ho * Wo);
@@ -138,6 +140,8 @@ class Conv3x3Vec4Node : public Op {
       Window wb = bias_ ? d.whole(bias) : d.window(bias, 0, 1);
       Window wr = residual_ ? d.window(res, static_cast<uint64_t>(b0) * y_per, static_cast<uint64_t>(nb) * y_per)
                             : d.window(res, 0, 1);
+      // where the partial sums of the channel slices go: Y itself when it is fp32
+      Window wp = acc ? d.window(*acc, static_cast<uint64_t>(b0) * y_per, static_cast<uint64_t>(nb) * y_per) : wy;
       struct {
         int32_t Ci, H, Wd, Co;
         int32_t x_off4, x_sb4, w_off4;
@@ -147,29 +151,33 @@ class Conv3x3Vec4Node : public Op {
       } push{i32(Ci), i32(H), i32(W), i32(Co), i32(wx->shift / 4), i32(x_per / 4), i32(ww->shift / 4), i32(wb.shift),
              i32(wr.shift), i32(wy.shift), i32(y_per), output_scale_, i32(nb), i32(Ho), i32(Wo)};
       std::array<uint32_t, 3> groups{ceil_div(tiles, wg_x), ceil_div(Co / (4 * co4), wg_y), 1};
-      // CPU devices, fp32 outputs: input channels in slices of kCpuChannelSlice, each
-      // dispatch adding to Y, so the slice's weights and input rows stay in cache
-      // (lavapipe: 22-28 -> 40-45 GFLOP/s at 640-1280 channels). An fp16 Y would round
-      // every partial sum, so fp16 outputs take all channels at once.
-      const int64_t cc = d.cpu_device() && out.dtype == DType::f32 && Ci > kCpuChannelSlice ? kCpuChannelSlice : Ci;
+      // CPU devices: input channels in slices of kCpuChannelSlice, each dispatch adding
+      // to the partial sums, so the slice's weights and input rows stay in cache
+      // (lavapipe: 22-28 -> 40-45 GFLOP/s at 640-1280 channels). The sums stay fp32:
+      // an fp16 Y gets them from the workspace in the last slice (rounding each one
+      // would lose bits), and without a workspace takes all channels at once.
+      const bool sliced = d.cpu_device() && Ci > kCpuChannelSlice && (out.dtype == DType::f32 || acc);
+      const int64_t cc = sliced ? kCpuChannelSlice : Ci;
       for (int64_t c0 = 0; c0 < Ci; c0 += cc) {
         const bool first = c0 == 0, last = c0 + cc >= Ci;
+        const Window& target = last ? wy : wp;
         auto p = push;
         p.Ci = i32(std::min(cc, Ci - c0));
         p.x_off4 = i32(wx->shift / 4 + c0 * H * W / 4);
         p.w_off4 = i32(ww->shift / 4 + c0 * 9 * Co / 4);
         p.div = last ? output_scale_ : 1.0f;
-        if (!first) p.r_off = i32(wy.shift);
+        p.y_off = i32(target.shift);
+        if (!first) p.r_off = i32(wp.shift);
         d.dispatch("conv3x3_vec4", {wg_x, wg_y, first && bias_ ? 1u : 0u, first ? (residual_ ? 1u : 0u) : 1u, tn, rows, co4,
                                     static_cast<uint32_t>(stride_), static_cast<uint32_t>(pad_)},
-                   {*wx, *ww, wb, first ? wr : wy}, wy, p, groups, name());
+                   {*wx, *ww, wb, first ? wr : wp}, target, p, groups, name());
       }
     }
   }
 
  private:
   int stride_, pad_;
-  bool bias_, residual_;
+  bool bias_, residual_, workspace_;
   float output_scale_;
 };
 
@@ -204,9 +212,16 @@ Value conv2d(Value x, Value weight, Value bias, const Conv2dParams& p, Value res
   std::vector<Value> inputs{x, wt ? *wt : weight};
   if (bias) inputs.push_back(bias);
   if (residual) inputs.push_back(residual);
-  if (wt)
-    return add_node<Conv3x3Vec4Node>(g, inputs, out, s, pad, static_cast<bool>(bias), static_cast<bool>(residual),
+  if (wt) {
+    // fp16 outputs over 4 or more CPU slices of channels: fp32 partial sums. GPUs take
+    // every channel at once and leave it unused; at 512 channels and more (the U-Net's
+    // lower levels) it fits between other tensors (SD-2.1, 768x768 x 10 members: the
+    // plans of `diffcalib info` do not move). Fewer channels gain little from slices.
+    const bool ws = g.activation_dtype() == DType::f16 && x.dim(1) >= 4 * kCpuChannelSlice;
+    if (ws) inputs.push_back(workspace(g, out, DType::f32));
+    return add_node<Conv3x3Vec4Node>(g, inputs, out, s, pad, static_cast<bool>(bias), static_cast<bool>(residual), ws,
                                      output_scale);
+  }
   return add_node<Conv2dNode>(g, inputs, out, p, static_cast<bool>(bias), static_cast<bool>(residual), output_scale);
 }
 

@@ -31,6 +31,19 @@ Value add_node(Graph& g, std::vector<Value> inputs, const Shape& out, Args&&... 
 inline int32_t i32(int64_t v) { return static_cast<int32_t>(v); }
 inline uint32_t u32(int64_t v) { return static_cast<uint32_t>(v); }
 
+// Scratch memory for one op: an intermediate of `shape` and `dtype` that the op
+// takes as its last input and may write (CPU devices accumulate fp16 outputs over
+// slices of the reduction in an fp32 workspace). A node that records nothing
+// makes it, so the planner keeps its bytes only until that op has run.
+class WorkspaceNode : public Op {
+ public:
+  std::string name() const override { return "workspace"; }
+  void record(Dispatcher&, std::span<const TensorRef>, const TensorRef&) const override {}
+};
+inline Value workspace(Graph& g, const Shape& shape, DType dtype) {
+  return g.add(std::make_unique<WorkspaceNode>(), {}, shape, dtype);
+}
+
 // Runs `body(first, count)` over [0, total) in chunks of at most `per_chunk` items.
 template <typename F>
 void for_chunks(uint64_t total, uint64_t per_chunk, F&& body) {
