@@ -142,6 +142,12 @@ class Conv3x3Vec4Node : public Op {
                             : d.window(res, 0, 1);
       // where the partial sums of the channel slices go: Y itself when it is fp32
       Window wp = acc ? d.window(*acc, static_cast<uint64_t>(b0) * y_per, static_cast<uint64_t>(nb) * y_per) : wy;
+      // Y and the partial sums as vec4 texels where both windows start on one (rows are
+      // whole texels): TN / 4 stores a tile row instead of TN
+      std::optional<Window> wy4 = d.window_vec4(out, static_cast<uint64_t>(b0) * y_per, static_cast<uint64_t>(nb) * y_per);
+      std::optional<Window> wp4 =
+          acc ? d.window_vec4(*acc, static_cast<uint64_t>(b0) * y_per, static_cast<uint64_t>(nb) * y_per) : wy4;
+      const bool o4 = wy4 && wp4;
       struct {
         int32_t Ci, H, Wd, Co;
         int32_t x_off4, x_sb4, w_off4;
@@ -160,7 +166,7 @@ class Conv3x3Vec4Node : public Op {
       const int64_t cc = sliced ? kCpuChannelSlice : Ci;
       for (int64_t c0 = 0; c0 < Ci; c0 += cc) {
         const bool first = c0 == 0, last = c0 + cc >= Ci;
-        const Window& target = last ? wy : wp;
+        const Window& target = o4 ? (last ? *wy4 : *wp4) : (last ? wy : wp);
         auto p = push;
         p.Ci = i32(std::min(cc, Ci - c0));
         p.x_off4 = i32(wx->shift / 4 + c0 * H * W / 4);
@@ -168,7 +174,7 @@ class Conv3x3Vec4Node : public Op {
         p.div = last ? output_scale_ : 1.0f;
         p.y_off = i32(target.shift);
         if (!first) p.r_off = i32(wp.shift);
-        d.dispatch("conv3x3_vec4", {wg_x, wg_y, first && bias_ ? 1u : 0u, first ? (residual_ ? 1u : 0u) : 1u, tn, rows, co4,
+        d.dispatch(o4 ? "conv3x3_vec4_o4" : "conv3x3_vec4", {wg_x, wg_y, first && bias_ ? 1u : 0u, first ? (residual_ ? 1u : 0u) : 1u, tn, rows, co4,
                                     static_cast<uint32_t>(stride_), static_cast<uint32_t>(pad_)},
                    {*wx, *ww, wb, first ? wr : wp}, target, p, groups, name());
       }

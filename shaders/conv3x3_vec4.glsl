@@ -1,0 +1,130 @@
+// The body of conv3x3_vec4.comp (VEC4_OUT 0) and conv3x3_vec4_o4.comp (VEC4_OUT 1:
+// Y written as vec4 texels, TN / 4 stores a tile row and channel).
+// 3x3 convolution, stride S = 1 (padding 1) or 2 (padding 1, or diffusers' VAE
+// padding 0 top/left and 1 bottom/right), for input and output rows that are whole
+// vec4 texels. Each invocation computes a tile of ROWS output rows x TN pixels (TN =
+// 8 or 4, W_out % TN == 0) x 4 * CO4 output channels. Per input channel it fetches
+// each input row the tile touches as S * TN / 4 + 2 vec4 texels (one either side)
+// and reuses them for the 3 kernel columns and every output row they feed; the
+// weights come pre-transposed to [Ci*9, Co] so 4 output channels of one tap are one
+// vec4 fetch. S = 1, TN = 8, CO4 = 2, per input channel: ROWS = 1, 30 fetches feed
+// 576 FMAs; ROWS = 4, 42 fetches feed 2304 (conv2d.cpp says where each is used).
+#include "common.glsl"
+layout(local_size_x_id = 0, local_size_y_id = 1) in;
+layout(constant_id = 2) const int HAS_BIAS = 1;
+layout(constant_id = 3) const int RESIDUAL = 0;
+layout(constant_id = 4) const int TN = 8;   // pixels per row of a tile: 8 or 4
+layout(constant_id = 5) const int ROWS = 1; // output rows per tile
+layout(constant_id = 6) const int CO4 = 2;  // output channels per invocation, in fours
+layout(constant_id = 7) const int S = 1;    // stride, both axes: 1 or 2
+layout(constant_id = 8) const int PAD = 1;  // top and left padding: 1, or 0 (S = 2)
+INPUT(0, X4);
+INPUT(1, W4);
+INPUT(2, BIASV);
+INPUT(3, R);
+#if VEC4_OUT
+OUTPUT4(4, Y);  // y_off, y_sb in elements, multiples of 4 (as every Ho * Wo here)
+#else
+OUTPUT(4, Y);
+#endif
+layout(push_constant) uniform P {
+  int Ci, H, Wd, Co;  // H, Wd: the input's
+  int x_off4, x_sb4, w_off4;  // in texels
+  int bias_off, r_off, y_off, y_sb;
+  float div;
+  int samples;
+  int Ho, Wo;
+} p;
+
+void main() {
+  // x runs over the tiles of every sample, so the lanes that share a weight fetch
+  // (the same output channels) can be tiles of different samples in small images
+  const int tiles_per_row = p.Wo / TN, tiles = (p.Ho + ROWS - 1) / ROWS * tiles_per_row;
+  const int gtile = int(gl_WorkGroupID.x * gl_WorkGroupSize.x + gl_LocalInvocationID.x);
+  const int co0 = int(gl_WorkGroupID.y * gl_WorkGroupSize.y + gl_LocalInvocationID.y) * 4 * CO4;
+  const int b = gtile / tiles, tile = gtile % tiles;
+  const int oy0 = (tile / tiles_per_row) * ROWS, ox0 = (tile % tiles_per_row) * TN;
+  if (b >= p.samples || co0 >= p.Co) return;
+  const int ix0 = S * ox0;  // the input column under the tile's first pixel
+  const int MID = S * TN / 4;  // texels under the tile
+  const bool has_left = ix0 > 0, has_right = ix0 + S * TN < p.Wd;
+  const int row4 = p.Wd >> 2, plane4 = p.H * row4, co4 = p.Co >> 2;
+
+  vec4 acc[ROWS][TN][CO4];
+  [[unroll]] for (int r = 0; r < ROWS; ++r)
+    [[unroll]] for (int j = 0; j < TN; ++j)
+      [[unroll]] for (int c = 0; c < CO4; ++c) acc[r][j][c] = vec4(0.0);
+
+  int xbase = p.x_off4 + b * p.x_sb4 + (ix0 >> 2);
+  int wbase = p.w_off4 + (co0 >> 2);
+  for (int ci = 0; ci < p.Ci; ++ci, xbase += plane4) {
+    // tiles of several rows fetch the channel's 9 taps once; single rows fetch each
+    // tap where it is used (fewer live registers)
+    vec4 wts[9][CO4];
+    if (ROWS > 1) {
+      [[unroll]] for (int tap = 0; tap < 9; ++tap)
+        [[unroll]] for (int c = 0; c < CO4; ++c) wts[tap][c] = texelFetch(W4, wbase + (ci * 9 + tap) * co4 + c);
+    }
+    [[unroll]] for (int r = 0; r < S * (ROWS - 1) + 3; ++r) {
+      const int iy = S * oy0 + r - PAD;
+      const bool row_ok = iy >= 0 && iy < p.H;
+      const int t = xbase + (row_ok ? iy : 0) * row4;
+      // texels: one left of the tile, TN / 4 under it, one right of it
+      vec4 tx[MID + 2];
+      tx[0] = texelFetch(X4, has_left ? t - 1 : t);
+      [[unroll]] for (int q = 0; q < MID; ++q) tx[q + 1] = texelFetch(X4, t + q);
+      tx[MID + 1] = texelFetch(X4, has_right ? t + MID : t);
+      if (!has_left) tx[0] = vec4(0.0);
+      if (!has_right) tx[MID + 1] = vec4(0.0);
+      float seg[4 * MID + 8];  // seg[4] is input column ix0
+      [[unroll]] for (int q = 0; q < MID + 2; ++q) {
+        vec4 v = row_ok ? tx[q] : vec4(0.0);
+        seg[4 * q] = v.x, seg[4 * q + 1] = v.y, seg[4 * q + 2] = v.z, seg[4 * q + 3] = v.w;
+      }
+      // input row r feeds output row (r - ky) / S through kernel row ky
+      [[unroll]] for (int ky = 0; ky < 3; ++ky) {
+        const int orow = (r - ky) / S;
+        if (r < ky || (r - ky) % S != 0 || orow >= ROWS) continue;
+        [[unroll]] for (int kx = 0; kx < 3; ++kx) {
+          vec4 w[CO4];
+          [[unroll]] for (int c = 0; c < CO4; ++c) {
+            if (ROWS > 1) w[c] = wts[ky * 3 + kx][c];
+            else w[c] = texelFetch(W4, wbase + ((ci * 3 + ky) * 3 + kx) * co4 + c);
+          }
+          [[unroll]] for (int j = 0; j < TN; ++j) {
+            float xv = seg[4 + S * j + kx - PAD];
+            [[unroll]] for (int c = 0; c < CO4; ++c) acc[orow][j][c] = fma(vec4(xv), w[c], acc[orow][j][c]);
+          }
+        }
+      }
+    }
+  }
+
+  const int npix = p.Ho * p.Wo;
+  // unrolled so acc is only ever indexed by constants (it stays in registers)
+  [[unroll]] for (int r = 0; r < ROWS; ++r) {
+    const int oy = oy0 + r;
+    if (oy >= p.Ho) break;
+    [[unroll]] for (int c = 0; c < 4 * CO4; ++c) {
+      const int co = co0 + c;  // Co % (4 * CO4) == 0: always in range
+      const float bias = HAS_BIAS == 1 ? LOAD(BIASV, p.bias_off + co) : 0.0;
+#if VEC4_OUT
+      [[unroll]] for (int q = 0; q < TN / 4; ++q) {
+        const int o = b * p.y_sb + co * npix + oy * p.Wo + ox0 + 4 * q;
+        vec4 v = vec4(acc[r][4 * q][c >> 2][c & 3], acc[r][4 * q + 1][c >> 2][c & 3], acc[r][4 * q + 2][c >> 2][c & 3],
+                      acc[r][4 * q + 3][c >> 2][c & 3]) + bias;
+        if (RESIDUAL == 1)
+          v = vec4(LOAD(R, p.r_off + o), LOAD(R, p.r_off + o + 1), LOAD(R, p.r_off + o + 2), LOAD(R, p.r_off + o + 3)) + v;
+        STORE4(Y, (p.y_off + o) >> 2, v / p.div);
+      }
+#else
+      [[unroll]] for (int j = 0; j < TN; ++j) {
+        const int o = b * p.y_sb + co * npix + oy * p.Wo + ox0 + j;
+        float v = acc[r][j][c >> 2][c & 3] + bias;
+        if (RESIDUAL == 1) v = LOAD(R, p.r_off + o) + v;
+        STORE(Y, p.y_off + o, v / p.div);
+      }
+#endif
+    }
+  }
+}
