@@ -136,17 +136,16 @@ class Conv3x3Vec4Node : public Op {
       auto wx = d.window_vec4(x, static_cast<uint64_t>(b0) * x_per, static_cast<uint64_t>(nb) * x_per);
       auto ww = d.window_vec4(wt, 0, static_cast<uint64_t>(wt.numel()));
       check(wx && ww, "conv2d_3x3: operands are not texel-aligned (internal error)");
-      Window wy = d.window(out, static_cast<uint64_t>(b0) * y_per, static_cast<uint64_t>(nb) * y_per);
+      const uint64_t y_first = static_cast<uint64_t>(b0) * y_per, y_count = static_cast<uint64_t>(nb) * y_per;
+      Window wy = d.window(out, y_first, y_count);
       Window wb = bias_ ? d.whole(bias) : d.window(bias, 0, 1);
-      Window wr = residual_ ? d.window(res, static_cast<uint64_t>(b0) * y_per, static_cast<uint64_t>(nb) * y_per)
-                            : d.window(res, 0, 1);
+      Window wr = residual_ ? d.window(res, y_first, y_count) : d.window(res, 0, 1);
       // where the partial sums of the channel slices go: Y itself when it is fp32
-      Window wp = acc ? d.window(*acc, static_cast<uint64_t>(b0) * y_per, static_cast<uint64_t>(nb) * y_per) : wy;
+      Window wp = acc ? d.window(*acc, y_first, y_count) : wy;
       // Y and the partial sums as vec4 texels where both windows start on one (rows are
       // whole texels): TN / 4 stores a tile row instead of TN
-      std::optional<Window> wy4 = d.window_vec4(out, static_cast<uint64_t>(b0) * y_per, static_cast<uint64_t>(nb) * y_per);
-      std::optional<Window> wp4 =
-          acc ? d.window_vec4(*acc, static_cast<uint64_t>(b0) * y_per, static_cast<uint64_t>(nb) * y_per) : wy4;
+      std::optional<Window> wy4 = d.window_vec4(out, y_first, y_count);
+      std::optional<Window> wp4 = acc ? d.window_vec4(*acc, y_first, y_count) : wy4;
       const bool o4 = wy4 && wp4;
       struct {
         int32_t Ci, H, Wd, Co;
@@ -174,8 +173,9 @@ class Conv3x3Vec4Node : public Op {
         p.div = last ? output_scale_ : 1.0f;
         p.y_off = i32(target.shift);
         if (!first) p.r_off = i32(wp.shift);
-        d.dispatch(o4 ? "conv3x3_vec4_o4" : "conv3x3_vec4", {wg_x, wg_y, first && bias_ ? 1u : 0u, first ? (residual_ ? 1u : 0u) : 1u, tn, rows, co4,
-                                    static_cast<uint32_t>(stride_), static_cast<uint32_t>(pad_)},
+        d.dispatch(o4 ? "conv3x3_vec4_o4" : "conv3x3_vec4",
+                   {wg_x, wg_y, first && bias_ ? 1u : 0u, first ? (residual_ ? 1u : 0u) : 1u, tn, rows, co4,
+                    static_cast<uint32_t>(stride_), static_cast<uint32_t>(pad_)},
                    {*wx, *ww, wb, first ? wr : wp}, target, p, groups, name());
       }
     }
