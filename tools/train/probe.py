@@ -15,6 +15,7 @@ If this probe cannot get far below the baseline, neither can a U-Net trained on
 the same inputs: the limit is then the data or the resolution, not the recipe.
 """
 import argparse
+import json
 import math
 import os
 import sys
@@ -75,7 +76,6 @@ def main():
     a = p.parse_args()
     torch.set_num_threads(a.threads)
     torch.manual_seed(0)
-    import json
     fit = json.load(open(os.path.join(a.work, "latents.json")))["fit"]
     data = T.Dataset(a.data)
     latents = torch.load(os.path.join(a.work, "latents.pt"))
