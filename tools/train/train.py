@@ -198,9 +198,13 @@ def train_vae(args):
 
 
 def load_vae(args, decoder_tuned=True):
-    """The trained VAE; with decoder_tuned, its decoder from the `decoder` stage when that ran."""
+    """The trained VAE; with decoder_tuned, its decoder from the `decoder` stage when that ran.
+    A --work with no VAE of its own takes the one of the --init-from model."""
+    ckpt = os.path.join(args.work, "vae.ckpt")
+    if not os.path.exists(ckpt) and args.init_from:
+        return AutoencoderKL.from_pretrained(os.path.join(args.init_from, "vae")).float().eval()
     vae = AutoencoderKL(**VAE_CONFIG)
-    vae.load_state_dict(torch.load(os.path.join(args.work, "vae.ckpt"))["model"])
+    vae.load_state_dict(torch.load(ckpt)["model"])
     tuned = os.path.join(args.work, "decoder-best.ckpt")
     if decoder_tuned and os.path.exists(tuned):
         vae.load_state_dict(torch.load(tuned)["model"])
@@ -374,9 +378,19 @@ def train_unet(args):
         ema = state["ema"]
         step = state["step"]
         log(f"unet: resumed at step {step}")
+    elif args.init_from:
+        # fine-tuning an exported model: its (EMA) weights start both the model and
+        # the EMA; the optimiser and the schedule start afresh at step 0
+        base = UNet2DConditionModel.from_pretrained(os.path.join(args.init_from, "unet")).float()
+        unet.load_state_dict(base.state_dict())
+        saved = safetensors.torch.load_file(os.path.join(args.init_from, "empty_text_embed.safetensors"))
+        embed.data.copy_(saved["empty_text_embed"].float())
+        ema = [p.detach().clone() for p in params]
+        log(f"unet: starting from {args.init_from}")
     sched = DDIMScheduler(**{k: v for k, v in SCHEDULER_CONFIG.items() if not k.startswith("_")})
     alphas = sched.alphas_cumprod.float()
     gen = torch.Generator().manual_seed(2000 + step)
+    base_steps = base_trained_steps(args)
     start = time.time()
     while step < args.unet_steps:
         lr = args.unet_lr * min(1.0, (step + 1) / 200) * (0.5 * (1 + math.cos(math.pi * step / args.unet_steps)) * 0.9 + 0.1)
@@ -413,9 +427,17 @@ def train_unet(args):
             start = time.time()
         if step % 100 == 0 or step == args.unet_steps:
             save_checkpoint(ckpt, {"model": unet.state_dict(), "embed": embed.detach(), "opt": opt.state_dict(),
-                                   "ema": ema, "step": step})
+                                   "ema": ema, "step": step, "base_steps": base_steps})
             if args.keep_every and step % args.keep_every == 0:
                 shutil.copyfile(ckpt, os.path.join(args.work, f"unet-step{step}.ckpt"))
+
+
+def base_trained_steps(args):
+    """The U-Net steps of the --init-from model (0 without one): export adds them to its own."""
+    if not args.init_from:
+        return 0
+    with open(os.path.join(args.init_from, "diffcalib.json")) as f:
+        return int(json.load(f).get("trained_steps", 0))
 
 
 def export(args):
@@ -441,7 +463,7 @@ def export(args):
     with open(os.path.join(tmp, "diffcalib.json"), "w") as f:
         json.dump({"unet_input_order": ["rgb", "incident", "depth"], "depth_latent_init": "noise",
                    "unet_output_order": ["incident", "depth"], "processing_res": PROCESSING_RES,
-                   "resize": args.fit, "trained_steps": state["step"]}, f, indent=2)
+                   "resize": args.fit, "trained_steps": state.get("base_steps", 0) + state["step"]}, f, indent=2)
     if os.path.exists(out):
         shutil.rmtree(out)
     os.replace(tmp, out)
@@ -477,6 +499,9 @@ def main():
     p.add_argument("--fit", choices=["squash", "letterbox"], default="letterbox",
                    help="how images meet the square processing size: squash as the reference does, "
                         "or letterbox (aspect kept, padded), which diffcalib.json's \"resize\" tells the engine")
+    p.add_argument("--init-from", metavar="MODEL_DIR",
+                   help="fine-tune an exported model folder (models/diffcalib-default, say): its VAE "
+                        "where --work has none, and its U-Net and embedding where --work has no unet.ckpt")
     args = p.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
