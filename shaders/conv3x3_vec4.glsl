@@ -6,9 +6,11 @@
 // 8 or 4, W_out % TN == 0) x 4 * CO4 output channels. Per input channel it fetches
 // each input row the tile touches as S * TN / 4 + 2 vec4 texels (one either side)
 // and reuses them for the 3 kernel columns and every output row they feed; the
-// weights come pre-transposed to [Ci*9, Co] so 4 output channels of one tap are one
-// vec4 fetch. S = 1, TN = 8, CO4 = 2, per input channel: ROWS = 1, 30 fetches feed
-// 576 FMAs; ROWS = 4, 42 fetches feed 2304 (conv2d.cpp says where each is used).
+// weights come blocked as [Co / (4 * BW4), Ci * 9, 4 * BW4] (conv2d.cpp), so 4
+// output channels of one tap are one vec4 fetch and the weights an invocation
+// reads are one contiguous run. S = 1, TN = 8, CO4 = 2, per input channel:
+// ROWS = 1, 30 fetches feed 576 FMAs; ROWS = 4, 42 fetches feed 2304 (conv2d.cpp
+// says where each is used).
 #include "common.glsl"
 layout(local_size_x_id = 0, local_size_y_id = 1) in;
 layout(constant_id = 2) const int HAS_BIAS = 1;
@@ -18,6 +20,7 @@ layout(constant_id = 5) const int ROWS = 1; // output rows per tile
 layout(constant_id = 6) const int CO4 = 2;  // output channels per invocation, in fours
 layout(constant_id = 7) const int S = 1;    // stride, both axes: 1 or 2
 layout(constant_id = 8) const int PAD = 1;  // top and left padding: 1, or 0 (S = 2)
+layout(constant_id = 9) const int BW4 = 4;  // texels across a block of the weights (CO4 <= BW4)
 INPUT(0, X4);
 INPUT(1, W4);
 INPUT(2, BIASV);
@@ -29,7 +32,7 @@ OUTPUT(4, Y);
 #endif
 layout(push_constant) uniform P {
   int Ci, H, Wd, Co;  // H, Wd: the input's
-  int x_off4, x_sb4, w_off4;  // in texels
+  int x_off4, x_sb4, w_off4, w_blk4;  // in texels; w_blk4: one block of the weights
   int bias_off, r_off, y_off, y_sb;
   float div;
   int samples;
@@ -48,7 +51,7 @@ void main() {
   const int ix0 = S * ox0;  // the input column under the tile's first pixel
   const int MID = S * TN / 4;  // texels under the tile
   const bool has_left = ix0 > 0, has_right = ix0 + S * TN < p.Wd;
-  const int row4 = p.Wd >> 2, plane4 = p.H * row4, co4 = p.Co >> 2;
+  const int row4 = p.Wd >> 2, plane4 = p.H * row4;
 
   vec4 acc[ROWS][TN][CO4];
   [[unroll]] for (int r = 0; r < ROWS; ++r)
@@ -56,14 +59,14 @@ void main() {
       [[unroll]] for (int c = 0; c < CO4; ++c) acc[r][j][c] = vec4(0.0);
 
   int xbase = p.x_off4 + b * p.x_sb4 + (ix0 >> 2);
-  int wbase = p.w_off4 + (co0 >> 2);
+  const int wbase = p.w_off4 + co0 / (4 * BW4) * p.w_blk4 + (co0 >> 2) % BW4;
   for (int ci = 0; ci < p.Ci; ++ci, xbase += plane4) {
     // tiles of several rows fetch the channel's 9 taps once; single rows fetch each
     // tap where it is used (fewer live registers)
     vec4 wts[9][CO4];
     if (ROWS > 1) {
       [[unroll]] for (int tap = 0; tap < 9; ++tap)
-        [[unroll]] for (int c = 0; c < CO4; ++c) wts[tap][c] = texelFetch(W4, wbase + (ci * 9 + tap) * co4 + c);
+        [[unroll]] for (int c = 0; c < CO4; ++c) wts[tap][c] = texelFetch(W4, wbase + (ci * 9 + tap) * BW4 + c);
     }
     [[unroll]] for (int r = 0; r < S * (ROWS - 1) + 3; ++r) {
       const int iy = S * oy0 + r - PAD;
@@ -89,7 +92,7 @@ void main() {
           vec4 w[CO4];
           [[unroll]] for (int c = 0; c < CO4; ++c) {
             if (ROWS > 1) w[c] = wts[ky * 3 + kx][c];
-            else w[c] = texelFetch(W4, wbase + ((ci * 3 + ky) * 3 + kx) * co4 + c);
+            else w[c] = texelFetch(W4, wbase + ((ci * 3 + ky) * 3 + kx) * BW4 + c);
           }
           [[unroll]] for (int j = 0; j < TN; ++j) {
             float xv = seg[4 + S * j + kx - PAD];

@@ -175,6 +175,8 @@ TEST_P(OpTest, Conv2dAnyKernelStridePadding) {
       {{1, 3, 128, 128}, 16, 3, {1, 1, 1, 1}, true, false},  // its conv_in
       {{1, 16, 128, 128}, 16, 3, {2, 2, 0, 0, 1, 1}, true, false},  // its first downsample
       {{2, 300, 4, 8}, 16, 3, {1, 1, 1, 1}, true, true},   // vec4 3x3 over 3 channel slices (CPU devices, fp32)
+      {{1, 260, 4, 8}, 48, 3, {1, 1, 1, 1}, true, false},  // 3 slices x 3 weight blocks of 16 channels
+      {{1, 130, 8, 8}, 24, 3, {1, 1, 1, 1}, true, true},   // 2 slices x 3 weight blocks of 8 channels
       {{1, 5, 10, 32}, 16, 3, {1, 1, 1, 1}, true, true},   // 4-row tiles, the last one half outside the image
       {{2, 3, 9, 36}, 8, 3, {1, 1, 1, 1}, false, false},  // 4-row tiles of 4 pixels, batch 2
       {{1, 160, 8, 32}, 8, 3, {1, 1, 1, 1}, true, true},   // 4-row tiles over 2 channel slices

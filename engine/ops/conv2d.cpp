@@ -87,8 +87,36 @@ class Conv2dNode : public Op {
 
 constexpr int64_t kCpuChannelSlice = 128;
 
+// Output channels in one block of the 3x3 kernel's weights: 16 (an invocation's
+// most) where Co allows, else 8 (the fast path needs Co % 8 == 0).
+int64_t weight_block(int64_t Co) { return Co % 16 == 0 ? 16 : 8; }
+
+// A 3x3 weight parameter [Co, Ci, 3, 3] as the vec4 kernel reads it, made once per
+// parameter: [Co / BW, Ci * 9, BW], BW = weight_block(Co). Each invocation's weights
+// are then one contiguous run (a slice of input channels, a part of it) instead of
+// 16 channels every Co floats, so the CPU's prefetch follows one stream rather
+// than a new page per tap. On lavapipe the SD-2.1 U-Net's convolutions at 4x4 to
+// 16x16 took 12-35 % less time (`bench --op conv`, interleaved with the old
+// layout), 32x32 about 3 %. nullopt when `w` is not a parameter; shape-only
+// parameters give shape-only blocks.
+std::optional<Value> blocked_weight(Value w) {
+  Graph& g = *w.graph();
+  const ValueInfo& info = g.value(g.storage_of(w.id()));
+  if (info.kind != ValueKind::param) return std::nullopt;
+  const std::string name = info.name + "^blocked";
+  if (int id = g.find(name); id >= 0) return Value(&g, id);
+  const int64_t Co = w.dim(0), taps = numel(w.shape()) / Co, bw = weight_block(Co);
+  const Shape shape{Co / bw, taps, bw};
+  if (info.shape_only) return g.shape_only_param(name, shape, info.dtype);
+  std::vector<float> t(info.data.size());
+  for (int64_t co = 0; co < Co; ++co)
+    for (int64_t k = 0; k < taps; ++k)
+      t[static_cast<size_t>((co / bw * taps + k) * bw + co % bw)] = info.data[static_cast<size_t>(co * taps + k)];
+  return g.param(name, shape, std::move(t), info.dtype);
+}
+
 // 3x3, stride 1 or 2, over rows of whole vec4 texels (shaders/conv3x3_vec4.comp), with
-// the weights transposed once to [Ci*9, Co]. `pad` is the top and left padding.
+// the weights blocked once (blocked_weight). `pad` is the top and left padding.
 class Conv3x3Vec4Node : public Op {
  public:
   Conv3x3Vec4Node(int stride, int pad, bool bias, bool residual, bool workspace, float output_scale)
@@ -96,7 +124,7 @@ class Conv3x3Vec4Node : public Op {
         output_scale_(output_scale) {}
   std::string name() const override { return stride_ == 1 ? "conv2d_3x3" : "conv2d_3x3_s2"; }
   double flops(std::span<const TensorRef> in, const TensorRef& out) const override {
-    return 2.0 * static_cast<double>(out.numel()) * static_cast<double>(in[1].shape[0]);
+    return 2.0 * static_cast<double>(out.numel()) * static_cast<double>(in[1].shape[1]);
   }
   void record(Dispatcher& d, std::span<const TensorRef> in, const TensorRef& out) const override {
     const TensorRef &x = in[0], &wt = in[1];
@@ -105,6 +133,7 @@ class Conv3x3Vec4Node : public Op {
     const TensorRef* acc = workspace_ ? &in.back() : nullptr;  // fp32, the output's shape
     const int64_t B = x.shape[0], Ci = x.shape[1], H = x.shape[2], W = x.shape[3], Co = out.shape[1];
     const int64_t Ho = out.shape[2], Wo = out.shape[3];
+    const int64_t bw = weight_block(Co);  // the blocks of the weights (blocked_weight)
     const uint64_t x_per = static_cast<uint64_t>(Ci * H * W), y_per = static_cast<uint64_t>(Co * Ho * Wo);
     // a binding counts vec4 texels for x and the weights, elements for the output
     const uint64_t limit = d.max_binding_elements() - 64;
@@ -149,11 +178,12 @@ class Conv3x3Vec4Node : public Op {
       const bool o4 = wy4 && wp4;
       struct {
         int32_t Ci, H, Wd, Co;
-        int32_t x_off4, x_sb4, w_off4;
+        int32_t x_off4, x_sb4, w_off4, w_blk4;
         int32_t bias_off, r_off, y_off, y_sb;
         float div;
         int32_t samples, Ho, Wo;
-      } push{i32(Ci), i32(H), i32(W), i32(Co), i32(wx->shift / 4), i32(x_per / 4), i32(ww->shift / 4), i32(wb.shift),
+      } push{i32(Ci), i32(H), i32(W), i32(Co), i32(wx->shift / 4), i32(x_per / 4), i32(ww->shift / 4),
+             i32(Ci * 9 * bw / 4), i32(wb.shift),
              i32(wr.shift), i32(wy.shift), i32(y_per), output_scale_, i32(nb), i32(Ho), i32(Wo)};
       std::array<uint32_t, 3> groups{ceil_div(tiles, wg_x), ceil_div(Co / (4 * co4), wg_y), 1};
       // CPU devices: input channels in slices of kCpuChannelSlice, each dispatch adding
@@ -169,13 +199,13 @@ class Conv3x3Vec4Node : public Op {
         auto p = push;
         p.Ci = i32(std::min(cc, Ci - c0));
         p.x_off4 = i32(wx->shift / 4 + c0 * H * W / 4);
-        p.w_off4 = i32(ww->shift / 4 + c0 * 9 * Co / 4);
+        p.w_off4 = i32(ww->shift / 4 + c0 * 9 * bw / 4);  // within each block
         p.div = last ? output_scale_ : 1.0f;
         p.y_off = i32(target.shift);
         if (!first) p.r_off = i32(wp.shift);
         d.dispatch(o4 ? "conv3x3_vec4_o4" : "conv3x3_vec4",
                    {wg_x, wg_y, first && bias_ ? 1u : 0u, first ? (residual_ ? 1u : 0u) : 1u, tn, rows, co4,
-                    static_cast<uint32_t>(stride_), static_cast<uint32_t>(pad_)},
+                    static_cast<uint32_t>(stride_), static_cast<uint32_t>(pad_), static_cast<uint32_t>(bw / 4)},
                    {*wx, *ww, wb, first ? wr : wp}, target, p, groups, name());
       }
     }
@@ -214,7 +244,7 @@ Value conv2d(Value x, Value weight, Value bias, const Conv2dParams& p, Value res
   const bool fast = weight.dim(2) == 3 && weight.dim(3) == 3 && p.stride_w == s && p.pad_w == pad &&
                     p.bottom() == 1 && p.right() == 1 && (s == 1 ? pad == 1 : s == 2 && (pad == 0 || pad == 1)) &&
                     x.dim(3) % 4 == 0 && OW % 4 == 0 && weight.dim(0) % 8 == 0;
-  std::optional<Value> wt = fast ? transposed_param(weight) : std::nullopt;
+  std::optional<Value> wt = fast ? blocked_weight(weight) : std::nullopt;
   std::vector<Value> inputs{x, wt ? *wt : weight};
   if (bias) inputs.push_back(bias);
   if (residual) inputs.push_back(residual);

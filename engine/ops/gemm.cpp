@@ -185,20 +185,6 @@ void check_weight(const char* name, Value w, Value bias, int64_t K) {
 
 namespace detail {
 
-std::optional<Value> transposed_param(Value w) {
-  Graph& g = *w.graph();
-  const ValueInfo& info = g.value(g.storage_of(w.id()));
-  if (info.kind != ValueKind::param) return std::nullopt;
-  const std::string name = info.name + "^T";
-  if (int id = g.find(name); id >= 0) return Value(&g, id);
-  const int64_t rows = w.dim(0), cols = numel(w.shape()) / rows;
-  if (info.shape_only) return g.shape_only_param(name, {cols, rows}, info.dtype);
-  std::vector<float> t(static_cast<size_t>(rows * cols));
-  for (int64_t r = 0; r < rows; ++r)
-    for (int64_t c = 0; c < cols; ++c) t[static_cast<size_t>(c * rows + r)] = info.data[static_cast<size_t>(r * cols + c)];
-  return g.param(name, {cols, rows}, std::move(t), info.dtype);
-}
-
 // A 1x1, stride-1, unpadded convolution is a GEMM per sample: W [Co, Ci] x X [Ci, HW].
 Value conv1x1_as_gemm(Value x, Value weight, Value bias, Value residual, float output_scale) {
   const int64_t B = x.dim(0), Ci = x.dim(1), HW = x.dim(2) * x.dim(3), Co = weight.dim(0);

@@ -1,7 +1,6 @@
 // Helpers shared by the op files (not part of the public op API).
 #pragma once
 #include <memory>
-#include <optional>
 #include <span>
 #include <string>
 #include <utility>
@@ -49,12 +48,6 @@ template <typename F>
 void for_chunks(uint64_t total, uint64_t per_chunk, F&& body) {
   for (uint64_t first = 0; first < total; first += per_chunk) body(first, std::min(per_chunk, total - first));
 }
-
-// A parameter [rows, ...] as its transpose [cols, rows] (cols = the other dimensions
-// flattened), made once per parameter and stored in the layout the fast kernels read
-// (3x3 weights as [Ci*9, Co]); nullopt when `w` is not a parameter. Shape-only
-// parameters give shape-only transposes.
-std::optional<Value> transposed_param(Value w);
 
 // Strides in elements of one operand: batch, then its two matrix axes.
 struct Strides {
