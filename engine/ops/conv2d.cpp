@@ -92,10 +92,10 @@ constexpr int64_t kCpuChannelSlice = 128;
 int64_t weight_block(int64_t Co) { return Co % 16 == 0 ? 16 : 8; }
 
 // A 3x3 weight parameter [Co, Ci, 3, 3] as the vec4 kernel reads it, made once per
-// parameter: [Co / BW, Ci * 9, BW], BW = weight_block(Co). Each invocation's weights
-// are then one contiguous run (a slice of input channels, a part of it) instead of
-// 16 channels every Co floats, so the CPU's prefetch follows one stream rather
-// than a new page per tap. On lavapipe the SD-2.1 U-Net's convolutions at 4x4 to
+// parameter: [Co / BW, Ci * 9, BW], BW = weight_block(Co). The weights of one
+// invocation's output channels over a slice of input channels are then one
+// contiguous run, where [Ci * 9, Co] put each tap Co floats after the last, so the
+// CPU's prefetch follows one stream rather than a new page per tap. On lavapipe the SD-2.1 U-Net's convolutions at 4x4 to
 // 16x16 took 12-35 % less time (`bench --op conv`, interleaved with the old
 // layout), 32x32 about 3 %. nullopt when `w` is not a parameter; shape-only
 // parameters give shape-only blocks.
