@@ -369,7 +369,7 @@ def train_unet(args):
     params = list(unet.parameters()) + [embed]
     opt = torch.optim.AdamW(params, lr=args.unet_lr, weight_decay=1e-2)
     ema = [p.detach().clone() for p in params]
-    step = 0
+    step, base_steps = 0, base_trained_steps(args)
     if os.path.exists(ckpt):
         state = torch.load(ckpt)
         unet.load_state_dict(state["model"])
@@ -377,6 +377,7 @@ def train_unet(args):
         opt.load_state_dict(state["opt"])
         ema = state["ema"]
         step = state["step"]
+        base_steps = state.get("base_steps", 0)  # a fine-tune resumed keeps its base's steps
         log(f"unet: resumed at step {step}")
     elif args.init_from:
         # fine-tuning an exported model: its (EMA) weights start both the model and
@@ -390,7 +391,6 @@ def train_unet(args):
     sched = DDIMScheduler(**{k: v for k, v in SCHEDULER_CONFIG.items() if not k.startswith("_")})
     alphas = sched.alphas_cumprod.float()
     gen = torch.Generator().manual_seed(2000 + step)
-    base_steps = base_trained_steps(args)
     start = time.time()
     while step < args.unet_steps:
         lr = args.unet_lr * min(1.0, (step + 1) / 200) * (0.5 * (1 + math.cos(math.pi * step / args.unet_steps)) * 0.9 + 0.1)
