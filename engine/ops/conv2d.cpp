@@ -133,7 +133,7 @@ class Conv3x3Vec4Node : public Op {
     const TensorRef* acc = workspace_ ? &in.back() : nullptr;  // fp32, the output's shape
     const int64_t B = x.shape[0], Ci = x.shape[1], H = x.shape[2], W = x.shape[3], Co = out.shape[1];
     const int64_t Ho = out.shape[2], Wo = out.shape[3];
-    const int64_t bw = weight_block(Co);  // the blocks of the weights (blocked_weight)
+    const int64_t bw = wt.shape[2];  // channels per block of the weights (blocked_weight)
     const uint64_t x_per = static_cast<uint64_t>(Ci * H * W), y_per = static_cast<uint64_t>(Co * Ho * Wo);
     // a binding counts vec4 texels for x and the weights, elements for the output
     const uint64_t limit = d.max_binding_elements() - 64;
