@@ -11,7 +11,14 @@
 // reads are one contiguous run. S = 1, TN = 8, CO4 = 2, per input channel:
 // ROWS = 1, 30 fetches feed 576 FMAs; ROWS = 4, 42 fetches feed 2304 (conv2d.cpp
 // says where each is used).
+// With H8 1 (conv3x3_h8.comp, conv3x3_h8_o4.comp) the weights are fp16 read 8
+// halves to an RGBA32UI texel (Dispatcher::window_packed8): one fetch brings 8
+// output channels of a tap, half the weight fetches (CO4 is then even and the
+// weight offsets count packed texels).
 #include "common.glsl"
+#ifndef H8
+#define H8 0
+#endif
 layout(local_size_x_id = 0, local_size_y_id = 1) in;
 layout(constant_id = 2) const int HAS_BIAS = 1;
 layout(constant_id = 3) const int RESIDUAL = 0;
@@ -22,7 +29,21 @@ layout(constant_id = 7) const int S = 1;    // stride, both axes: 1 or 2
 layout(constant_id = 8) const int PAD = 1;  // top and left padding: 1, or 0 (S = 2)
 layout(constant_id = 9) const int BW4 = 4;  // texels across a block of the weights (CO4 <= BW4)
 INPUT(0, X4);
+#if H8
+layout(set = 0, binding = 1) uniform usamplerBuffer W4;
+// the weights of 8 output channels from packed texel i
+#define FETCH_W(out, i, c)                                                        \
+  if (c % 2 == 0) {                                                               \
+    uvec4 h_ = texelFetch(W4, i);                                                 \
+    out[c] = vec4(unpackHalf2x16(h_.x), unpackHalf2x16(h_.y));                    \
+    out[c + 1] = vec4(unpackHalf2x16(h_.z), unpackHalf2x16(h_.w));                \
+  }
+#define WT 2  // vec4s per texel of the weights
+#else
 INPUT(1, W4);
+#define FETCH_W(out, i, c) out[c] = texelFetch(W4, i)
+#define WT 1
+#endif
 INPUT(2, BIASV);
 INPUT(3, R);
 #if VEC4_OUT
@@ -59,14 +80,15 @@ void main() {
       [[unroll]] for (int c = 0; c < CO4; ++c) acc[r][j][c] = vec4(0.0);
 
   int xbase = p.x_off4 + b * p.x_sb4 + (ix0 >> 2);
-  const int wbase = p.w_off4 + co0 / (4 * BW4) * p.w_blk4 + (co0 >> 2) % BW4;
+  // in texels of the weights: a block is BW4 / WT of them a tap
+  const int wbase = p.w_off4 + co0 / (4 * BW4) * p.w_blk4 + (co0 >> 2) % BW4 / WT;
   for (int ci = 0; ci < p.Ci; ++ci, xbase += plane4) {
     // tiles of several rows fetch the channel's 9 taps once; single rows fetch each
     // tap where it is used (fewer live registers)
     vec4 wts[9][CO4];
     if (ROWS > 1) {
       [[unroll]] for (int tap = 0; tap < 9; ++tap)
-        [[unroll]] for (int c = 0; c < CO4; ++c) wts[tap][c] = texelFetch(W4, wbase + (ci * 9 + tap) * BW4 + c);
+        [[unroll]] for (int c = 0; c < CO4; ++c) { FETCH_W(wts[tap], wbase + ((ci * 9 + tap) * BW4 + c) / WT, c); }
     }
     [[unroll]] for (int r = 0; r < S * (ROWS - 1) + 3; ++r) {
       const int iy = S * oy0 + r - PAD;
@@ -92,7 +114,7 @@ void main() {
           vec4 w[CO4];
           [[unroll]] for (int c = 0; c < CO4; ++c) {
             if (ROWS > 1) w[c] = wts[ky * 3 + kx][c];
-            else w[c] = texelFetch(W4, wbase + ((ci * 3 + ky) * 3 + kx) * BW4 + c);
+            else { FETCH_W(w, wbase + (((ci * 3 + ky) * 3 + kx) * BW4 + c) / WT, c); }
           }
           [[unroll]] for (int j = 0; j < TN; ++j) {
             float xv = seg[4 + S * j + kx - PAD];

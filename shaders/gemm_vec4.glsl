@@ -1,5 +1,9 @@
 // The body of gemm_vec4.comp (VEC4_OUT 0) and gemm_vec4_o4.comp (VEC4_OUT 1, C
-// written as vec4 texels); see gemm_vec4.comp.
+// written as vec4 texels); see gemm_vec4.comp. With H8 1 (gemm_h8.comp,
+// gemm_h8_o4.comp) A and B are fp16 read 8 halves to an RGBA32UI texel
+// (Dispatcher::window_packed8), so each fetch brings 8 values instead of 4 and a
+// step covers 8 k: twice the FMAs per fetch. Offsets and strides of A and B
+// are then multiples of 8.
 // The fast GEMM for operands with A contiguous along K and B contiguous along N
 // (K and N multiples of 4), or with B transposed (NT = 1: B contiguous along K, as
 // K in Q K^T): A and B are read as vec4 texels (RGBA views), each
@@ -8,13 +12,23 @@
 // barriers: the kernel that reaches the texel-fetch limit on lavapipe (PERF-NOTES.md).
 // Same epilogue and push constants as gemm.comp; strides are in scalars.
 #include "common.glsl"
+#ifndef H8
+#define H8 0
+#endif
 layout(local_size_x_id = 0, local_size_y_id = 1) in;
 layout(constant_id = 4) const int BIAS = 0;      // 0 none, 1 per column n, 2 per row m
 layout(constant_id = 5) const int RESIDUAL = 0;
 layout(constant_id = 6) const int NT = 0;        // 1: B(k, n) at n * b_sn + k
 layout(constant_id = 7) const int TM = 8;        // rows of C per invocation (8 or 16)
+#if H8
+layout(set = 0, binding = 0) uniform usamplerBuffer A4;
+layout(set = 0, binding = 1) uniform usamplerBuffer B4;
+#define KT 8  // k per texel
+#else
 INPUT(0, A4);
 INPUT(1, B4);
+#define KT 4
+#endif
 INPUT(2, BIASV);
 INPUT(3, R);
 #if VEC4_OUT
@@ -38,14 +52,34 @@ void main() {
   if (n0 >= p.N || m0 >= p.M) return;
 
   int arow[TM];
-  [[unroll]] for (int i = 0; i < TM; ++i) arow[i] = (p.a_off + b * p.a_sb + min(m0 + i, p.M - 1) * p.a_sm) >> 2;
+  [[unroll]] for (int i = 0; i < TM; ++i) arow[i] = (p.a_off + b * p.a_sb + min(m0 + i, p.M - 1) * p.a_sm) / KT;
   vec4 acc[TM][2];
   [[unroll]] for (int i = 0; i < TM; ++i) acc[i][0] = acc[i][1] = vec4(0.0);
 
   if (NT == 1) {
-    // 8 rows of A and 8 rows of B^T per step of 4 k: 16 fetches, 64 dot products
+    // 8 rows of A and 8 rows of B^T per texel step: 16 fetches, 64 dot products
     int brow[8];
-    [[unroll]] for (int j = 0; j < 8; ++j) brow[j] = (p.b_off + b * p.b_sb + min(n0 + j, p.N - 1) * p.b_sn) >> 2;
+    [[unroll]] for (int j = 0; j < 8; ++j) brow[j] = (p.b_off + b * p.b_sb + min(n0 + j, p.N - 1) * p.b_sn) / KT;
+#if H8
+    for (int k = 0; k < p.K; k += 8) {
+      uvec4 a[TM], bt[8];
+      [[unroll]] for (int i = 0; i < TM; ++i) a[i] = texelFetch(A4, arow[i] + (k >> 3));
+      [[unroll]] for (int j = 0; j < 8; ++j) bt[j] = texelFetch(B4, brow[j] + (k >> 3));
+      vec4 blo[8], bhi[8];
+      [[unroll]] for (int j = 0; j < 8; ++j) {
+        blo[j] = vec4(unpackHalf2x16(bt[j].x), unpackHalf2x16(bt[j].y));
+        bhi[j] = vec4(unpackHalf2x16(bt[j].z), unpackHalf2x16(bt[j].w));
+      }
+      [[unroll]] for (int i = 0; i < TM; ++i) {
+        vec4 lo = vec4(unpackHalf2x16(a[i].x), unpackHalf2x16(a[i].y));
+        vec4 hi = vec4(unpackHalf2x16(a[i].z), unpackHalf2x16(a[i].w));
+        acc[i][0] += vec4(dot(lo, blo[0]) + dot(hi, bhi[0]), dot(lo, blo[1]) + dot(hi, bhi[1]),
+                          dot(lo, blo[2]) + dot(hi, bhi[2]), dot(lo, blo[3]) + dot(hi, bhi[3]));
+        acc[i][1] += vec4(dot(lo, blo[4]) + dot(hi, bhi[4]), dot(lo, blo[5]) + dot(hi, bhi[5]),
+                          dot(lo, blo[6]) + dot(hi, bhi[6]), dot(lo, blo[7]) + dot(hi, bhi[7]));
+      }
+    }
+#else
     for (int k = 0; k < p.K; k += 4) {
       vec4 a[TM], bt[8];
       [[unroll]] for (int i = 0; i < TM; ++i) a[i] = texelFetch(A4, arow[i] + (k >> 2));
@@ -55,7 +89,32 @@ void main() {
         acc[i][1] += vec4(dot(a[i], bt[4]), dot(a[i], bt[5]), dot(a[i], bt[6]), dot(a[i], bt[7]));
       }
     }
+#endif
   } else {
+#if H8
+    // B along N: one texel holds the 8 columns of this invocation
+    const int bcol = (p.b_off + b * p.b_sb + n0) >> 3;
+    const int bstep = p.b_sk >> 3;
+    for (int k = 0; k < p.K; k += 8) {
+      uvec4 a[TM], bt[8];
+      [[unroll]] for (int i = 0; i < TM; ++i) a[i] = texelFetch(A4, arow[i] + (k >> 3));
+      [[unroll]] for (int kk = 0; kk < 8; ++kk) bt[kk] = texelFetch(B4, bcol + (k + kk) * bstep);
+      vec4 b0[8], b1[8];
+      [[unroll]] for (int kk = 0; kk < 8; ++kk) {
+        b0[kk] = vec4(unpackHalf2x16(bt[kk].x), unpackHalf2x16(bt[kk].y));
+        b1[kk] = vec4(unpackHalf2x16(bt[kk].z), unpackHalf2x16(bt[kk].w));
+      }
+      [[unroll]] for (int i = 0; i < TM; ++i) {
+        vec2 av[4] = vec2[4](unpackHalf2x16(a[i].x), unpackHalf2x16(a[i].y), unpackHalf2x16(a[i].z),
+                             unpackHalf2x16(a[i].w));
+        [[unroll]] for (int kk = 0; kk < 8; ++kk) {
+          float ak = av[kk >> 1][kk & 1];
+          acc[i][0] = fma(vec4(ak), b0[kk], acc[i][0]);
+          acc[i][1] = fma(vec4(ak), b1[kk], acc[i][1]);
+        }
+      }
+    }
+#else
     const int last4 = (p.N >> 2) - 1;
     const int bcol0 = ((p.b_off + b * p.b_sb) >> 2) + min(n0 >> 2, last4);
     const int bcol1 = ((p.b_off + b * p.b_sb) >> 2) + min((n0 >> 2) + 1, last4);
@@ -75,6 +134,7 @@ void main() {
         }
       }
     }
+#endif
   }
 
   [[unroll]] for (int i = 0; i < TM; ++i) {

@@ -22,16 +22,29 @@ Window Dispatcher::window(const TensorRef& t, uint64_t first, uint64_t count) co
   return w;
 }
 
-std::optional<Window> Dispatcher::window_vec4(const TensorRef& t, uint64_t first, uint64_t count) const {
+std::optional<Window> Dispatcher::window_texels(const TensorRef& t, uint64_t first, uint64_t count,
+                                                uint64_t per_texel) const {
   Window w = window(t, first, count);
-  if (w.shift % 4 != 0) return std::nullopt;
+  if (w.shift % per_texel != 0) return std::nullopt;
   // Round the range up to whole texels; allocations are padded to 256 bytes, so this stays inside.
-  uint64_t padded = (w.binding.elements + 3) / 4 * 4;
+  uint64_t padded = (w.binding.elements + per_texel - 1) / per_texel * per_texel;
   if (t.offset + (w.binding.offset - t.offset) + padded * dtype_size(t.dtype) >
       t.offset + (static_cast<uint64_t>(t.numel()) * dtype_size(t.dtype) + 255) / 256 * 256)
     return std::nullopt;
   w.binding.elements = padded;
-  w.binding.vec4 = true;
+  return w;
+}
+
+std::optional<Window> Dispatcher::window_vec4(const TensorRef& t, uint64_t first, uint64_t count) const {
+  std::optional<Window> w = window_texels(t, first, count, 4);
+  if (w) w->binding.vec4 = true;
+  return w;
+}
+
+std::optional<Window> Dispatcher::window_packed8(const TensorRef& t, uint64_t first, uint64_t count) const {
+  if (t.dtype != DType::f16) return std::nullopt;
+  std::optional<Window> w = window_texels(t, first, count, 8);
+  if (w) w->binding.packed8 = true;
   return w;
 }
 

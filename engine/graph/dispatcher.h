@@ -50,6 +50,9 @@ class Dispatcher {
   Window whole(const TensorRef& t) const { return window(t, 0, static_cast<uint64_t>(t.numel())); }
   // The same window read as vec4 texels, when `first` falls on a texel boundary (shift % 4 == 0).
   std::optional<Window> window_vec4(const TensorRef& t, uint64_t first, uint64_t count) const;
+  // An fp16 window read as RGBA32UI texels of 8 halves each, when `first` falls on
+  // a texel boundary (shift % 8 == 0); nullopt for other dtypes.
+  std::optional<Window> window_packed8(const TensorRef& t, uint64_t first, uint64_t count) const;
   // The largest number of consecutive outer slices (each `elements_per_slice` long)
   // that fit one binding wherever they start; throws when even one does not fit.
   uint64_t slices_per_binding(uint64_t elements_per_slice, const std::string& op) const;
@@ -70,6 +73,8 @@ class Dispatcher {
   static constexpr uint64_t kCpuMaxGroups = 64;
 
  private:
+  std::optional<Window> window_texels(const TensorRef& t, uint64_t first, uint64_t count, uint64_t per_texel) const;
+
   vk::Context& ctx_;
   vk::PipelineCache& pipelines_;
   vk::Program& program_;

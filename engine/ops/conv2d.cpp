@@ -163,7 +163,11 @@ class Conv3x3Vec4Node : public Op {
       while (wg_x > 1 && wg_x / 2 >= tiles) wg_x /= 2;
       const uint32_t wg_y = 32 / wg_x;
       auto wx = d.window_vec4(x, static_cast<uint64_t>(b0) * x_per, static_cast<uint64_t>(nb) * x_per);
-      auto ww = d.window_vec4(wt, 0, static_cast<uint64_t>(wt.numel()));
+      // CPU devices read fp16 weights packed, 8 halves a fetch (co4 is even)
+      std::optional<Window> ww = cpu ? d.window_packed8(wt, 0, static_cast<uint64_t>(wt.numel())) : std::nullopt;
+      const bool packed = ww.has_value();
+      const int64_t wper = packed ? 8 : 4;  // weights per texel
+      if (!packed) ww = d.window_vec4(wt, 0, static_cast<uint64_t>(wt.numel()));
       check(wx && ww, "conv2d_3x3: operands are not texel-aligned (internal error)");
       const uint64_t y_first = static_cast<uint64_t>(b0) * y_per, y_count = static_cast<uint64_t>(nb) * y_per;
       Window wy = d.window(out, y_first, y_count);
@@ -182,8 +186,8 @@ class Conv3x3Vec4Node : public Op {
         int32_t bias_off, r_off, y_off, y_sb;
         float div;
         int32_t samples, Ho, Wo;
-      } push{i32(Ci), i32(H), i32(W), i32(Co), i32(wx->shift / 4), i32(x_per / 4), i32(ww->shift / 4),
-             i32(Ci * 9 * bw / 4), i32(wb.shift),
+      } push{i32(Ci), i32(H), i32(W), i32(Co), i32(wx->shift / 4), i32(x_per / 4), i32(ww->shift / wper),
+             i32(Ci * 9 * bw / wper), i32(wb.shift),
              i32(wr.shift), i32(wy.shift), i32(y_per), output_scale_, i32(nb), i32(Ho), i32(Wo)};
       std::array<uint32_t, 3> groups{ceil_div(tiles, wg_x), ceil_div(Co / (4 * co4), wg_y), 1};
       // CPU devices: input channels in slices of kCpuChannelSlice, each dispatch adding
@@ -199,11 +203,12 @@ class Conv3x3Vec4Node : public Op {
         auto p = push;
         p.Ci = i32(std::min(cc, Ci - c0));
         p.x_off4 = i32(wx->shift / 4 + c0 * H * W / 4);
-        p.w_off4 = i32(ww->shift / 4 + c0 * 9 * bw / 4);  // within each block
+        p.w_off4 = i32((ww->shift + c0 * 9 * bw) / wper);  // within each block
         p.div = last ? output_scale_ : 1.0f;
         p.y_off = i32(target.shift);
         if (!first) p.r_off = i32(wp.shift);
-        d.dispatch(o4 ? "conv3x3_vec4_o4" : "conv3x3_vec4",
+        const char* shader = packed ? (o4 ? "conv3x3_h8_o4" : "conv3x3_h8") : (o4 ? "conv3x3_vec4_o4" : "conv3x3_vec4");
+        d.dispatch(shader,
                    {wg_x, wg_y, first && bias_ ? 1u : 0u, first ? (residual_ ? 1u : 0u) : 1u, tn, rows, co4,
                     static_cast<uint32_t>(stride_), static_cast<uint32_t>(pad_), static_cast<uint32_t>(bw / 4)},
                    {*wx, *ww, wb, first ? wr : wp}, target, p, groups, name());

@@ -30,15 +30,15 @@ uint64_t extent(const Strides& s, int64_t rows, int64_t cols) {
 
 
 // The vec4 kernel reads A along K and B along N (NN) or along K (B transposed: NT),
-// both in whole texels.
+// both in whole texels of `per_texel` elements (4: vec4 views; 8: packed fp16).
 enum class Vec4Layout { none, nn, nt };
 
-Vec4Layout vec4_layout(const GemmSpec& s) {
-  auto m4 = [](int64_t v) { return v % 4 == 0; };
-  const bool a_ok = s.a.c == 1 && m4(s.K) && (m4(s.a.r) || s.M == 1) && m4(s.a.b) && m4(s.a_base);
-  if (!a_ok || !m4(s.bm.b) || !m4(s.b_base)) return Vec4Layout::none;
-  if (s.bm.c == 1 && m4(s.N) && m4(s.bm.r)) return Vec4Layout::nn;
-  if (s.bm.r == 1 && (m4(s.bm.c) || s.N == 1)) return Vec4Layout::nt;
+Vec4Layout vec4_layout(const GemmSpec& s, int64_t per_texel) {
+  auto whole = [per_texel](int64_t v) { return v % per_texel == 0; };
+  const bool a_ok = s.a.c == 1 && whole(s.K) && (whole(s.a.r) || s.M == 1) && whole(s.a.b) && whole(s.a_base);
+  if (!a_ok || !whole(s.bm.b) || !whole(s.b_base)) return Vec4Layout::none;
+  if (s.bm.c == 1 && whole(s.N) && whole(s.bm.r)) return Vec4Layout::nn;
+  if (s.bm.r == 1 && (whole(s.bm.c) || s.N == 1)) return Vec4Layout::nt;
   return Vec4Layout::none;
 }
 
@@ -70,7 +70,11 @@ void record_gemm(Dispatcher& d, const std::string& label, const GemmSpec& s, con
     while (row_chunk > 1 && !fits(1, row_chunk)) row_chunk = (row_chunk + 1) / 2;
     check(fits(1, row_chunk), label, ": one row exceeds the device's binding limit");
   }
-  const Vec4Layout layout = d.cpu_device() ? vec4_layout(s) : Vec4Layout::none;
+  // fp16 operands are read packed, 8 halves a fetch, where the layout allows:
+  // twice the FMAs per fetch of the vec4 kernel.
+  const bool f16_operands = A.dtype == DType::f16 && B.dtype == DType::f16;
+  const Vec4Layout layout8 = d.cpu_device() && f16_operands ? vec4_layout(s, 8) : Vec4Layout::none;
+  const Vec4Layout layout4 = d.cpu_device() ? vec4_layout(s, 4) : Vec4Layout::none;
 
   for (int64_t b0 = 0; b0 < s.batch; b0 += batch_chunk) {
     int64_t nb = std::min(batch_chunk, s.batch - b0);
@@ -83,7 +87,14 @@ void record_gemm(Dispatcher& d, const std::string& label, const GemmSpec& s, con
       Window wa = d.window(A, a_first, a_count);
       Window wb = d.window(B, b_first, b_count);
       std::optional<Window> wa4, wb4;
-      if (layout != Vec4Layout::none) {
+      Vec4Layout layout = layout8;
+      if (layout8 != Vec4Layout::none) {
+        wa4 = d.window_packed8(A, a_first, a_count);
+        wb4 = d.window_packed8(B, b_first, b_count);
+      }
+      const bool packed = wa4 && wb4;
+      if (!packed && layout4 != Vec4Layout::none) {
+        layout = layout4;
         wa4 = d.window_vec4(A, a_first, a_count);
         wb4 = d.window_vec4(B, b_first, b_count);
       }
@@ -129,7 +140,8 @@ void record_gemm(Dispatcher& d, const std::string& label, const GemmSpec& s, con
           p.b_off = i32(wb4->shift + k0 * (nt ? 1 : s.bm.r));
           p.div = last ? s.div : 1.0f;
           if (!first) p.r_off = i32(wc.shift);
-          d.dispatch(wc4 ? "gemm_vec4_o4" : "gemm_vec4", {8, 8, 8, 8, first ? bias_kind : 0u, first ? residual : 1u, nt, tm},
+          const char* shader = packed ? (wc4 ? "gemm_h8_o4" : "gemm_h8") : (wc4 ? "gemm_vec4_o4" : "gemm_vec4");
+          d.dispatch(shader, {8, 8, 8, 8, first ? bias_kind : 0u, first ? residual : 1u, nt, tm},
                      {*wa4, *wb4, wbias, first ? wr : wc}, wc4 ? *wc4 : wc, p, groups, label);
         }
         continue;

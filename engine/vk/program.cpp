@@ -76,14 +76,17 @@ VkBufferView Program::view(const TensorBinding& b) {
   check(b.offset % lim.min_texel_offset_alignment == 0, "binding offset ", b.offset,
         " is not a multiple of the texel-buffer alignment ", lim.min_texel_offset_alignment);
   check(!b.vec4 || b.elements % 4 == 0, "vec4 binding of ", b.elements, " elements");
-  check((b.vec4 ? b.elements / 4 : b.elements) <= lim.max_texel_buffer_elements, "binding of ", b.elements,
-        " elements exceeds the device's per-binding limit of ", lim.max_texel_buffer_elements);
-  auto key = std::make_tuple(b.buffer, b.offset, b.elements, b.f16, b.vec4);
+  check(!b.packed8 || (b.f16 && !b.vec4 && b.elements % 8 == 0), "packed fp16 binding of ", b.elements, " elements");
+  const uint64_t texels = b.packed8 ? b.elements / 8 : b.vec4 ? b.elements / 4 : b.elements;
+  check(texels <= lim.max_texel_buffer_elements, "binding of ", b.elements,
+        " elements exceeds the device's per-binding limit of ", lim.max_texel_buffer_elements, " texels");
+  auto key = std::make_tuple(b.buffer, b.offset, b.elements, b.f16, b.vec4, b.packed8);
   if (auto it = views_.find(key); it != views_.end()) return it->second;
   VkBufferViewCreateInfo ci{VK_STRUCTURE_TYPE_BUFFER_VIEW_CREATE_INFO};
   ci.buffer = b.buffer;
-  ci.format = b.vec4 ? (b.f16 ? VK_FORMAT_R16G16B16A16_SFLOAT : VK_FORMAT_R32G32B32A32_SFLOAT)
-                     : (b.f16 ? VK_FORMAT_R16_SFLOAT : VK_FORMAT_R32_SFLOAT);
+  ci.format = b.packed8 ? VK_FORMAT_R32G32B32A32_UINT
+              : b.vec4  ? (b.f16 ? VK_FORMAT_R16G16B16A16_SFLOAT : VK_FORMAT_R32G32B32A32_SFLOAT)
+                        : (b.f16 ? VK_FORMAT_R16_SFLOAT : VK_FORMAT_R32_SFLOAT);
   ci.offset = b.offset;
   ci.range = b.bytes();
   VkBufferView v;

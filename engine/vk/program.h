@@ -27,6 +27,9 @@ struct TensorBinding {
   uint64_t elements = 0;
   bool f16 = false;
   bool vec4 = false;  // read as 4-component texels (RGBA views); elements then a multiple of 4
+  // fp16 read 8 halves to a texel (RGBA32UI views, unpacked in the shader); elements
+  // then a multiple of 8
+  bool packed8 = false;
   bool storage = false;  // an output bound as a storage buffer (the shader's "s" variant), not a texel view
   VkDeviceSize bytes() const { return elements * (f16 ? 2 : 4); }
 };
@@ -66,7 +69,7 @@ class Program {
   VkCommandBuffer cb_ = VK_NULL_HANDLE;
   std::vector<VkDescriptorPool> descriptor_pools_;
   uint32_t sets_left_ = 0;
-  std::map<std::tuple<VkBuffer, VkDeviceSize, uint64_t, bool, bool>, VkBufferView> views_;
+  std::map<std::tuple<VkBuffer, VkDeviceSize, uint64_t, bool, bool, bool>, VkBufferView> views_;
   std::vector<Range> written_, read_;
   VkQueryPool queries_ = VK_NULL_HANDLE;
   uint32_t query_capacity_ = 0, queries_used_ = 0;
