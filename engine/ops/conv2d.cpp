@@ -163,8 +163,12 @@ class Conv3x3Vec4Node : public Op {
       while (wg_x > 1 && wg_x / 2 >= tiles) wg_x /= 2;
       const uint32_t wg_y = 32 / wg_x;
       auto wx = d.window_vec4(x, static_cast<uint64_t>(b0) * x_per, static_cast<uint64_t>(nb) * x_per);
-      // CPU devices read fp16 weights packed, 8 halves a fetch (co4 is even)
-      std::optional<Window> ww = cpu ? d.window_packed8(wt, 0, static_cast<uint64_t>(wt.numel())) : std::nullopt;
+      // Single-row tiles on CPU devices read fp16 weights packed, 8 halves a fetch (co4
+      // is even): lavapipe, one 4x4 image of 1280 channels 36-39 -> 29-34 ms. 4-row
+      // tiles keep vec4 fetches: packed, their 9 taps held unpacked cost more than the
+      // fetches save (96x96 to 24x24 images at 768x768: 1.2-1.5x slower).
+      std::optional<Window> ww =
+          cpu && rows == 1 ? d.window_packed8(wt, 0, static_cast<uint64_t>(wt.numel())) : std::nullopt;
       const bool packed = ww.has_value();
       const int64_t wper = packed ? 8 : 4;  // weights per texel
       if (!packed) ww = d.window_vec4(wt, 0, static_cast<uint64_t>(wt.numel()));
