@@ -432,6 +432,26 @@ def train_unet(args):
                 shutil.copyfile(ckpt, os.path.join(args.work, f"unet-step{step}.ckpt"))
 
 
+def check_base_model(args):
+    """Exits with one line when the --init-from model was made for other latents than
+    this run's: another resize, processing size or U-Net input order."""
+    path = os.path.join(args.init_from, "diffcalib.json")
+    try:
+        with open(path) as f:
+            conf = json.load(f)
+    except (OSError, ValueError) as e:
+        sys.exit(f"--init-from: cannot read {path}: {e}")
+    resize = conf.get("resize", "squash")  # the engine's default
+    if resize != args.fit:
+        sys.exit(f"--init-from {args.init_from} was trained with --fit {resize}, not {args.fit}: pass --fit {resize}")
+    if conf.get("processing_res") != PROCESSING_RES:
+        sys.exit(f"--init-from {args.init_from} has processing_res {conf.get('processing_res')}, "
+                 f"this recipe {PROCESSING_RES}")
+    if conf.get("unet_input_order") != ["rgb", "incident", "depth"]:
+        sys.exit(f"--init-from {args.init_from} has unet_input_order {conf.get('unet_input_order')}, "
+                 "this recipe rgb, incident, depth")
+
+
 def base_trained_steps(args):
     """The U-Net steps of the --init-from model (0 without one): export adds them to its own."""
     if not args.init_from:
@@ -505,6 +525,8 @@ def main():
     args = p.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
+    if args.init_from:
+        check_base_model(args)
     os.makedirs(args.work, exist_ok=True)
     if args.stage in ("vae", "all"):
         train_vae(args)
