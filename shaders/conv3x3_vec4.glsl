@@ -31,7 +31,9 @@ layout(constant_id = 9) const int BW4 = 4;  // texels across a block of the weig
 INPUT(0, X4);
 #if H8
 layout(set = 0, binding = 1) uniform usamplerBuffer W4;
-// the weights of 8 output channels from packed texel i
+// out[c] = the 4 output channels c of a tap, called for c = 0 .. CO4 - 1 (c a
+// constant): an even c fetches packed texel i, 8 channels, and fills out[c] and
+// out[c + 1]; an odd c was filled by the call before.
 #define FETCH_W(out, i, c)                                                        \
   if (c % 2 == 0) {                                                               \
     uvec4 h_ = texelFetch(W4, i);                                                 \
