@@ -57,7 +57,7 @@ void main() {
   [[unroll]] for (int i = 0; i < TM; ++i) acc[i][0] = acc[i][1] = vec4(0.0);
 
   if (NT == 1) {
-    // 8 rows of A and 8 rows of B^T per texel step: 16 fetches, 64 dot products
+    // TM rows of A and 8 rows of B^T per texel step: TM + 8 fetches, 8 * TM dot products
     int brow[8];
     [[unroll]] for (int j = 0; j < 8; ++j) brow[j] = (p.b_off + b * p.b_sb + min(n0 + j, p.N - 1) * p.b_sn) / KT;
 #if H8

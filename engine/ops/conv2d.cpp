@@ -164,7 +164,7 @@ class Conv3x3Vec4Node : public Op {
       const uint32_t wg_y = 32 / wg_x;
       auto wx = d.window_vec4(x, static_cast<uint64_t>(b0) * x_per, static_cast<uint64_t>(nb) * x_per);
       // Single-row tiles on CPU devices read fp16 weights packed, 8 halves a fetch (co4
-      // is even): lavapipe, one 4x4 image of 1280 channels 36-39 -> 29-34 ms. 4-row
+      // is even): lavapipe, one 4x4 image of 1280 channels 34-39 -> 27-34 ms. 4-row
       // tiles keep vec4 fetches: packed, their 9 taps held unpacked cost more than the
       // fetches save (96x96 to 24x24 images at 768x768: 1.2-1.5x slower).
       std::optional<Window> ww =
