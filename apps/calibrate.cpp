@@ -3,14 +3,15 @@
 #include <unistd.h>
 
 #include <cmath>
+#include <csignal>
 #include <cstdio>
 #include <filesystem>
 #include <iostream>
+#include <tuple>
 
 #include "apps/commands.h"
 #include "apps/options.h"
-#include "calib/outputs.h"
-#include "calib/pointcloud.h"
+#include "calib/calibrator.h"
 #include "calib/solver.h"
 #include "engine/diffusion/pipeline.h"
 #include "engine/error.h"
@@ -21,17 +22,7 @@ namespace diffcalib::app {
 
 namespace fs = std::filesystem;
 
-// The shipped model: DIFFCALIB_MODEL, else models/diffcalib-default beside the build
-// tree or the install prefix of the executable.
-std::string default_model() {
-  if (const char* env = std::getenv("DIFFCALIB_MODEL")) return env;
-  std::error_code ec;
-  fs::path exe = fs::read_symlink("/proc/self/exe", ec);
-  for (const fs::path& p : {exe.parent_path().parent_path() / "models" / "diffcalib-default",  // build tree
-                            exe.parent_path().parent_path() / "share" / "diffcalib" / "models" / "diffcalib-default"})
-    if (fs::exists(p / "unet" / "config.json")) return p.string();
-  fail("no --model given and no default model found (set DIFFCALIB_MODEL or pass --model DIR)");
-}
+std::string default_model() { return calib::default_model_folder(); }
 
 namespace {
 
@@ -44,18 +35,6 @@ struct CalibrateOptions {
   double max_device_memory_gib = 0;
   bool json = false, quiet = false, reference_quirks = false, shared = false;
 };
-
-calib::SolverOptions solver_options(bool quirks, double aspect) {
-  calib::SolverOptions o;
-  if (quirks) {  // the reference: 8-bit map, fixed 4/3 aspect, no refinement
-    o.quantize_8bit = true;
-    o.refine = false;
-    o.aspect = 4.0 / 3.0;
-  } else {
-    o.aspect = aspect;
-  }
-  return o;
-}
 
 nlohmann::json intrinsics_json(const calib::Intrinsics& k) {
   return {{"fx", k.fx}, {"fy", k.fy}, {"cx", k.cx}, {"cy", k.cy}, {"width", k.width}, {"height", k.height},
@@ -82,110 +61,64 @@ class QuietStderr {
   int saved_ = -1;
 };
 
-struct ImageRun {
-  std::string path, out_dir;
-  io::LoadedImage img;
-  HostTensor rgb;  // [3, h, w] in [-1, 1]: the image as resized onto the canvas (its region of it)
-  diffusion::RunResult run;
-  double aspect = 1;  // fy / fx that a square-pixel camera has after the resize (1 in a letterbox, up to rounding)
-  bool letterbox = false;
-  int64_t canvas_w = 0, canvas_h = 0;
-  diffusion::Region region;  // where the image sits on the canvas
+// Ctrl-C (SIGINT) or SIGTERM during a run: the run stops at its next progress report
+// (after the current U-Net call or decode) and ends as an error, leaving no
+// partial result; a second signal ends the process at once.
+volatile std::sig_atomic_t g_stop = 0;
+
+extern "C" void on_stop_signal(int sig) {
+  g_stop = 1;
+  std::signal(sig, SIG_DFL);
+}
+
+// A signal the process was started ignoring (nohup, a background job) stays ignored.
+class StopOnSignal {
+ public:
+  StopOnSignal() : int_(catch_signal(SIGINT)), term_(catch_signal(SIGTERM)) {}
+  ~StopOnSignal() {
+    std::signal(SIGINT, int_);
+    std::signal(SIGTERM, term_);
+  }
+
+ private:
+  static void (*catch_signal(int sig))(int) {
+    void (*before)(int) = std::signal(sig, on_stop_signal);
+    if (before == SIG_IGN) std::signal(sig, SIG_IGN);
+    return before;
+  }
+  void (*int_)(int);
+  void (*term_)(int);
 };
 
-ImageRun infer(diffusion::Pipeline& pipe, const CalibrateOptions& o, const std::string& path, const std::string& out_dir) {
-  ImageRun r;
-  r.path = path;
-  r.out_dir = out_dir;
-  {
-    QuietStderr quiet;
-    r.img = io::load_image(path, static_cast<uint64_t>(o.max_pixels));
-  }
-  auto [W, H] = parse_size(o.processing_res, pipe.manifest().processing_res, "--processing-res");
-  const auto [canvas, region] = pipe.frame(r.img.rgb, W, H);
-  diffusion::RunOptions ro;
-  ro.region = region;
-  ro.steps = o.steps;
-  ro.ensemble = o.ensemble;
-  ro.seed = o.seed;
-  ro.max_batch = o.batch;
-  if (!o.noise.empty()) ro.noise = io::read_npy(o.noise);
-  if (!o.quiet)
-    std::fprintf(stderr, "%s: %lldx%lld -> %lldx%lld%s, %d members x %d steps\n", path.c_str(),
-                 static_cast<long long>(r.img.width), static_cast<long long>(r.img.height), static_cast<long long>(W),
-                 static_cast<long long>(H),
-                 region.covers(W, H) ? ""
-                                     : (" (letterbox: " + std::to_string(region.width) + "x" +
-                                        std::to_string(region.height) + " at " + std::to_string(region.x) + "," +
-                                        std::to_string(region.y) + ")").c_str(),
-                 o.ensemble, o.steps);
-  r.run = pipe.run(canvas, ro);
-  r.rgb = diffusion::crop_chw(canvas, region);
-  r.letterbox = pipe.manifest().letterbox();
-  r.canvas_w = W, r.canvas_h = H;
-  r.region = region;
-  r.aspect = (static_cast<double>(region.height) / r.img.height) / (static_cast<double>(region.width) / r.img.width);
-  return r;
+// What the run is doing, on one rewritten line when stderr is a terminal.
+diffusion::ProgressFn progress_line(bool quiet) {
+  const bool tty = !quiet && ::isatty(2);
+  return [tty](const diffusion::Progress& p) {
+    if (tty) {
+      std::fprintf(stderr, "\r  %s %lld/%lld   ", diffusion::stage_name(p.stage), static_cast<long long>(p.done),
+                   static_cast<long long>(p.total));
+      if (p.stage == diffusion::Progress::Stage::decode && p.done == p.total) std::fprintf(stderr, "\r%30s\r", "");
+      std::fflush(stderr);
+    }
+    return g_stop == 0;
+  };
 }
 
-calib::Solution solve_maps(const CalibrateOptions& o, const std::vector<HostTensor>& maps, double aspect) {
-  calib::SolverOptions so = solver_options(o.reference_quirks, aspect);
-  return o.solver == "1dof" ? calib::solve_1dof(maps, so) : calib::solve_4dof(maps, so);
+io::LoadedImage load_quietly(const std::string& path, double max_pixels) {
+  QuietStderr quiet;
+  return io::load_image(path, static_cast<uint64_t>(max_pixels));
 }
 
-void write_result(const CalibrateOptions& o, const ImageRun& ir, const calib::Solution& s, bool shared, bool pcd_model) {
-  const io::LoadedImage& img = ir.img;
-  // spread over the members: each member's map solved alone
-  double sx = 0, sxx = 0, sy = 0, syy = 0;
-  for (const HostTensor& m : ir.run.member_incident) {
-    calib::Intrinsics mk = solve_maps(o, {m}, ir.aspect).k.rescaled(img.width, img.height);
-    sx += mk.fx, sxx += mk.fx * mk.fx, sy += mk.fy, syy += mk.fy * mk.fy;
+void report(const CalibrateOptions& o, const calib::Calibration& c, const std::string& out_dir) {
+  c.write(out_dir);
+  if (o.json) {
+    std::cout << c.intrinsics_json().dump(2) << std::endl;
+  } else if (!o.quiet) {
+    const calib::Intrinsics& k = c.k;
+    std::printf("%s: fx %.2f fy %.2f cx %.2f cy %.2f (%lldx%lld, fov %.1f x %.1f deg) -> %s\n", c.source.c_str(), k.fx,
+                k.fy, k.cx, k.cy, static_cast<long long>(k.width), static_cast<long long>(k.height), k.fov_x_deg(),
+                k.fov_y_deg(), out_dir.c_str());
   }
-  const double n = static_cast<double>(ir.run.member_incident.size());
-  auto stdev = [n](double s1, double s2) { return n > 1 ? std::sqrt(std::max(0.0, s2 / n - (s1 / n) * (s1 / n))) : 0.0; };
-
-  calib::CalibrationResult r;
-  r.k = s.k.rescaled(img.width, img.height);
-  r.incident = ir.run.incident;
-  r.depth = ir.run.depth;
-  // the pcd convention's point cloud uses the aligned, median-reduced depth (REFERENCE.md step 7)
-  r.points_depth = pcd_model ? ir.run.depth_aligned : ir.run.depth;
-  r.processing_k = s.k;
-  r.colour = ir.rgb;
-  for (float& v : r.colour.data) v = (v + 1.0f) / 2.0f;
-  nlohmann::json j = intrinsics_json(r.k);
-  j["solver"] = o.solver;
-  j["shared"] = shared;
-  j["inlier_ratio_x"] = s.inlier_ratio_x;
-  j["inlier_ratio_y"] = s.inlier_ratio_y;
-  j["processing"] = intrinsics_json(s.k);
-  // how the image met the network's canvas: the processing intrinsics are the region's
-  j["framing"] = {{"resize", ir.letterbox ? "letterbox" : "squash"},
-                  {"canvas", {ir.canvas_w, ir.canvas_h}},
-                  {"region", {ir.region.x, ir.region.y, ir.region.width, ir.region.height}}};
-  j["ensemble"] = {{"members", o.ensemble}, {"fx_std", stdev(sx, sxx)}, {"fy_std", stdev(sy, syy)}};
-  j["steps"] = o.steps;
-  j["seed"] = o.noise.empty() ? nlohmann::json(o.seed) : nlohmann::json(nullptr);
-  j["reference_quirks"] = o.reference_quirks;
-  calib::DepthToPoints dp;
-  j["depth_to_points"] = {{"method", "affine: z = near + (far - near) * min-max normalised depth"},
-                          {"depth", pcd_model ? "members aligned (scale, shift) and median-reduced" : "depth.npy"},
-                          {"near", dp.near},
-                          {"far", dp.far}, {"units", "relative"}, {"frame", "processing size, OpenCV camera axes"}};
-  j["image"] = {{"path", ir.path}, {"width", img.width}, {"height", img.height}, {"exif_orientation", img.orientation}};
-  // the focal the EXIF implies, beside the estimate
-  double exif_fx = 0;
-  if (img.focal_length_35mm > 0) exif_fx = img.focal_length_35mm / 36.0 * std::max(img.width, img.height);
-  else if (img.focal_length_mm > 0 && img.focal_plane_x_res > 0 && img.focal_plane_unit_mm > 0)
-    exif_fx = img.focal_length_mm * img.focal_plane_x_res / img.focal_plane_unit_mm;
-  if (exif_fx > 0) j["exif_focal_px"] = exif_fx;
-  r.intrinsics = j;
-  calib::write_outputs(ir.out_dir, r);
-  if (o.json) std::cout << j.dump(2) << std::endl;
-  else if (!o.quiet)
-    std::printf("%s: fx %.2f fy %.2f cx %.2f cy %.2f (%lldx%lld, fov %.1f x %.1f deg) -> %s\n", ir.path.c_str(), r.k.fx,
-                r.k.fy, r.k.cx, r.k.cy, static_cast<long long>(r.k.width), static_cast<long long>(r.k.height),
-                r.k.fov_x_deg(), r.k.fov_y_deg(), ir.out_dir.c_str());
 }
 
 void run_calibrate(const CalibrateOptions& o) {
@@ -195,34 +128,66 @@ void run_calibrate(const CalibrateOptions& o) {
   check(o.noise.empty() || o.images.size() == 1, "--noise applies to one image");
   for (const auto& img : o.images) check(fs::exists(img), img, ": no such file");
   check(o.max_device_memory_gib >= 0, "--max-device-memory must not be negative");
-  RuntimeOptions ro;
-  ro.context.device = o.device;
-  ro.max_device_memory = static_cast<uint64_t>(o.max_device_memory_gib * (1ull << 30));
-  Runtime rt(ro);
-  diffusion::Pipeline pipe(rt, o.model.empty() ? default_model() : o.model,
-                           o.precision == "fp16" ? DType::f16 : DType::f32);
+  calib::CalibratorOptions opts;
+  opts.model = o.model;
+  opts.precision = o.precision == "fp16" ? DType::f16 : DType::f32;
+  opts.device = o.device;
+  opts.max_device_memory = static_cast<uint64_t>(o.max_device_memory_gib * (1ull << 30));
+  calib::Calibrator cal(opts);
+  calib::CalibrateOptions co;
+  co.steps = o.steps;
+  co.ensemble = o.ensemble;
+  co.seed = o.seed;
+  co.max_batch = o.batch;
+  co.solver = o.solver == "1dof" ? calib::SolverKind::one_dof : calib::SolverKind::four_dof;
+  co.reference_quirks = o.reference_quirks;
+  std::tie(co.processing_width, co.processing_height) =
+      parse_size(o.processing_res, cal.pipeline().manifest().processing_res, "--processing-res");
+  cal.processing_size(co);  // checks it before anything runs
+  if (!o.noise.empty()) co.noise = io::read_npy(o.noise);
+  StopOnSignal stop_on_signal;
+  const diffusion::ProgressFn progress = progress_line(o.quiet);
   auto out_dir = [&](const std::string& img) {
     return o.images.size() == 1 ? o.out : (fs::path(o.out) / fs::path(img).stem()).string();
   };
-  if (!o.shared) {
-    for (const auto& img : o.images) {
-      ImageRun r = infer(pipe, o, img, out_dir(img));
-      write_result(o, r, solve_maps(o, {r.run.incident}, r.aspect), false, pipe.manifest().depth_from_noise());
+  // the image's sizes, its region of the canvas and the work, before it runs
+  auto infer = [&](const std::string& path) {
+    const io::LoadedImage img = load_quietly(path, o.max_pixels);
+    if (!o.quiet) {
+      const int64_t W = co.processing_width, H = co.processing_height;
+      const diffusion::Region g = diffusion::fit_region(img.width, img.height, W, H, cal.pipeline().manifest().letterbox());
+      std::fprintf(stderr, "%s: %lldx%lld -> %lldx%lld%s, %d members x %d steps\n", path.c_str(),
+                   static_cast<long long>(img.width), static_cast<long long>(img.height), static_cast<long long>(W),
+                   static_cast<long long>(H),
+                   g.covers(W, H) ? ""
+                                  : (" (letterbox: " + std::to_string(g.width) + "x" + std::to_string(g.height) +
+                                     " at " + std::to_string(g.x) + "," + std::to_string(g.y) + ")").c_str(),
+                   o.ensemble, o.steps);
     }
+    calib::Inference r = cal.infer(img, co, progress);
+    r.source = path;
+    return r;
+  };
+  if (!o.shared) {
+    for (const auto& path : o.images) report(o, cal.solve(infer(path)), out_dir(path));
     return;
   }
   // --shared: one camera for all images, solved from all their maps at once
-  std::vector<ImageRun> runs;
+  std::vector<calib::Inference> runs;
   std::vector<HostTensor> maps;
-  for (const auto& img : o.images) {
-    runs.push_back(infer(pipe, o, img, out_dir(img)));
-    check(runs.back().img.width == runs[0].img.width && runs.back().img.height == runs[0].img.height, "--shared: ", img,
-          " is ", runs.back().img.width, "x", runs.back().img.height, " but ", runs[0].path, " is ", runs[0].img.width,
-          "x", runs[0].img.height, " (one camera means one image size)");
+  for (const auto& path : o.images) {
+    runs.push_back(infer(path));
+    const calib::ImageInfo &a = runs.back().image, &first = runs[0].image;
+    check(a.width == first.width && a.height == first.height, "--shared: ", path, " is ", a.width, "x", a.height, " but ",
+          runs[0].source, " is ", first.width, "x", first.height, " (one camera means one image size)");
     maps.push_back(runs.back().run.incident);
   }
-  calib::Solution s = solve_maps(o, maps, runs[0].aspect);
-  for (const auto& r : runs) write_result(o, r, s, true, pipe.manifest().depth_from_noise());
+  const calib::Solution s =
+      calib::solve_maps(co.solver, maps, calib::solver_options(co.reference_quirks, runs[0].aspect));
+  for (calib::Inference& r : runs) {
+    const std::string dir = out_dir(r.source);
+    report(o, cal.solve(std::move(r), s), dir);
+  }
 }
 
 struct SolveOptions {
@@ -243,7 +208,7 @@ void run_solve(const SolveOptions& o) {
   const int64_t H = map.shape[0], W = map.shape[1];
   auto [iw, ih] = o.image_size.empty() ? std::pair<int64_t, int64_t>{W, H} : parse_size(o.image_size, 0, "--image-size");
   const double aspect = (static_cast<double>(H) / ih) / (static_cast<double>(W) / iw);
-  calib::SolverOptions so = solver_options(o.reference_quirks, aspect);
+  calib::SolverOptions so = calib::solver_options(o.reference_quirks, aspect);
   calib::Solution s = o.solver == "1dof" ? calib::solve_1dof(map, so) : calib::solve_4dof(map, so);
   calib::Intrinsics k = s.k.rescaled(iw, ih);
   nlohmann::json j = intrinsics_json(k);

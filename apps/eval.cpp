@@ -18,13 +18,14 @@
 #include <numeric>
 #include <optional>
 #include <sstream>
+#include <tuple>
 
 #include "apps/commands.h"
 #include "apps/stats.h"
 #include "apps/options.h"
+#include "calib/calibrator.h"
 #include "calib/metrics.h"
 #include "calib/solver.h"
-#include "engine/diffusion/pipeline.h"
 #include "engine/error.h"
 #include "engine/io/hdf5.h"
 #include "engine/io/image.h"
@@ -622,15 +623,22 @@ void run_eval(const EvalOptions& o) {
   if (!o.baseline_from.empty()) baseline = baseline_from(o.baseline_from);
   if (!o.predictions.empty()) check(fs::is_directory(o.predictions), o.predictions, ": no such folder");
 
-  std::unique_ptr<Runtime> rt;
-  std::unique_ptr<diffusion::Pipeline> pipe;
+  std::unique_ptr<calib::Calibrator> cal;
+  calib::CalibrateOptions co;
   std::string model;
   if (o.predictions.empty()) {
-    model = o.model.empty() ? default_model() : o.model;
-    RuntimeOptions ro;
-    ro.context.device = o.device;
-    rt = std::make_unique<Runtime>(ro);
-    pipe = std::make_unique<diffusion::Pipeline>(*rt, model, o.precision == "fp16" ? DType::f16 : DType::f32);
+    calib::CalibratorOptions opts;
+    opts.model = o.model;
+    opts.precision = o.precision == "fp16" ? DType::f16 : DType::f32;
+    opts.device = o.device;
+    cal = std::make_unique<calib::Calibrator>(opts);
+    model = cal->model();
+    co.steps = o.steps;
+    co.ensemble = o.ensemble;
+    co.seed = o.seed;
+    std::tie(co.processing_width, co.processing_height) =
+        parse_size(o.processing_res, cal->pipeline().manifest().processing_res, "--processing-res");
+    cal->processing_size(co);  // checks it before anything runs
   }
 
   std::vector<DatasetResult> results;
@@ -643,17 +651,10 @@ void run_eval(const EvalOptions& o) {
     for (size_t i = 0; i < count; ++i) {
       const EvalSample s = data.load(i, static_cast<uint64_t>(o.max_pixels));
       HostTensor incident, depth;
-      if (pipe) {
-        auto [W, H] = parse_size(o.processing_res, pipe->manifest().processing_res, "--processing-res");
-        const auto [canvas, region] = pipe->frame(s.image.rgb, W, H);
-        diffusion::RunOptions ro;
-        ro.steps = o.steps;
-        ro.ensemble = o.ensemble;
-        ro.seed = o.seed;
-        ro.region = region;
-        diffusion::RunResult run = pipe->run(canvas, ro);
-        incident = std::move(run.incident);
-        depth = std::move(run.depth);
+      if (cal) {
+        calib::Inference inf = cal->infer(s.image, co);
+        incident = std::move(inf.run.incident);
+        depth = std::move(inf.run.depth);
       } else {
         Prediction p = read_prediction(o.predictions, s.name);
         incident = std::move(p.incident);

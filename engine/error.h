@@ -1,4 +1,4 @@
-// The one exception type of the engine. Messages carry their context (op, tensor
+// The engine's exception type (and Cancelled, for a run stopped on request). Messages carry their context (op, tensor
 // key, file, shapes) so the command line can print them as one line and exit.
 #pragma once
 #include <stdexcept>
@@ -14,6 +14,12 @@ namespace diffcalib {
 class Error : public std::runtime_error {
  public:
   explicit Error(const std::string& what) : std::runtime_error(what) {}
+};
+
+// A run stopped because its progress callback asked it to (diffusion::RunOptions::progress).
+class Cancelled : public Error {
+ public:
+  Cancelled() : Error("cancelled") {}
 };
 
 // Shapes print as [1, 2, 3] in messages (defined in engine/graph/tensor.cpp).

@@ -26,6 +26,11 @@ bool all_finite(const std::vector<float>& v) {
   return std::all_of(v.begin(), v.end(), [](float x) { return std::isfinite(x); });
 }
 
+// Tells the caller where the run is; stops it when the caller says so.
+void report(const RunOptions& o, Progress::Stage stage, int64_t done, int64_t total) {
+  if (o.progress && !o.progress(Progress{stage, done, total})) throw Cancelled();
+}
+
 void check_finite(const std::vector<float>& v, const char* stage) {
   for (float x : v)
     check(std::isfinite(x), "the network produced non-finite values in the ", stage,
@@ -33,6 +38,15 @@ void check_finite(const std::vector<float>& v, const char* stage) {
 }
 
 }  // namespace
+
+const char* stage_name(Progress::Stage s) {
+  switch (s) {
+    case Progress::Stage::encode: return "encode";
+    case Progress::Stage::denoise: return "denoise";
+    case Progress::Stage::decode: return "decode";
+  }
+  return "?";
+}
 
 HostTensor ensemble_depth(const std::vector<std::vector<float>>& members, int64_t H, int64_t W) {
   const size_t n = static_cast<size_t>(H * W), E = members.size();
@@ -355,6 +369,7 @@ RunResult Pipeline::run(const HostTensor& image, const RunOptions& o) {
   }
   for (float& v : rgb) v *= scale;
   r.encode_ms = ms_since(t0);
+  report(o, Progress::Stage::encode, 1, 1);
 
   // initial latents: incident from noise; depth from noise or a copy of the image latent
   const int nc = manifest_.noise_channels();
@@ -379,6 +394,7 @@ RunResult Pipeline::run(const HostTensor& image, const RunOptions& o) {
   // 3-4. denoise, in chunks of members when asked (the same result either way)
   t0 = std::chrono::steady_clock::now();
   const int64_t batch = r.plan.unet_batch;
+  int64_t member_steps = 0;
   for (int64_t e0 = 0; e0 < E; e0 += batch) {
     const int64_t nb = std::min(batch, E - e0);
     Executor& net = unet(nb, h, w);
@@ -412,6 +428,8 @@ RunResult Pipeline::run(const HostTensor& image, const RunOptions& o) {
                           {lat.data() + (e0 + i) * plane, static_cast<size_t>(plane)});
         }
       }
+      member_steps += nb;
+      report(o, Progress::Stage::denoise, member_steps, E * static_cast<int64_t>(timesteps.size()));
     }
   }
   r.denoise_ms = ms_since(t0);
@@ -446,6 +464,7 @@ RunResult Pipeline::run(const HostTensor& image, const RunOptions& o) {
         r.member_incident.push_back(std::move(m));
       }
     }
+    report(o, Progress::Stage::decode, e + 1, E);
   }
   for (int64_t p = 0; p < pix; ++p) {
     double d = 0;

@@ -3,6 +3,7 @@
 // decode each member, average. Image in, incident map and depth out; the solver
 // lives in calib/.
 #pragma once
+#include <functional>
 #include <map>
 #include <memory>
 #include <optional>
@@ -33,6 +34,17 @@ struct Manifest {
   int noise_channels() const { return depth_from_noise() ? 8 : 4; }
 };
 
+// Where a run is: after the encode (1 of 1), after every U-Net call (members x
+// steps done of ensemble x steps) and after each member's decode (members done).
+struct Progress {
+  enum class Stage { encode, denoise, decode };
+  Stage stage = Stage::encode;
+  int64_t done = 0, total = 0;
+};
+// Returns false to stop the run: Pipeline::run then throws Cancelled.
+using ProgressFn = std::function<bool(const Progress&)>;
+const char* stage_name(Progress::Stage s);
+
 struct RunOptions {
   int steps = 10;
   int ensemble = 10;
@@ -42,6 +54,7 @@ struct RunOptions {
   // The image's region of the canvas (a letterbox): every map of the result is
   // cropped to it, and the aligned depth is computed inside it. Unset: the whole canvas.
   std::optional<Region> region;
+  ProgressFn progress;  // optional; called from the thread that runs
 };
 
 struct RunResult {

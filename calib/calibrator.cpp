@@ -1,0 +1,215 @@
+#include "calib/calibrator.h"
+
+#include <algorithm>
+#include <cmath>
+#include <cstdlib>
+#include <filesystem>
+
+#include "calib/outputs.h"
+#include "calib/pointcloud.h"
+#include "engine/error.h"
+
+namespace diffcalib::calib {
+
+namespace fs = std::filesystem;
+
+namespace {
+
+nlohmann::json camera_json(const Intrinsics& k) {
+  return {{"fx", k.fx}, {"fy", k.fy}, {"cx", k.cx}, {"cy", k.cy}, {"width", k.width}, {"height", k.height},
+          {"fov_x_deg", k.fov_x_deg()}, {"fov_y_deg", k.fov_y_deg()}};
+}
+
+}  // namespace
+
+ImageInfo ImageInfo::of(const io::LoadedImage& img) {
+  ImageInfo i;
+  i.width = img.width, i.height = img.height;
+  i.orientation = img.orientation;
+  // the focal length in pixels: from the 35 mm equivalent, or from the focal length and
+  // the focal-plane resolution
+  if (img.focal_length_35mm > 0)
+    i.exif_focal_px = img.focal_length_35mm / 36.0 * static_cast<double>(std::max(img.width, img.height));
+  else if (img.focal_length_mm > 0 && img.focal_plane_x_res > 0 && img.focal_plane_unit_mm > 0)
+    i.exif_focal_px = img.focal_length_mm * img.focal_plane_x_res / img.focal_plane_unit_mm;
+  return i;
+}
+
+const char* solver_name(SolverKind s) { return s == SolverKind::one_dof ? "1dof" : "4dof"; }
+
+SolverOptions solver_options(bool reference_quirks, double aspect) {
+  SolverOptions o;
+  if (reference_quirks) {  // the reference: 8-bit map, fixed 4/3 aspect, no refinement
+    o.quantize_8bit = true;
+    o.refine = false;
+    o.aspect = 4.0 / 3.0;
+  } else {
+    o.aspect = aspect;
+  }
+  return o;
+}
+
+Solution solve_maps(SolverKind kind, const std::vector<HostTensor>& maps, const SolverOptions& o) {
+  return kind == SolverKind::one_dof ? solve_1dof(maps, o) : solve_4dof(maps, o);
+}
+
+std::string default_model_folder() {
+  if (const char* env = std::getenv("DIFFCALIB_MODEL")) return env;
+  std::error_code ec;
+  const fs::path exe = fs::read_symlink("/proc/self/exe", ec);
+  for (const fs::path& p : {exe.parent_path().parent_path() / "models" / "diffcalib-default",  // build tree
+                            exe.parent_path().parent_path() / "share" / "diffcalib" / "models" / "diffcalib-default"})
+    if (fs::exists(p / "unet" / "config.json")) return p.string();
+  fail("no --model given and no default model found (set DIFFCALIB_MODEL or pass --model DIR)");
+}
+
+Calibrator::Calibrator(const CalibratorOptions& o) {
+  RuntimeOptions ro;
+  ro.context.device = o.device;
+  ro.max_device_memory = o.max_device_memory;
+  own_rt_ = std::make_unique<Runtime>(ro);
+  rt_ = own_rt_.get();
+  model_ = o.model.empty() ? default_model_folder() : o.model;
+  pipe_ = std::make_unique<diffusion::Pipeline>(*rt_, model_, o.precision);
+}
+
+Calibrator::Calibrator(Runtime& rt, const CalibratorOptions& o) : rt_(&rt) {
+  model_ = o.model.empty() ? default_model_folder() : o.model;
+  pipe_ = std::make_unique<diffusion::Pipeline>(*rt_, model_, o.precision);
+}
+
+Calibrator::~Calibrator() = default;
+
+std::pair<int64_t, int64_t> Calibrator::processing_size(const CalibrateOptions& o) const {
+  check((o.processing_width > 0) == (o.processing_height > 0), "processing size: give both width and height, or neither");
+  const int64_t n = pipe_->manifest().processing_res, f = pipe_->vae_config().downscale();
+  const int64_t W = o.processing_width > 0 ? o.processing_width : n, H = o.processing_height > 0 ? o.processing_height : n;
+  check(W % f == 0 && H % f == 0, "--processing-res ", W, "x", H, " must be a multiple of ", f);
+  return {W, H};
+}
+
+Inference Calibrator::infer(const io::LoadedImage& image, const CalibrateOptions& o,
+                            const diffusion::ProgressFn& progress) {
+  check(o.steps >= 1 && o.ensemble >= 1, "--steps and --ensemble must be at least 1");
+  check(image.rgb.shape.size() == 3 && image.rgb.shape[0] == 3 && image.rgb.shape[1] == image.height &&
+            image.rgb.shape[2] == image.width,
+        "calibrate: the image must be [3, height, width] with its width and height set, not ", image.rgb.shape);
+  const auto [W, H] = processing_size(o);
+  auto [canvas, region] = pipe_->frame(image.rgb, W, H);
+  diffusion::RunOptions ro;
+  ro.region = region;
+  ro.steps = o.steps;
+  ro.ensemble = o.ensemble;
+  ro.seed = o.seed;
+  ro.max_batch = o.max_batch;
+  ro.noise = o.noise;
+  ro.progress = progress;
+  Inference r;
+  r.image = ImageInfo::of(image);
+  r.run = pipe_->run(canvas, ro);
+  r.colour = diffusion::crop_chw(canvas, region);
+  for (float& v : r.colour.data) v = (v + 1.0f) / 2.0f;
+  r.letterbox = pipe_->manifest().letterbox();
+  r.canvas_width = W, r.canvas_height = H;
+  r.region = region;
+  r.aspect = (static_cast<double>(region.height) / static_cast<double>(image.height)) /
+             (static_cast<double>(region.width) / static_cast<double>(image.width));
+  r.options = o;
+  r.options.noise.reset();
+  r.from_noise_file = o.noise.has_value();
+  r.pcd_model = pipe_->manifest().depth_from_noise();
+  return r;
+}
+
+Calibration Calibrator::solve(Inference inference, const std::optional<Solution>& shared) const {
+  Calibration c;
+  static_cast<Inference&>(c) = std::move(inference);
+  c.solution = shared ? *shared
+                      : solve_maps(c.options.solver, {c.run.incident}, solver_options(c.options.reference_quirks, c.aspect));
+  c.k = c.solution.k.rescaled(c.image.width, c.image.height);
+  c.shared = shared.has_value();
+  const std::vector<HostTensor>& members = c.run.member_incident;
+  if (c.options.member_spread && !members.empty()) {
+    double sx = 0, sxx = 0, sy = 0, syy = 0;
+    const SolverOptions so = solver_options(c.options.reference_quirks, c.aspect);
+    for (const HostTensor& m : members) {
+      const Intrinsics mk = solve_maps(c.options.solver, {m}, so).k.rescaled(c.image.width, c.image.height);
+      sx += mk.fx, sxx += mk.fx * mk.fx, sy += mk.fy, syy += mk.fy * mk.fy;
+    }
+    const double n = static_cast<double>(members.size());
+    auto stdev = [n](double s1, double s2) { return n > 1 ? std::sqrt(std::max(0.0, s2 / n - (s1 / n) * (s1 / n))) : 0.0; };
+    c.fx_std = stdev(sx, sxx), c.fy_std = stdev(sy, syy);
+  }
+  return c;
+}
+
+Calibration Calibrator::calibrate(const io::LoadedImage& image, const CalibrateOptions& o,
+                                  const diffusion::ProgressFn& progress) {
+  return solve(infer(image, o, progress));
+}
+
+Calibration Calibrator::calibrate_file(const std::string& path, const CalibrateOptions& o,
+                                       const diffusion::ProgressFn& progress) {
+  Inference r = infer(io::load_image(path, o.max_pixels), o, progress);
+  r.source = path;
+  return solve(std::move(r));
+}
+
+std::vector<Calibration> Calibrator::calibrate_shared(const std::vector<io::LoadedImage>& images,
+                                                      const CalibrateOptions& o, const diffusion::ProgressFn& progress) {
+  check(!images.empty(), "calibrate_shared: no images");
+  for (const io::LoadedImage& img : images)
+    check(img.width == images[0].width && img.height == images[0].height, "--shared: an image is ", img.width, "x",
+          img.height, " but the first is ", images[0].width, "x", images[0].height, " (one camera means one image size)");
+  std::vector<Inference> runs;
+  std::vector<HostTensor> maps;
+  for (const io::LoadedImage& img : images) {
+    runs.push_back(infer(img, o, progress));
+    maps.push_back(runs.back().run.incident);
+  }
+  const Solution s = solve_maps(o.solver, maps, solver_options(o.reference_quirks, runs[0].aspect));
+  std::vector<Calibration> out;
+  for (Inference& r : runs) out.push_back(solve(std::move(r), s));
+  return out;
+}
+
+nlohmann::json Calibration::intrinsics_json() const {
+  nlohmann::json j = camera_json(k);
+  j["solver"] = solver_name(options.solver);
+  j["shared"] = shared;
+  j["inlier_ratio_x"] = solution.inlier_ratio_x;
+  j["inlier_ratio_y"] = solution.inlier_ratio_y;
+  j["processing"] = camera_json(solution.k);
+  // how the image met the network's canvas: the processing intrinsics are the region's
+  j["framing"] = {{"resize", letterbox ? "letterbox" : "squash"},
+                  {"canvas", {canvas_width, canvas_height}},
+                  {"region", {region.x, region.y, region.width, region.height}}};
+  j["ensemble"] = {{"members", options.ensemble}, {"fx_std", fx_std}, {"fy_std", fy_std}};
+  j["steps"] = options.steps;
+  j["seed"] = from_noise_file ? nlohmann::json(nullptr) : nlohmann::json(options.seed);
+  j["reference_quirks"] = options.reference_quirks;
+  const DepthToPoints dp;
+  j["depth_to_points"] = {{"method", "affine: z = near + (far - near) * min-max normalised depth"},
+                          {"depth", pcd_model ? "members aligned (scale, shift) and median-reduced" : "depth.npy"},
+                          {"near", dp.near},
+                          {"far", dp.far}, {"units", "relative"}, {"frame", "processing size, OpenCV camera axes"}};
+  j["image"] = {{"path", source}, {"width", image.width}, {"height", image.height},
+                {"exif_orientation", image.orientation}};
+  if (image.exif_focal_px > 0) j["exif_focal_px"] = image.exif_focal_px;
+  return j;
+}
+
+void Calibration::write(const std::string& dir) const {
+  CalibrationResult r;
+  r.k = k;
+  r.incident = run.incident;
+  r.depth = run.depth;
+  // the pcd convention's point cloud uses the aligned, median-reduced depth (REFERENCE.md step 7)
+  r.points_depth = pcd_model ? run.depth_aligned : run.depth;
+  r.processing_k = solution.k;
+  r.colour = colour;
+  r.intrinsics = intrinsics_json();
+  write_outputs(dir, r);
+}
+
+}  // namespace diffcalib::calib
