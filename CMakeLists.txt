@@ -37,7 +37,13 @@ file(GLOB ENGINE_SOURCES CONFIGURE_DEPENDS
   engine/*.cpp engine/vk/*.cpp engine/graph/*.cpp engine/ops/*.cpp
   engine/io/*.cpp engine/models/*.cpp engine/diffusion/*.cpp calib/*.cpp)
 add_library(diffcalib_engine STATIC ${ENGINE_SOURCES})
-target_include_directories(diffcalib_engine PUBLIC ${CMAKE_CURRENT_SOURCE_DIR})
+add_library(diffcalib::engine ALIAS diffcalib_engine)
+include(GNUInstallDirs)
+target_include_directories(diffcalib_engine PUBLIC $<BUILD_INTERFACE:${CMAKE_CURRENT_SOURCE_DIR}>
+                                                  $<INSTALL_INTERFACE:${CMAKE_INSTALL_INCLUDEDIR}/diffcalib>)
+# where an installed library looks for the shipped model (calib::default_model_folder)
+set_source_files_properties(calib/calibrator.cpp PROPERTIES COMPILE_DEFINITIONS
+  DIFFCALIB_INSTALLED_MODEL="${CMAKE_INSTALL_FULL_DATADIR}/diffcalib/models/diffcalib-default")
 target_link_libraries(diffcalib_engine PUBLIC Vulkan::Vulkan Threads::Threads PRIVATE diffcalib_shaders PkgConfig::OIIO PkgConfig::HDF5 Eigen3::Eigen)
 
 find_package(BLAS)
@@ -47,7 +53,7 @@ if(BLAS_FOUND)
   target_link_libraries(diffcalib PRIVATE ${BLAS_LIBRARIES})
   target_compile_definitions(diffcalib PRIVATE DIFFCALIB_HAVE_BLAS=1)
 endif()
-install(TARGETS diffcalib RUNTIME DESTINATION bin)
+install(TARGETS diffcalib RUNTIME DESTINATION ${CMAKE_INSTALL_BINDIR})
 # info + bench only, without OpenImageIO / HDF5 / BLAS at run time (--as-needed drops
 # the libraries it never calls), to carry to a machine with nothing but a Vulkan driver.
 add_executable(diffcalib-devcheck apps/devcheck.cpp apps/run_app.cpp apps/bench.cpp apps/info.cpp)
@@ -59,9 +65,23 @@ add_library(diffcalib_synth STATIC synth/scene.cpp)
 target_include_directories(diffcalib_synth PUBLIC ${CMAKE_CURRENT_SOURCE_DIR})
 add_executable(diffcalib-synth synth/main.cpp)
 target_link_libraries(diffcalib-synth PRIVATE diffcalib_synth diffcalib_engine)
-install(TARGETS diffcalib-synth RUNTIME DESTINATION bin)
+install(TARGETS diffcalib-synth RUNTIME DESTINATION ${CMAKE_INSTALL_BINDIR})
 # The shipped model, where `diffcalib calibrate` finds it without --model.
-install(DIRECTORY models/diffcalib-default DESTINATION share/diffcalib/models OPTIONAL)
+install(DIRECTORY models/diffcalib-default DESTINATION ${CMAKE_INSTALL_DATADIR}/diffcalib/models OPTIONAL)
+
+# The library for embedding (README "Embedding"): find_package(diffcalib) gives
+# diffcalib::engine, headers under include/diffcalib/ as they sit in the tree.
+set_target_properties(diffcalib_engine PROPERTIES EXPORT_NAME engine)
+set_target_properties(diffcalib_shaders PROPERTIES EXPORT_NAME shaders)
+install(TARGETS diffcalib_engine diffcalib_shaders EXPORT diffcalibTargets
+        ARCHIVE DESTINATION ${CMAKE_INSTALL_LIBDIR})
+install(DIRECTORY engine calib DESTINATION ${CMAKE_INSTALL_INCLUDEDIR}/diffcalib FILES_MATCHING PATTERN "*.h")
+install(EXPORT diffcalibTargets NAMESPACE diffcalib:: DESTINATION ${CMAKE_INSTALL_LIBDIR}/cmake/diffcalib)
+include(CMakePackageConfigHelpers)
+write_basic_package_version_file(${CMAKE_CURRENT_BINARY_DIR}/diffcalibConfigVersion.cmake
+                                 COMPATIBILITY SameMinorVersion)
+install(FILES cmake/diffcalibConfig.cmake ${CMAKE_CURRENT_BINARY_DIR}/diffcalibConfigVersion.cmake
+        DESTINATION ${CMAKE_INSTALL_LIBDIR}/cmake/diffcalib)
 
 if(DIFFCALIB_BUILD_TESTS)
   enable_testing()

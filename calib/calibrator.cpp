@@ -57,8 +57,13 @@ std::string default_model_folder() {
   if (const char* env = std::getenv("DIFFCALIB_MODEL")) return env;
   std::error_code ec;
   const fs::path exe = fs::read_symlink("/proc/self/exe", ec);
-  for (const fs::path& p : {exe.parent_path().parent_path() / "models" / "diffcalib-default",  // build tree
-                            exe.parent_path().parent_path() / "share" / "diffcalib" / "models" / "diffcalib-default"})
+  std::vector<fs::path> candidates = {
+      exe.parent_path().parent_path() / "models" / "diffcalib-default",  // the build tree
+      exe.parent_path().parent_path() / "share" / "diffcalib" / "models" / "diffcalib-default"};  // beside bin/
+#ifdef DIFFCALIB_INSTALLED_MODEL
+  candidates.emplace_back(DIFFCALIB_INSTALLED_MODEL);  // the install prefix the library was built for
+#endif
+  for (const fs::path& p : candidates)
     if (fs::exists(p / "unet" / "config.json")) return p.string();
   fail("no --model given and no default model found (set DIFFCALIB_MODEL or pass --model DIR)");
 }

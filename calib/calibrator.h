@@ -124,7 +124,8 @@ SolverOptions solver_options(bool reference_quirks, double aspect);
 Solution solve_maps(SolverKind kind, const std::vector<HostTensor>& maps, const SolverOptions& o);
 
 // The shipped model: DIFFCALIB_MODEL, else models/diffcalib-default beside the build
-// tree or under the install prefix of the running executable; throws when none exists.
+// tree or under the install prefix of the running executable, else where the
+// library's install prefix puts it (share/diffcalib/models); throws when none exists.
 std::string default_model_folder();
 
 }  // namespace diffcalib::calib

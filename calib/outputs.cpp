@@ -3,6 +3,7 @@
 #include <unistd.h>
 
 #include <algorithm>
+#include <atomic>
 #include <cmath>
 #include <filesystem>
 #include <fstream>
@@ -49,7 +50,10 @@ void colour(float t, float* rgb) {
 
 void write_outputs(const std::string& dir, const CalibrationResult& r) {
   fs::create_directories(dir);
-  const fs::path stage = fs::path(dir) / (".diffcalib-partial-" + std::to_string(::getpid()));
+  // staged under a name of this process and call: threads may write into one folder
+  static std::atomic<uint64_t> calls{0};
+  const fs::path stage =
+      fs::path(dir) / (".diffcalib-partial-" + std::to_string(::getpid()) + "-" + std::to_string(calls++));
   fs::remove_all(stage);
   fs::create_directories(stage);
   try {

@@ -6,6 +6,7 @@
 
 #include <filesystem>
 #include <fstream>
+#include <thread>
 #include <vector>
 
 #include "calib/calibrator.h"
@@ -168,4 +169,52 @@ TEST_F(CalibratorTest, WritesTheCommandLinesFiles) {
   EXPECT_EQ(j, c.intrinsics_json());
   EXPECT_EQ(io::read_npy((out / "incident.npy").string()).data, c.run.incident.data);
   fs::remove_all(out);
+}
+
+TEST_F(CalibratorTest, ThreadsWithTheirOwnCalibratorsOnOneRuntimeAgree) {
+  calib::CalibrateOptions o = golden_options();
+  calib::Calibrator alone(runtime(), golden_model());
+  const calib::Calibration want = alone.calibrate_file(kGolden + "pipeline_image.ppm", o);
+  std::vector<calib::Calibration> got(3);
+  std::vector<std::string> errors(3);
+  std::vector<std::thread> threads;
+  for (size_t t = 0; t < got.size(); ++t)
+    threads.emplace_back([&, t] {
+      try {
+        calib::Calibrator cal(runtime(), golden_model());
+        got[t] = cal.calibrate_file(kGolden + "pipeline_image.ppm", o);
+      } catch (const std::exception& e) {
+        errors[t] = e.what();
+      }
+    });
+  for (auto& th : threads) th.join();
+  for (size_t t = 0; t < got.size(); ++t) {
+    EXPECT_EQ(errors[t], "") << "thread " << t;
+    EXPECT_EQ(got[t].run.incident.data, want.run.incident.data) << "thread " << t;
+    EXPECT_EQ(got[t].k.fx, want.k.fx) << "thread " << t;
+  }
+}
+
+TEST_F(CalibratorTest, ThreadsWritingIntoOneFolderStageApart) {
+  calib::Calibrator cal(runtime(), golden_model());
+  const calib::Calibration c = cal.calibrate_file(kGolden + "pipeline_image.ppm", golden_options());
+  const fs::path dir = fs::temp_directory_path() / "diffcalib-test-calibrator-threads";
+  fs::remove_all(dir);
+  std::vector<std::string> errors(4);
+  std::vector<std::thread> threads;
+  for (size_t t = 0; t < errors.size(); ++t)
+    threads.emplace_back([&, t] {
+      try {
+        for (int i = 0; i < 5; ++i) c.write(dir.string());
+      } catch (const std::exception& e) {
+        errors[t] = e.what();
+      }
+    });
+  for (auto& th : threads) th.join();
+  for (size_t t = 0; t < errors.size(); ++t) EXPECT_EQ(errors[t], "") << "thread " << t;
+  std::ifstream in(dir / "intrinsics.json");
+  EXPECT_EQ(nlohmann::json::parse(in), c.intrinsics_json());
+  for (const auto& e : fs::directory_iterator(dir))
+    EXPECT_EQ(e.path().filename().string().rfind(".diffcalib-partial", 0), std::string::npos) << "left behind: " << e.path();
+  fs::remove_all(dir);
 }

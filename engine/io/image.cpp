@@ -5,6 +5,7 @@
 #include <OpenImageIO/imageio.h>
 #include <unistd.h>
 
+#include <atomic>
 #include <filesystem>
 
 #include "engine/error.h"
@@ -106,7 +107,12 @@ void write_image(const std::string& path, const HostTensor& hwc) {
   const bool exr = path.size() > 4 && path.substr(path.size() - 4) == ".exr";
   // write under a temporary name with the same extension, then rename
   std::filesystem::path p(path);
-  std::string tmp = (p.parent_path() / ("." + p.stem().string() + ".tmp" + std::to_string(::getpid()) + p.extension().string())).string();
+  // (the process and a per-process count: threads may write into one folder)
+  static std::atomic<uint64_t> writes{0};
+  std::string name = ".";
+  name += p.stem().string();
+  name += ".tmp" + std::to_string(::getpid()) + "-" + std::to_string(writes++) + p.extension().string();
+  const std::string tmp = (p.parent_path() / name).string();
   auto out = OIIO::ImageOutput::create(path);
   check(out != nullptr, path, ": no writer for this format");
   OIIO::ImageSpec spec(W, H, C, exr ? OIIO::TypeDesc::FLOAT : OIIO::TypeDesc::UINT8);

@@ -1,0 +1,15 @@
+# find_package(diffcalib): the engine library as diffcalib::engine (README "Embedding").
+# It is static, so its private dependencies are found here too, the same way the
+# project's own build finds them (Debian 12 packages).
+include(CMakeFindDependencyMacro)
+find_dependency(Vulkan)
+find_dependency(Threads)
+find_dependency(Eigen3 NO_MODULE)
+find_dependency(PkgConfig)
+if(NOT TARGET PkgConfig::OIIO)
+  pkg_check_modules(OIIO REQUIRED IMPORTED_TARGET OpenImageIO)
+endif()
+if(NOT TARGET PkgConfig::HDF5)
+  pkg_check_modules(HDF5 REQUIRED IMPORTED_TARGET hdf5)
+endif()
+include(${CMAKE_CURRENT_LIST_DIR}/diffcalibTargets.cmake)
