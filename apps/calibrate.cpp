@@ -90,19 +90,36 @@ class StopOnSignal {
   void (*term_)(int);
 };
 
-// What the run is doing, on one rewritten line when stderr is a terminal.
-diffusion::ProgressFn progress_line(bool quiet) {
-  const bool tty = !quiet && ::isatty(2);
-  return [tty](const diffusion::Progress& p) {
-    if (tty) {
-      std::fprintf(stderr, "\r  %s %lld/%lld   ", diffusion::stage_name(p.stage), static_cast<long long>(p.done),
-                   static_cast<long long>(p.total));
-      if (p.stage == diffusion::Progress::Stage::decode && p.done == p.total) std::fprintf(stderr, "\r%30s\r", "");
-      std::fflush(stderr);
-    }
-    return g_stop == 0;
-  };
-}
+// What the run is doing, on one rewritten line when stderr is a terminal; the line
+// is wiped when the image's decode ends, or when the command ends early (an error
+// message then starts on a clean line).
+class ProgressLine {
+ public:
+  explicit ProgressLine(bool quiet) : tty_(!quiet && ::isatty(2)) {}
+  ~ProgressLine() { wipe(); }
+  ProgressLine(const ProgressLine&) = delete;
+  ProgressLine& operator=(const ProgressLine&) = delete;
+
+  diffusion::ProgressFn callback() {
+    return [this](const diffusion::Progress& p) {
+      if (tty_) {
+        std::fprintf(stderr, "\r  %s %lld/%lld   ", diffusion::stage_name(p.stage), static_cast<long long>(p.done),
+                     static_cast<long long>(p.total));
+        open_ = true;
+        if (p.stage == diffusion::Progress::Stage::decode && p.done == p.total) wipe();
+        std::fflush(stderr);
+      }
+      return g_stop == 0;
+    };
+  }
+
+ private:
+  void wipe() {
+    if (open_) std::fprintf(stderr, "\r%40s\r", ""), std::fflush(stderr);
+    open_ = false;
+  }
+  bool tty_, open_ = false;
+};
 
 io::LoadedImage load_quietly(const std::string& path, double max_pixels) {
   QuietStderr quiet;
@@ -146,7 +163,8 @@ void run_calibrate(const CalibrateOptions& o) {
   cal.processing_size(co);  // checks it before anything runs
   if (!o.noise.empty()) co.noise = io::read_npy(o.noise);
   StopOnSignal stop_on_signal;
-  const diffusion::ProgressFn progress = progress_line(o.quiet);
+  ProgressLine progress_line(o.quiet);
+  const diffusion::ProgressFn progress = progress_line.callback();
   auto out_dir = [&](const std::string& img) {
     return o.images.size() == 1 ? o.out : (fs::path(o.out) / fs::path(img).stem()).string();
   };
