@@ -30,6 +30,9 @@ pkg_check_modules(OIIO REQUIRED IMPORTED_TARGET OpenImageIO)
 pkg_check_modules(HDF5 REQUIRED IMPORTED_TARGET hdf5)
 find_package(Eigen3 REQUIRED NO_MODULE)
 
+# position-independent, so that the C API's shared library (below) can take the
+# engine and its shaders in
+set(CMAKE_POSITION_INDEPENDENT_CODE ON)
 include(cmake/shaders.cmake)
 diffcalib_embed_shaders(diffcalib_shaders ${CMAKE_CURRENT_SOURCE_DIR}/shaders)
 
@@ -71,10 +74,20 @@ install(DIRECTORY models/diffcalib-default DESTINATION ${CMAKE_INSTALL_DATADIR}/
 
 # The library for embedding (README "Embedding"): find_package(diffcalib) gives
 # diffcalib::engine, headers under include/diffcalib/ as they sit in the tree.
+# The C API (calib/c_api.h) as libdiffcalib.so for C and FFI users: only the
+# diffcalib_* functions are exported.
+add_library(diffcalib_c SHARED calib/c_api.cpp)
+target_link_libraries(diffcalib_c PRIVATE diffcalib_engine)
+target_link_options(diffcalib_c PRIVATE -Wl,--version-script=${CMAKE_CURRENT_SOURCE_DIR}/cmake/c_api.map)
+set_target_properties(diffcalib_c PROPERTIES OUTPUT_NAME diffcalib VERSION ${PROJECT_VERSION}
+                      SOVERSION ${PROJECT_VERSION_MAJOR}.${PROJECT_VERSION_MINOR} EXPORT_NAME c
+                      LINK_DEPENDS ${CMAKE_CURRENT_SOURCE_DIR}/cmake/c_api.map)
+target_include_directories(diffcalib_c INTERFACE $<BUILD_INTERFACE:${CMAKE_CURRENT_SOURCE_DIR}>
+                                                 $<INSTALL_INTERFACE:${CMAKE_INSTALL_INCLUDEDIR}/diffcalib>)
 set_target_properties(diffcalib_engine PROPERTIES EXPORT_NAME engine)
 set_target_properties(diffcalib_shaders PROPERTIES EXPORT_NAME shaders)
-install(TARGETS diffcalib_engine diffcalib_shaders EXPORT diffcalibTargets
-        ARCHIVE DESTINATION ${CMAKE_INSTALL_LIBDIR})
+install(TARGETS diffcalib_engine diffcalib_shaders diffcalib_c EXPORT diffcalibTargets
+        ARCHIVE DESTINATION ${CMAKE_INSTALL_LIBDIR} LIBRARY DESTINATION ${CMAKE_INSTALL_LIBDIR})
 install(DIRECTORY engine calib DESTINATION ${CMAKE_INSTALL_INCLUDEDIR}/diffcalib FILES_MATCHING PATTERN "*.h")
 install(EXPORT diffcalibTargets NAMESPACE diffcalib:: DESTINATION ${CMAKE_INSTALL_LIBDIR}/cmake/diffcalib)
 include(CMakePackageConfigHelpers)

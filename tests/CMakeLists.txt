@@ -25,6 +25,11 @@ add_test(NAME cli_signal COMMAND ${CMAKE_CURRENT_SOURCE_DIR}/cli_signal.sh $<TAR
 set_tests_properties(cli_signal PROPERTIES ENVIRONMENT "DIFFCALIB_CACHE_DIR=${CMAKE_BINARY_DIR}/pipeline-cache")
 add_test(NAME install_package COMMAND ${CMAKE_CURRENT_SOURCE_DIR}/install_package.sh ${CMAKE_BINARY_DIR} ${CMAKE_SOURCE_DIR})
 set_tests_properties(install_package PROPERTIES ENVIRONMENT "DIFFCALIB_CACHE_DIR=${CMAKE_BINARY_DIR}/pipeline-cache")
+add_executable(c_api_smoke c_api_smoke.c)
+set_target_properties(c_api_smoke PROPERTIES C_STANDARD 11 C_STANDARD_REQUIRED ON)
+target_link_libraries(c_api_smoke PRIVATE diffcalib_c)  # through libdiffcalib.so, as C and FFI users load it
+add_test(NAME c_api_smoke COMMAND c_api_smoke ${CMAKE_SOURCE_DIR}/tests/golden ${CMAKE_SOURCE_DIR}/tests/golden/pipeline_image.ppm)
+set_tests_properties(c_api_smoke PROPERTIES ENVIRONMENT "DIFFCALIB_CACHE_DIR=${CMAKE_BINARY_DIR}/pipeline-cache")
 diffcalib_test(test_pipeline)
 diffcalib_test(test_solver)
 diffcalib_test(test_calibrator)

@@ -9,6 +9,7 @@
 #include <thread>
 #include <vector>
 
+#include "calib/c_api.h"
 #include "calib/calibrator.h"
 #include "engine/io/image.h"
 #include "engine/io/npy.h"
@@ -217,4 +218,48 @@ TEST_F(CalibratorTest, ThreadsWritingIntoOneFolderStageApart) {
   for (const auto& e : fs::directory_iterator(dir))
     EXPECT_EQ(e.path().filename().string().rfind(".diffcalib-partial", 0), std::string::npos) << "left behind: " << e.path();
   fs::remove_all(dir);
+}
+
+TEST_F(CalibratorTest, CApiGivesTheCalibratorsResults) {
+  calib::CalibrateOptions o;
+  o.processing_width = 64, o.processing_height = 48;
+  o.ensemble = 2;
+  o.steps = 3;
+  o.solver = calib::SolverKind::one_dof;
+  calib::Calibrator cal(runtime(), golden_model());
+  const calib::Calibration want = cal.calibrate_file(kGolden + "pipeline_image.ppm", o);
+
+  diffcalib_open_options oo{};
+  oo.model = kGolden.c_str();
+  char err[256];
+  diffcalib_calibrator* h = diffcalib_open(&oo, err, sizeof err);
+  ASSERT_NE(h, nullptr) << err;
+  diffcalib_run_options ro;
+  diffcalib_run_options_default(&ro);
+  ro.processing_width = 64, ro.processing_height = 48, ro.ensemble = 2, ro.steps = 3, ro.one_dof = 1;
+  diffcalib_result r{};
+  ASSERT_EQ(diffcalib_calibrate_file(h, (kGolden + "pipeline_image.ppm").c_str(), &ro, nullptr, nullptr, &r, err, sizeof err),
+            DIFFCALIB_OK)
+      << err;
+  EXPECT_EQ(r.fx, want.k.fx);
+  EXPECT_EQ(r.fy, want.k.fy);
+  EXPECT_EQ(r.cx, want.k.cx);
+  EXPECT_EQ(r.cy, want.k.cy);
+  EXPECT_EQ(r.fx_std, want.fx_std);
+  std::vector<float> incident(static_cast<size_t>(r.map_width * r.map_height * 3)), depth(static_cast<size_t>(r.map_width * r.map_height));
+  ASSERT_EQ(diffcalib_last_maps(h, incident.data(), incident.size(), depth.data(), depth.size(), err, sizeof err), DIFFCALIB_OK);
+  EXPECT_EQ(incident, want.run.incident.data);
+  EXPECT_EQ(depth, want.run.depth.data);
+
+  // the same pixels handed over interleaved
+  const io::LoadedImage img = io::load_image(kGolden + "pipeline_image.ppm", 100000000);
+  std::vector<float> rgb(static_cast<size_t>(img.width * img.height * 3));
+  for (int64_t p = 0; p < img.width * img.height; ++p)
+    for (int64_t c = 0; c < 3; ++c) rgb[static_cast<size_t>(p * 3 + c)] = img.rgb.data[static_cast<size_t>(c * img.width * img.height + p)];
+  diffcalib_result q{};
+  ASSERT_EQ(diffcalib_calibrate_rgb(h, rgb.data(), img.width, img.height, &ro, nullptr, nullptr, &q, err, sizeof err), DIFFCALIB_OK)
+      << err;
+  EXPECT_EQ(q.fx, want.k.fx);
+  EXPECT_EQ(q.cy, want.k.cy);
+  diffcalib_close(h);
 }
