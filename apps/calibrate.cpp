@@ -36,11 +36,6 @@ struct CalibrateOptions {
   bool json = false, quiet = false, reference_quirks = false, shared = false;
 };
 
-nlohmann::json intrinsics_json(const calib::Intrinsics& k) {
-  return {{"fx", k.fx}, {"fy", k.fy}, {"cx", k.cx}, {"cy", k.cy}, {"width", k.width}, {"height", k.height},
-          {"fov_x_deg", k.fov_x_deg()}, {"fov_y_deg", k.fov_y_deg()}};
-}
-
 // Image codecs (libpng, libjpeg) print their own complaints on stderr; the command
 // line reports one line per failure, so their output is held back while decoding.
 class QuietStderr {
@@ -192,20 +187,13 @@ void run_calibrate(const CalibrateOptions& o) {
   }
   // --shared: one camera for all images, solved from all their maps at once
   std::vector<calib::Inference> runs;
-  std::vector<HostTensor> maps;
   for (const auto& path : o.images) {
     runs.push_back(infer(path));
     const calib::ImageInfo &a = runs.back().image, &first = runs[0].image;
     check(a.width == first.width && a.height == first.height, "--shared: ", path, " is ", a.width, "x", a.height, " but ",
-          runs[0].source, " is ", first.width, "x", first.height, " (one camera means one image size)");
-    maps.push_back(runs.back().run.incident);
+          runs[0].source, " is ", first.width, "x", first.height, " (one camera means one image size)");  // before the next runs
   }
-  const calib::Solution s =
-      calib::solve_maps(co.solver, maps, calib::solver_options(co.reference_quirks, runs[0].aspect));
-  for (calib::Inference& r : runs) {
-    const std::string dir = out_dir(r.source);
-    report(o, cal.solve(std::move(r), s), dir);
-  }
+  for (const calib::Calibration& c : cal.solve_shared(std::move(runs))) report(o, c, out_dir(c.source));
 }
 
 struct SolveOptions {
@@ -229,11 +217,11 @@ void run_solve(const SolveOptions& o) {
   calib::SolverOptions so = calib::solver_options(o.reference_quirks, aspect);
   calib::Solution s = o.solver == "1dof" ? calib::solve_1dof(map, so) : calib::solve_4dof(map, so);
   calib::Intrinsics k = s.k.rescaled(iw, ih);
-  nlohmann::json j = intrinsics_json(k);
+  nlohmann::json j = calib::camera_json(k);
   j["solver"] = o.solver;
   j["inlier_ratio_x"] = s.inlier_ratio_x;
   j["inlier_ratio_y"] = s.inlier_ratio_y;
-  j["processing"] = intrinsics_json(s.k);
+  j["processing"] = calib::camera_json(s.k);
   if (o.json) std::cout << j.dump(2) << std::endl;
   else std::printf("fx %.3f fy %.3f cx %.3f cy %.3f (%lldx%lld)\n", k.fx, k.fy, k.cx, k.cy,
                    static_cast<long long>(k.width), static_cast<long long>(k.height));

@@ -13,14 +13,10 @@ namespace diffcalib::calib {
 
 namespace fs = std::filesystem;
 
-namespace {
-
 nlohmann::json camera_json(const Intrinsics& k) {
   return {{"fx", k.fx}, {"fy", k.fy}, {"cx", k.cx}, {"cy", k.cy}, {"width", k.width}, {"height", k.height},
           {"fov_x_deg", k.fov_x_deg()}, {"fov_y_deg", k.fov_y_deg()}};
 }
-
-}  // namespace
 
 ImageInfo ImageInfo::of(const io::LoadedImage& img) {
   ImageInfo i;
@@ -126,13 +122,36 @@ Inference Calibrator::infer(const io::LoadedImage& image, const CalibrateOptions
   return r;
 }
 
-Calibration Calibrator::solve(Inference inference, const std::optional<Solution>& shared) const {
+Calibration Calibrator::solve(Inference inference) const {
+  const Solution s = solve_maps(inference.options.solver, {inference.run.incident},
+                                solver_options(inference.options.reference_quirks, inference.aspect));
+  return finish(std::move(inference), s, false);
+}
+
+std::vector<Calibration> Calibrator::solve_shared(std::vector<Inference> inferences) const {
+  check(!inferences.empty(), "solve_shared: no images");
+  const Inference& first = inferences[0];
+  std::vector<HostTensor> maps;
+  for (size_t i = 0; i < inferences.size(); ++i) {
+    const Inference& r = inferences[i];
+    auto name = [i](const Inference& x) { return x.source.empty() ? "image " + std::to_string(i) : x.source; };
+    check(r.image.width == first.image.width && r.image.height == first.image.height, "--shared: ", name(r), " is ",
+          r.image.width, "x", r.image.height, " but ", first.source.empty() ? "image 0" : first.source, " is ",
+          first.image.width, "x", first.image.height, " (one camera means one image size)");
+    maps.push_back(r.run.incident);
+  }
+  const Solution s = solve_maps(first.options.solver, maps, solver_options(first.options.reference_quirks, first.aspect));
+  std::vector<Calibration> out;
+  for (Inference& r : inferences) out.push_back(finish(std::move(r), s, true));
+  return out;
+}
+
+Calibration Calibrator::finish(Inference inference, const Solution& s, bool shared) const {
   Calibration c;
   static_cast<Inference&>(c) = std::move(inference);
-  c.solution = shared ? *shared
-                      : solve_maps(c.options.solver, {c.run.incident}, solver_options(c.options.reference_quirks, c.aspect));
+  c.solution = s;
   c.k = c.solution.k.rescaled(c.image.width, c.image.height);
-  c.shared = shared.has_value();
+  c.shared = shared;
   const std::vector<HostTensor>& members = c.run.member_incident;
   if (c.options.member_spread && !members.empty()) {
     double sx = 0, sxx = 0, sy = 0, syy = 0;
@@ -163,19 +182,12 @@ Calibration Calibrator::calibrate_file(const std::string& path, const CalibrateO
 std::vector<Calibration> Calibrator::calibrate_shared(const std::vector<io::LoadedImage>& images,
                                                       const CalibrateOptions& o, const diffusion::ProgressFn& progress) {
   check(!images.empty(), "calibrate_shared: no images");
-  for (const io::LoadedImage& img : images)
+  for (const io::LoadedImage& img : images)  // before any work
     check(img.width == images[0].width && img.height == images[0].height, "--shared: an image is ", img.width, "x",
           img.height, " but the first is ", images[0].width, "x", images[0].height, " (one camera means one image size)");
   std::vector<Inference> runs;
-  std::vector<HostTensor> maps;
-  for (const io::LoadedImage& img : images) {
-    runs.push_back(infer(img, o, progress));
-    maps.push_back(runs.back().run.incident);
-  }
-  const Solution s = solve_maps(o.solver, maps, solver_options(o.reference_quirks, runs[0].aspect));
-  std::vector<Calibration> out;
-  for (Inference& r : runs) out.push_back(solve(std::move(r), s));
-  return out;
+  for (const io::LoadedImage& img : images) runs.push_back(infer(img, o, progress));
+  return solve_shared(std::move(runs));
 }
 
 nlohmann::json Calibration::intrinsics_json() const {

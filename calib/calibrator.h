@@ -102,9 +102,11 @@ class Calibrator {
   // The network alone; solve() or the solvers (calib/solver.h) take it from there.
   Inference infer(const io::LoadedImage& image, const CalibrateOptions& o = {},
                   const diffusion::ProgressFn& progress = {});
-  // Intrinsics from the inference's own map, or the given solution of several
-  // images of one camera (marked shared).
-  Calibration solve(Inference inference, const std::optional<Solution>& shared = std::nullopt) const;
+  // Intrinsics from the inference's own map.
+  Calibration solve(Inference inference) const;
+  // Intrinsics of several inferences of one camera (one image size) from all their
+  // maps at once, each marked shared.
+  std::vector<Calibration> solve_shared(std::vector<Inference> inferences) const;
 
   diffusion::Pipeline& pipeline() { return *pipe_; }
   const std::string& model() const { return model_; }
@@ -113,12 +115,16 @@ class Calibrator {
   std::pair<int64_t, int64_t> processing_size(const CalibrateOptions& o) const;
 
  private:
+  Calibration finish(Inference inference, const Solution& s, bool shared) const;
+
   std::unique_ptr<Runtime> own_rt_;
   Runtime* rt_ = nullptr;
   std::string model_;
   std::unique_ptr<diffusion::Pipeline> pipe_;
 };
 
+// fx fy cx cy width height fov_x_deg fov_y_deg, as intrinsics.json writes a camera.
+nlohmann::json camera_json(const Intrinsics& k);
 // The solver settings calibrate uses for a map of this resize aspect.
 SolverOptions solver_options(bool reference_quirks, double aspect);
 Solution solve_maps(SolverKind kind, const std::vector<HostTensor>& maps, const SolverOptions& o);
