@@ -155,7 +155,7 @@ void run_calibrate(const CalibrateOptions& o) {
   co.reference_quirks = o.reference_quirks;
   std::tie(co.processing_width, co.processing_height) =
       parse_size(o.processing_res, cal.pipeline().manifest().processing_res, "--processing-res");
-  cal.processing_size(co);  // checks it before anything runs
+  cal.check_options(co);  // before anything runs
   if (!o.noise.empty()) co.noise = io::read_npy(o.noise);
   StopOnSignal stop_on_signal;
   ProgressLine progress_line(o.quiet);

@@ -638,7 +638,7 @@ void run_eval(const EvalOptions& o) {
     co.seed = o.seed;
     std::tie(co.processing_width, co.processing_height) =
         parse_size(o.processing_res, cal->pipeline().manifest().processing_res, "--processing-res");
-    cal->processing_size(co);  // checks it before anything runs
+    cal->check_options(co);  // before anything runs
   }
 
   std::vector<DatasetResult> results;

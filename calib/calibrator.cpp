@@ -89,9 +89,15 @@ std::pair<int64_t, int64_t> Calibrator::processing_size(const CalibrateOptions& 
   return {W, H};
 }
 
+void Calibrator::check_options(const CalibrateOptions& o) const {
+  check(o.steps >= 1 && o.ensemble >= 1, "--steps and --ensemble must be at least 1");
+  pipe_->scheduler().timesteps(o.steps);
+  processing_size(o);
+}
+
 Inference Calibrator::infer(const io::LoadedImage& image, const CalibrateOptions& o,
                             const diffusion::ProgressFn& progress) {
-  check(o.steps >= 1 && o.ensemble >= 1, "--steps and --ensemble must be at least 1");
+  check_options(o);
   check(image.rgb.shape.size() == 3 && image.rgb.shape[0] == 3 && image.rgb.shape[1] == image.height &&
             image.rgb.shape[2] == image.width,
         "calibrate: the image must be [3, height, width] with its width and height set, not ", image.rgb.shape);

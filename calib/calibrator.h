@@ -113,6 +113,8 @@ class Calibrator {
   // The processing size o asks for on this model, {W, H}; checks it is a multiple
   // of the VAE's factor.
   std::pair<int64_t, int64_t> processing_size(const CalibrateOptions& o) const;
+  // Refuses what this model cannot run (members, steps, processing size) before any work.
+  void check_options(const CalibrateOptions& o) const;
 
  private:
   Calibration finish(Inference inference, const Solution& s, bool shared) const;

@@ -239,6 +239,9 @@ TEST_F(CalibrateCli, BadInputEndsCleanly) {
   expect_refused("calibrate " + kGolden + "pipeline_image.ppm" + model + " --noise " + kGolden + "pipeline_pcd_noise.npy",
                  "--noise must be float32 [2, 4, 6, 8]");
   expect_refused("calibrate " + kGolden + "pipeline_image.ppm" + model + " --solver 3dof", "--solver must be 4dof or 1dof");
+  // checked before the run starts: one line even without --quiet
+  expect_refused("calibrate " + kGolden + "pipeline_image.ppm --model " + kGolden + " --processing-res 64x48 --steps 1000",
+                 "use fewer steps");
   expect_refused("calibrate " + kGolden + "pipeline_image.ppm --model " + (dir_ / "nomodel").string(), "model folder not found");
   expect_refused("solve " + write("bad.npy", "garbage"), "not a .npy file");
 }

@@ -93,7 +93,10 @@ std::vector<int> DdimScheduler::timesteps(int steps) const {
     const double ratio = static_cast<double>(n) / steps;
     for (int i = 0; i < steps; ++i) t[static_cast<size_t>(i)] = static_cast<int>(std::nearbyint(n - i * ratio)) - 1;
   }
-  for (int v : t) check(v >= 0 && v < n, "scheduler: timestep ", v, " outside [0, ", n, ")");
+  // (leading spacing with steps_offset 1 reaches n at steps = n; diffusers then indexes past its table)
+  for (int v : t)
+    check(v >= 0 && v < n, "--steps ", steps, ": this scheduler's ", spacing_, " spacing gives timestep ", v,
+          ", outside [0, ", n, "); use fewer steps");
   return t;
 }
 

@@ -95,6 +95,7 @@ class Pipeline {
   Framed frame(const HostTensor& rgb, int64_t W, int64_t H) const;
   const Manifest& manifest() const { return manifest_; }
   const models::VaeConfig& vae_config() const { return vae_cfg_; }
+  const DdimScheduler& scheduler() const { return scheduler_; }
   // Floating-point operations of one U-Net call at this batch and latent size (builds it if needed).
   double unet_flops(int64_t batch, int64_t h, int64_t w) { return unet(batch, h, w).flops(); }
   // GPU timestamps around every dispatch of the stages built from now on; timings
