@@ -47,6 +47,7 @@ target_include_directories(diffcalib_engine PUBLIC $<BUILD_INTERFACE:${CMAKE_CUR
 # where an installed library looks for the shipped model (calib::default_model_folder)
 set_source_files_properties(calib/calibrator.cpp PROPERTIES COMPILE_DEFINITIONS
   DIFFCALIB_INSTALLED_MODEL="${CMAKE_INSTALL_FULL_DATADIR}/diffcalib/models/diffcalib-default")
+set_source_files_properties(calib/c_api.cpp PROPERTIES COMPILE_DEFINITIONS DIFFCALIB_VERSION="${PROJECT_VERSION}")
 target_link_libraries(diffcalib_engine PUBLIC Vulkan::Vulkan Threads::Threads PRIVATE diffcalib_shaders PkgConfig::OIIO PkgConfig::HDF5 Eigen3::Eigen)
 
 find_package(BLAS)

@@ -81,6 +81,8 @@ void finish(diffcalib_calibrator* h, calib::Calibration c, const diffcalib_run_o
 
 extern "C" {
 
+const char* diffcalib_version(void) { return DIFFCALIB_VERSION; }
+
 void diffcalib_run_options_default(diffcalib_run_options* o) {
   if (!o) return;
   const calib::CalibrateOptions d;

@@ -57,6 +57,9 @@ typedef struct {
  * returns DIFFCALIB_CANCELLED, and the handle stays usable. */
 typedef int (*diffcalib_progress_fn)(int stage, int64_t done, int64_t total, void* user);
 
+/* The library's version, "MAJOR.MINOR.PATCH" (the shared library's soname carries MAJOR.MINOR). */
+const char* diffcalib_version(void);
+
 void diffcalib_run_options_default(diffcalib_run_options* o);
 
 /* NULL on failure (err says why). */

@@ -28,7 +28,8 @@ set_tests_properties(install_package PROPERTIES ENVIRONMENT "DIFFCALIB_CACHE_DIR
 add_executable(c_api_smoke c_api_smoke.c)
 set_target_properties(c_api_smoke PROPERTIES C_STANDARD 11 C_STANDARD_REQUIRED ON)
 target_link_libraries(c_api_smoke PRIVATE diffcalib_c)  # through libdiffcalib.so, as C and FFI users load it
-add_test(NAME c_api_smoke COMMAND c_api_smoke ${CMAKE_SOURCE_DIR}/tests/golden ${CMAKE_SOURCE_DIR}/tests/golden/pipeline_image.ppm)
+add_test(NAME c_api_smoke COMMAND c_api_smoke ${CMAKE_SOURCE_DIR}/tests/golden ${CMAKE_SOURCE_DIR}/tests/golden/pipeline_image.ppm
+         ${PROJECT_VERSION})
 set_tests_properties(c_api_smoke PROPERTIES ENVIRONMENT "DIFFCALIB_CACHE_DIR=${CMAKE_BINARY_DIR}/pipeline-cache")
 diffcalib_test(test_pipeline)
 diffcalib_test(test_solver)

@@ -1,6 +1,6 @@
 /* The C API from a C program (compiled as C11): open, calibrate a file and pixels,
  * progress, cancel, errors, the maps. Exit status 0 when every check holds.
- *   c_api_smoke MODEL_DIR IMAGE */
+ *   c_api_smoke MODEL_DIR IMAGE VERSION */
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
@@ -31,7 +31,8 @@ static int stop_in_denoise(int stage, int64_t done, int64_t total, void* user) {
 }
 
 int main(int argc, char** argv) {
-  if (argc != 3) return 2;
+  if (argc != 4) return 2;
+  CHECK(strcmp(diffcalib_version(), argv[3]) == 0, "version '%s', the project's is '%s'", diffcalib_version(), argv[3]);
   char err[512];
   diffcalib_open_options bad = {0};
   bad.model = "/no/such/model";
