@@ -41,6 +41,9 @@ file(GLOB ENGINE_SOURCES CONFIGURE_DEPENDS
   engine/io/*.cpp engine/models/*.cpp engine/diffusion/*.cpp calib/*.cpp)
 add_library(diffcalib_engine STATIC ${ENGINE_SOURCES})
 add_library(diffcalib::engine ALIAS diffcalib_engine)
+if(DIFFCALIB_SANITIZE)  # an instrumented static library needs the sanitizer runtimes wherever it is linked
+  target_link_options(diffcalib_engine INTERFACE -fsanitize=address,undefined)
+endif()
 include(GNUInstallDirs)
 target_include_directories(diffcalib_engine PUBLIC $<BUILD_INTERFACE:${CMAKE_CURRENT_SOURCE_DIR}>
                                                   $<INSTALL_INTERFACE:${CMAKE_INSTALL_INCLUDEDIR}/diffcalib>)
