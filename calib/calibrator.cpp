@@ -222,13 +222,14 @@ nlohmann::json Calibration::intrinsics_json() const {
   return j;
 }
 
+PointCloud Calibration::points() const { return make_point_cloud(points_depth(), colour, solution.k); }
+
 void Calibration::write(const std::string& dir) const {
   CalibrationResult r;
   r.k = k;
   r.incident = run.incident;
   r.depth = run.depth;
-  // the pcd convention's point cloud uses the aligned, median-reduced depth (REFERENCE.md step 7)
-  r.points_depth = pcd_model ? run.depth_aligned : run.depth;
+  r.points_depth = points_depth();
   r.processing_k = solution.k;
   r.colour = colour;
   r.intrinsics = intrinsics_json();

@@ -16,6 +16,7 @@
 #include <vector>
 
 #include "calib/intrinsics.h"
+#include "calib/pointcloud.h"
 #include "calib/solver.h"
 #include "engine/diffusion/pipeline.h"
 #include "engine/io/image.h"
@@ -76,6 +77,11 @@ struct Calibration : Inference {
 
   // intrinsics.json (README "Using it").
   nlohmann::json intrinsics_json() const;
+  // The coloured point cloud of points.ply and scene.glb (calib/pointcloud.h).
+  PointCloud points() const;
+  // The depth that cloud is made from: the pcd convention's aligned, median-reduced
+  // members (REFERENCE.md step 7), else depth.npy's.
+  const HostTensor& points_depth() const { return pcd_model ? run.depth_aligned : run.depth; }
   // Every output file into dir (staged, intrinsics.json last; calib/outputs.h).
   void write(const std::string& dir) const;
 };

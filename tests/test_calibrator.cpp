@@ -5,7 +5,9 @@
 #include <nlohmann/json.hpp>
 
 #include <filesystem>
+#include <cstring>
 #include <fstream>
+#include <iterator>
 #include <thread>
 #include <vector>
 
@@ -169,6 +171,19 @@ TEST_F(CalibratorTest, WritesTheCommandLinesFiles) {
   const nlohmann::json j = nlohmann::json::parse(in);
   EXPECT_EQ(j, c.intrinsics_json());
   EXPECT_EQ(io::read_npy((out / "incident.npy").string()).data, c.run.incident.data);
+  // points() is the cloud of points.ply: a binary PLY whose vertex records follow "end_header\n"
+  const calib::PointCloud pc = c.points();
+  ASSERT_EQ(pc.size(), static_cast<size_t>(c.region.width * c.region.height));
+  std::ifstream ply(out / "points.ply", std::ios::binary);
+  const std::string bytes((std::istreambuf_iterator<char>(ply)), {});
+  const size_t body = bytes.find("end_header\n") + 11;
+  ASSERT_EQ(bytes.size() - body, pc.size() * 15);  // 3 floats + 3 bytes a point
+  for (size_t i : {size_t{0}, pc.size() / 2, pc.size() - 1}) {
+    float xyz[3];
+    std::memcpy(xyz, bytes.data() + body + i * 15, sizeof xyz);
+    EXPECT_EQ(xyz[0], pc.xyz[i * 3]) << i;
+    EXPECT_EQ(xyz[2], pc.xyz[i * 3 + 2]) << i;
+  }
   fs::remove_all(out);
 }
 
