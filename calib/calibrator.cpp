@@ -64,19 +64,25 @@ std::string default_model_folder() {
   fail("no --model given and no default model found (set DIFFCALIB_MODEL or pass --model DIR)");
 }
 
-Calibrator::Calibrator(const CalibratorOptions& o) {
+namespace {
+
+RuntimeOptions runtime_options(const CalibratorOptions& o) {
   RuntimeOptions ro;
   ro.context.device = o.device;
   ro.max_device_memory = o.max_device_memory;
-  own_rt_ = std::make_unique<Runtime>(ro);
-  rt_ = own_rt_.get();
-  model_ = o.model.empty() ? default_model_folder() : o.model;
-  pipe_ = std::make_unique<diffusion::Pipeline>(*rt_, model_, o.precision);
+  return ro;
 }
 
-Calibrator::Calibrator(Runtime& rt, const CalibratorOptions& o) : rt_(&rt) {
+}  // namespace
+
+Calibrator::Calibrator(const CalibratorOptions& o) : own_rt_(std::make_unique<Runtime>(runtime_options(o))) {
   model_ = o.model.empty() ? default_model_folder() : o.model;
-  pipe_ = std::make_unique<diffusion::Pipeline>(*rt_, model_, o.precision);
+  pipe_ = std::make_unique<diffusion::Pipeline>(*own_rt_, model_, o.precision);
+}
+
+Calibrator::Calibrator(Runtime& rt, const CalibratorOptions& o) {
+  model_ = o.model.empty() ? default_model_folder() : o.model;
+  pipe_ = std::make_unique<diffusion::Pipeline>(rt, model_, o.precision);
 }
 
 Calibrator::~Calibrator() = default;
@@ -170,6 +176,7 @@ Calibration Calibrator::finish(Inference inference, const Solution& s, bool shar
     auto stdev = [n](double s1, double s2) { return n > 1 ? std::sqrt(std::max(0.0, s2 / n - (s1 / n) * (s1 / n))) : 0.0; };
     c.fx_std = stdev(sx, sxx), c.fy_std = stdev(sy, syy);
   }
+  if (!c.options.keep_member_maps) c.run.member_incident = {};
   return c;
 }
 

@@ -43,6 +43,7 @@ struct CalibrateOptions {
   SolverKind solver = SolverKind::four_dof;
   bool reference_quirks = false;    // the published solver: 8-bit map, aspect 4/3, no refinement
   bool member_spread = true;        // solve each member's map alone for fx_std, fy_std
+  bool keep_member_maps = false;    // keep run.member_incident in the Calibration (E maps: 70 MB at 768 x 10)
   uint64_t max_pixels = 100'000'000;  // calibrate_file refuses larger images before decoding
 };
 
@@ -125,8 +126,7 @@ class Calibrator {
  private:
   Calibration finish(Inference inference, const Solution& s, bool shared) const;
 
-  std::unique_ptr<Runtime> own_rt_;
-  Runtime* rt_ = nullptr;
+  std::unique_ptr<Runtime> own_rt_;  // when the calibrator made its runtime
   std::string model_;
   std::unique_ptr<diffusion::Pipeline> pipe_;
 };

@@ -63,6 +63,10 @@ TEST_F(CalibratorTest, ReproducesTheReferenceThroughTheApi) {
   EXPECT_EQ(c.image.width, 64);
   EXPECT_EQ(c.source, kGolden + "pipeline_image.ppm");
   EXPECT_GT(c.fx_std, 0.0);  // three members, three different maps
+  EXPECT_TRUE(c.run.member_incident.empty());  // dropped once the spread is known, unless kept
+  calib::CalibrateOptions keep = golden_options();
+  keep.keep_member_maps = true;
+  EXPECT_EQ(cal.calibrate_file(kGolden + "pipeline_image.ppm", keep).run.member_incident.size(), 3u);
   const nlohmann::json j = c.intrinsics_json();
   EXPECT_EQ(j["fx"].get<double>(), c.k.fx);
   EXPECT_TRUE(j["seed"].is_null());  // the noise came from a file
