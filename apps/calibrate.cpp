@@ -33,7 +33,7 @@ struct CalibrateOptions {
   uint64_t seed = 42;
   double max_pixels = 100e6;
   double max_device_memory_gib = 0;
-  bool json = false, quiet = false, reference_quirks = false, shared = false;
+  bool json = false, quiet = false, reference_quirks = false, shared = false, keep_going = false;
 };
 
 // Image codecs (libpng, libjpeg) print their own complaints on stderr; the command
@@ -138,6 +138,7 @@ void run_calibrate(const CalibrateOptions& o) {
   check(o.solver == "4dof" || o.solver == "1dof", "--solver must be 4dof or 1dof");
   check(o.steps >= 1 && o.ensemble >= 1, "--steps and --ensemble must be at least 1");
   check(o.noise.empty() || o.images.size() == 1, "--noise applies to one image");
+  check(!(o.keep_going && o.shared), "--keep-going does not apply to --shared (one solve needs every image)");
   for (const auto& img : o.images) check(fs::exists(img), img, ": no such file");
   check(o.max_device_memory_gib >= 0, "--max-device-memory must not be negative");
   calib::CalibratorOptions opts;
@@ -182,7 +183,22 @@ void run_calibrate(const CalibrateOptions& o) {
     return r;
   };
   if (!o.shared) {
-    for (const auto& path : o.images) report(o, cal.solve(infer(path)), out_dir(path));
+    // --keep-going: an image that fails is reported and skipped (its folder gets no
+    // intrinsics.json); the command still fails at the end, naming how many did.
+    // A stop on request (Cancelled) ends the whole run.
+    size_t failed = 0;
+    for (const auto& path : o.images) {
+      try {
+        report(o, cal.solve(infer(path)), out_dir(path));
+      } catch (const Cancelled&) {
+        throw;
+      } catch (const Error& e) {
+        if (!o.keep_going) throw;
+        ++failed;
+        std::fprintf(stderr, "%s: skipped: %s\n", path.c_str(), e.what());
+      }
+    }
+    check(failed == 0, failed, " of ", o.images.size(), " images failed (--keep-going; each is named above)");
     return;
   }
   // --shared: one camera for all images, solved from all their maps at once
@@ -249,6 +265,7 @@ void add_calibrate_command(CLI::App& app) {
                 "GiB of device memory to use at most (default: the device heap; 3/4 of RAM on CPU devices)");
   c->add_flag("--reference-quirks", o->reference_quirks, "reproduce the reference solver (8-bit map, 4/3, no refinement)");
   c->add_flag("--shared", o->shared, "one camera for all images: pool their incident maps into one solve");
+  c->add_flag("--keep-going", o->keep_going, "several images: skip one that fails, report it, and go on (exit 1 at the end)");
   c->add_flag("--json", o->json, "print intrinsics.json on stdout");
   c->add_flag("--quiet", o->quiet, "no progress on stderr");
   c->callback([o] { run_calibrate(*o); });

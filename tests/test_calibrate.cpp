@@ -203,6 +203,30 @@ TEST_F(CalibrateCli, SharedCameraGivesOneIntrinsicsForAllImages) {
   EXPECT_TRUE(a["shared"].get<bool>());
 }
 
+TEST_F(CalibrateCli, KeepGoingSkipsTheImagesThatFail) {
+  fs::copy_file(kGolden + "pipeline_image.ppm", dir_ / "a.ppm");
+  std::ofstream(dir_ / "b.png", std::ios::binary) << "not an image";
+  fs::copy_file(kGolden + "pipeline_image.ppm", dir_ / "c.ppm");
+  const std::string images = (dir_ / "a.ppm").string() + " " + (dir_ / "b.png").string() + " " + (dir_ / "c.ppm").string();
+  const std::string args = " --model " + kGolden + " --processing-res 64x48 --ensemble 1 --steps 1 --quiet --out ";
+  CliRun r = run_cli("calibrate " + images + args + (dir_ / "out").string() + " --keep-going");
+  EXPECT_NE(r.code, 0);
+  EXPECT_TRUE(fs::exists(dir_ / "out/a/intrinsics.json"));
+  EXPECT_FALSE(fs::exists(dir_ / "out/b/intrinsics.json"));
+  EXPECT_TRUE(fs::exists(dir_ / "out/c/intrinsics.json"));  // went on past b
+  EXPECT_NE(r.err.find("b.png: skipped: "), std::string::npos) << r.err;
+  EXPECT_NE(r.err.find("error: 1 of 3 images failed"), std::string::npos) << r.err;
+  EXPECT_EQ(std::count(r.err.begin(), r.err.end(), '\n'), 2) << r.err;
+  // without it the run stops at b
+  CliRun s = run_cli("calibrate " + images + args + (dir_ / "out2").string());
+  EXPECT_NE(s.code, 0);
+  EXPECT_TRUE(fs::exists(dir_ / "out2/a/intrinsics.json"));
+  EXPECT_FALSE(fs::exists(dir_ / "out2/c/intrinsics.json"));
+  EXPECT_EQ(std::count(s.err.begin(), s.err.end(), '\n'), 1) << s.err;
+  CliRun t = run_cli("calibrate " + images + args + (dir_ / "out3").string() + " --keep-going --shared");
+  EXPECT_NE(t.err.find("--keep-going does not apply to --shared"), std::string::npos) << t.err;
+}
+
 TEST_F(CalibrateCli, BadInputEndsCleanly) {
   const std::string model = " --model " + kGolden + " --processing-res 64x48 --ensemble 2 --steps 2 --quiet";
   auto write = [&](const std::string& name, const std::string& bytes) {
