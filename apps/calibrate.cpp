@@ -2,7 +2,6 @@
 #include <fcntl.h>
 #include <unistd.h>
 
-#include <cmath>
 #include <csignal>
 #include <cstdio>
 #include <filesystem>
@@ -192,7 +191,7 @@ void run_calibrate(const CalibrateOptions& o) {
         report(o, cal.solve(infer(path)), out_dir(path));
       } catch (const Cancelled&) {
         throw;
-      } catch (const Error& e) {
+      } catch (const std::exception& e) {  // also a filesystem error while writing the outputs
         if (!o.keep_going) throw;
         ++failed;
         std::fprintf(stderr, "%s: skipped: %s\n", path.c_str(), e.what());
