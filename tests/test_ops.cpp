@@ -78,7 +78,9 @@ TEST_P(OpTest, BinaryBroadcasts) {
 }
 
 TEST_P(OpTest, UnaryAndGeglu) {
-  for (Shape s : {Shape{1}, Shape{3, 77}, Shape{2, 5, 9, 13}}) {
+  // {3, 700, 12} and {2, 20000}: the vec4 GEGLU's grid stride wraps rows (stride % D != 0)
+  // and spans less than one row
+  for (Shape s : {Shape{1}, Shape{3, 77}, Shape{2, 5, 9, 13}, Shape{3, 700, 12}, Shape{2, 20000}}) {
     for (auto op : {ops::UnaryOp::scale, ops::UnaryOp::silu, ops::UnaryOp::gelu}) {
       reset();
       HostTensor x = random_tensor(s, rng, -6.0f, 6.0f);

@@ -138,6 +138,16 @@ class GegluNode : public Op {
     uint64_t rows = static_cast<uint64_t>(out.numel()) / dim;
     uint64_t per = d.slices_per_binding(2 * dim, name());
     for_chunks(rows, per, [&](uint64_t first, uint64_t count) {
+      // whole-texel rows: the vec4 kernel (why: geglu_vec4.comp)
+      auto wx4 = d.window_vec4(in[0], first * 2 * dim, count * 2 * dim);
+      auto wy4 = d.window_vec4(out, first * dim, count * dim);
+      if (dim % 4 == 0 && wx4 && wy4) {
+        struct {
+          uint32_t n4, d4, x_off4, y_off4;
+        } push{u32(count * dim / 4), u32(dim / 4), wx4->shift / 4, wy4->shift / 4};
+        d.dispatch("geglu_vec4", {}, {*wx4}, *wy4, push, d.groups_1d(count * dim / 4, 64), name());
+        return;
+      }
       Window wx = d.window(in[0], first * 2 * dim, count * 2 * dim), wy = d.window(out, first * dim, count * dim);
       struct {
         uint32_t n, d, x_off, y_off;
