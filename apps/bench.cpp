@@ -1,4 +1,4 @@
-// `diffcalib bench --op gemm|conv|attention|groupnorm [--shape ...]`: one kernel
+// `diffcalib bench --op gemm|matmul|conv|attention|groupnorm [--shape ...]`: one kernel
 // on the device, timed with GPU timestamps, beside OpenBLAS sgemm on the same
 // GEMM shape (conv as its implicit GEMM) in the same run. Defaults are SD-2.1
 // shapes at 768x768 (96x96 latent).
@@ -63,7 +63,8 @@ std::vector<int64_t> parse_shape(const std::string& s) {
 
 struct Case {
   std::string op;
-  std::vector<int64_t> shape;  // gemm: M,N,K  conv: B,Ci,H,W,Co,k  attention: B,Nq,Nk,heads,D  groupnorm: B,C,H,W
+  // gemm: M,N,K  matmul: B,M,N,K  conv: B,Ci,H,W,Co,k  attention: B,Nq,Nk,heads,D  groupnorm: B,C,H,W
+  std::vector<int64_t> shape;
 };
 
 std::vector<Case> default_cases(const std::string& op) {
@@ -105,6 +106,7 @@ double blas_gemm_ms(int64_t M, int64_t N, int64_t K, int reps) {
 
 Result run_case(Runtime& rt, const Case& c, DType dt, int reps) {
   Graph g(dt);
+  g.set_cpu_kernels(rt.context().cpu_kernels());
   std::mt19937 rng(1);
   std::uniform_real_distribution<float> u(-1, 1);
   auto rnd = [&](const Shape& s) {
@@ -125,6 +127,9 @@ Result run_case(Runtime& rt, const Case& c, DType dt, int reps) {
     check(s.size() == 3, "gemm --shape is M,N,K");
     out = ops::linear(input("x", {s[0], s[2]}), g.param("w", {s[1], s[2]}, rnd({s[1], s[2]}), dt));
     gm = s[0], gn = s[1], gk = s[2];
+  } else if (c.op == "matmul") {
+    check(s.size() == 4, "matmul --shape is B,M,N,K");
+    out = ops::matmul(input("a", {s[0], s[1], s[3]}), g.param("b", {s[0], s[3], s[2]}, rnd({s[0], s[3], s[2]}), dt));
   } else if (c.op == "conv") {
     check(s.size() == 6, "conv --shape is B,Ci,H,W,Co,k");
     out = ops::conv2d(input("x", {s[0], s[1], s[2], s[3]}),
@@ -141,7 +146,7 @@ Result run_case(Runtime& rt, const Case& c, DType dt, int reps) {
                           g.param("b", {s[1]}, rnd({s[1]}), DType::f32), 1e-5f, true);
     r.bytes = 2.0 * static_cast<double>(numel({s[0], s[1], s[2], s[3]}) * dtype_size(dt));
   } else {
-    fail("--op must be gemm, conv, attention or groupnorm, not '", c.op, "'");
+    fail("--op must be gemm, matmul, conv, attention or groupnorm, not '", c.op, "'");
   }
   g.mark_output(out, "out");
   ExecutorOptions eo;
@@ -253,7 +258,7 @@ void run_bench(const BenchOptions& o) {
     std::vector<int64_t> shape = parse_shape(o.shape);
     cases.push_back({o.op, std::move(shape)});
   }
-  check(!cases.empty(), "--op must be gemm, conv, attention or groupnorm, not '", o.op, "'");
+  check(!cases.empty(), "--op must be gemm, matmul, conv, attention or groupnorm, not '", o.op, "'");
   RuntimeOptions ro;
   ro.context.device = o.device;
   Runtime rt(ro);
@@ -295,9 +300,9 @@ void add_bench_command(CLI::App& app) {
   cmd->add_option("--ensemble", o->ensemble, "with --model: members in the U-Net batch (1)");
   cmd->add_option("--steps", o->steps, "with --model: DDIM steps (2)");
   cmd->add_option("--max-device-memory", o->max_device_memory_gib, "GiB the allocator may reserve (default: the device heap; 3/4 of RAM on CPU devices)");
-  cmd->add_option("--op", o->op, "gemm | conv | attention | groupnorm (default: all SD-2.1 768x768 shapes)");
+  cmd->add_option("--op", o->op, "gemm | matmul | conv | attention | groupnorm (default: all SD-2.1 768x768 shapes)");
   cmd->add_option("--shape", o->shape,
-                  "gemm M,N,K | conv B,Ci,H,W,Co,k | attention B,Nq,Nk,heads,D | groupnorm B,C,H,W");
+                  "gemm M,N,K | matmul B,M,N,K | conv B,Ci,H,W,Co,k | attention B,Nq,Nk,heads,D | groupnorm B,C,H,W");
   cmd->add_option("--precision", o->precision, "fp32 | fp16");
   cmd->add_option("--device", o->device, "device index or name substring");
   cmd->add_option("--reps", o->reps, "timed repetitions (median reported)");

@@ -36,6 +36,7 @@ struct InfoOptions {
   int batch = 10;
   std::string precision = "fp16";
   double max_device_memory_gib = 0;
+  std::string kernels = "gpu";
 };
 
 std::string mib(uint64_t b) { return std::to_string((b + (1 << 19)) >> 20) + " MiB"; }
@@ -81,6 +82,8 @@ void print_model(const InfoOptions& o) {
   check(fs::is_directory(dir), o.dir, ": not a directory");
   check(o.precision == "fp16" || o.precision == "fp32", "--precision must be fp16 or fp32");
   check(o.batch >= 1, "--batch must be at least 1");
+  check(o.kernels == "gpu" || o.kernels == "cpu", "--kernels must be gpu or cpu, not '", o.kernels, "'");
+  const bool cpu = o.kernels == "cpu";
   const DType dt = o.precision == "fp16" ? DType::f16 : DType::f32;
   auto ucfg = models::UNetConfig::parse(io::Config::load((dir / "unet" / "config.json").string()));
   auto vcfg = models::VaeConfig::parse(io::Config::load((dir / "vae" / "config.json").string()));
@@ -137,12 +140,15 @@ void print_model(const InfoOptions& o) {
   const int64_t h = H / f, w = W / f, E = o.batch;
   models::Weights uw(nullptr, dt, "unet");
   Graph ug(dt);
+  ug.set_cpu_kernels(cpu);
   Value y = models::build_unet(ug, uw, ucfg, ug.input("sample", {E, ucfg.in_channels, h, w}, dt), ug.input("t", {E}),
                                ug.input("context", {E, 2, ucfg.cross_attention_dim}, dt));
   ug.mark_output(y, "out");
   GraphMemory mu = graph_memory(ug);
   models::Weights vw(nullptr, dt, "vae");
   Graph eg(dt), dg(dt);
+  eg.set_cpu_kernels(cpu);
+  dg.set_cpu_kernels(cpu);
   eg.mark_output(models::build_vae_encoder(eg, vw, vcfg, eg.input("image", {1, vcfg.in_channels, H, W}, dt)), "mean");
   uint64_t encoder_parameters = vw.parameter_count();
   dg.mark_output(models::build_vae_decoder(dg, vw, vcfg, dg.input("latent", {1, vcfg.latent_channels, h, w}, dt)), "out");
@@ -153,7 +159,8 @@ void print_model(const InfoOptions& o) {
   std::printf("            VAE %s = encoder %s + decoder %s (checkpoint: %s)\n",
               with_commas(vw.parameter_count()).c_str(), with_commas(encoder_parameters).c_str(),
               with_commas(vw.parameter_count() - encoder_parameters).c_str(), checkpoint("vae").c_str());
-  std::printf("device memory, %s, %lldx%lld (latent %lldx%lld), ensemble batch %lld:\n", o.precision.c_str(),
+  std::printf("device memory, %s, %s kernels, %lldx%lld (latent %lldx%lld), ensemble batch %lld:\n", o.precision.c_str(),
+              o.kernels.c_str(),
               static_cast<long long>(W), static_cast<long long>(H), static_cast<long long>(w), static_cast<long long>(h),
               static_cast<long long>(E));
   auto row = [](const char* what, const GraphMemory& m) {
@@ -170,6 +177,7 @@ void print_model(const InfoOptions& o) {
   if (o.max_device_memory_gib > 0) {
     diffusion::PlanRequest req;
     req.height = H, req.width = W, req.ensemble = E, req.budget = static_cast<uint64_t>(o.max_device_memory_gib * (1ull << 30));
+    req.cpu_kernels = cpu;
     const diffusion::RunPlan plan = diffusion::plan_run(ucfg, vcfg, dt, req);
     std::printf("  plan within %.3g GiB: %s\n", o.max_device_memory_gib, plan.describe(E, h, w).c_str());
   }
@@ -185,6 +193,8 @@ void add_info_command(CLI::App& app) {
   cmd->add_option("--processing-res", o->processing_res, "N or WxH (default: the folder's diffcalib.json, else 768)");
   cmd->add_option("--batch", o->batch, "ensemble members per U-Net batch (default 10)");
   cmd->add_option("--precision", o->precision, "fp16 | fp32 (default fp16)");
+  cmd->add_option("--kernels", o->kernels,
+                  "gpu | cpu: memory of the GPU kernels (default) or of CPU devices' (fp32 Winograd weights, 4x)");
   cmd->add_option("--max-device-memory", o->max_device_memory_gib,
                   "GiB: show how a run fits this budget (members per U-Net call, VAE decode tiles)");
   cmd->callback([o] {

@@ -12,7 +12,9 @@ expect_error() {
   case "$err" in *"$want"*) echo "ok: $* -> $err" ;; *) echo "FAIL: '$*' said '$err', expected '$want'"; status=1 ;; esac
 }
 expect_error "no Vulkan device matches 'no-such-gpu'" info --device no-such-gpu
-expect_error "--op must be gemm, conv, attention or groupnorm" bench --op nope --shape 1,2,3
+expect_error "--kernels must be gpu or cpu, not 'npu'" info "$(dirname "$0")/data/sd21-config" --kernels npu
+expect_error "--op must be gemm, matmul, conv, attention or groupnorm" bench --op nope --shape 1,2,3
+expect_error "matmul --shape is B,M,N,K" bench --op matmul --shape 1,2,3
 expect_error "not a comma-separated list" bench --op gemm --shape 1,x,3
 expect_error "gemm --shape is M,N,K" bench --op gemm --shape 1,2
 expect_error "--precision must be fp16 or fp32" bench --op gemm --precision fp64

@@ -16,6 +16,10 @@ expect_line "20 heads x 64" info "$src/tests/data/sd21-config"
 # the golden model: the count diffusers reported (tests/golden/manifest.json)
 expect_line "U-Net 1,090,152" info "$src/tests/golden" --processing-res 64
 expect_line "latent 8x8), ensemble batch 3" info "$src/tests/golden" --processing-res 64 --batch 3
+# CPU devices' graphs hold the Winograd weights (4x) of the 32x32 level's 3x3 convolutions
+expect_line "U-Net step (whole batch)     weights  3303 MiB" info "$src/tests/data/sd21-config" --processing-res 256 --batch 1 --precision fp32
+expect_line "U-Net step (whole batch)     weights  3493 MiB" info "$src/tests/data/sd21-config" --processing-res 256 --batch 1 --precision fp32 --kernels cpu
+expect_line "fp16, cpu kernels" info "$src/tests/data/sd21-config" --kernels cpu
 # the folder's diffcalib.json as the pipeline reads it
 expect_line "manifest: U-Net input rgb, depth, incident, output incident, depth; depth latent from the image latent; processing 768 px, squashed" info "$src/tests/data/sd21-config"
 expect_line "processing 128 px" info "$src/models/diffcalib-default"

@@ -208,6 +208,59 @@ TEST_P(OpTest, Conv2dAnyKernelStridePadding) {
   }
 }
 
+// Graphs built for CPU devices run 3x3 stride-1 convolutions over 64+ tiles of 4x4
+// with 128+ channels as Winograd F(4x4, 3x3) (on any device: the GPU kernel
+// variants run its GEMM too). Tiles at every border, batches, no bias, residuals.
+TEST_P(OpTest, Conv2dWinograd) {
+  const ops::Conv2dParams same{1, 1, 1, 1};
+  if (f16()) {  // fp32 graphs only (conv2d_winograd.cpp)
+    reset();
+    g_->set_cpu_kernels(true);
+    ops::conv2d(in("x", random_tensor({1, 128, 32, 32}, rng)), param("w", random_tensor({128, 128, 3, 3}, rng)), Value{},
+                same);
+    EXPECT_EQ(g_->nodes().back().op->name(), "conv2d_3x3");
+    return;
+  }
+  struct C {
+    Shape x;
+    int64_t co;
+    bool bias, residual;
+    bool small_bindings = false;  // chunks of fewer samples than the workspaces hold
+  };
+  for (const C& c : std::vector<C>{{{1, 128, 32, 32}, 128, true, false},
+                                   {{4, 132, 16, 20}, 136, true, true},
+                                   {{3, 128, 24, 16}, 128, false, true},
+                                   {{16, 128, 8, 8}, 128, true, true, true}}) {
+    reset();
+    g_->set_cpu_kernels(true);
+    HostTensor w = random_tensor({c.co, c.x[1], 3, 3}, rng), b = random_tensor({c.co}, rng);
+    Value x = in("x", random_tensor(c.x, rng));
+    Value bias = c.bias ? param("b", b) : Value{};
+    Value r = c.residual ? in("r", random_tensor({c.x[0], c.co, c.x[2], c.x[3]}, rng)) : Value{};
+    Value y = ops::conv2d(x, param("w", w), bias, same, r, c.residual ? 2.0f : 1.0f);
+    ASSERT_EQ(g_->nodes().back().op->name(), "conv2d_3x3_winograd") << to_string(c.x);
+    g_->mark_output(y, "out");
+    std::map<std::string, HostTensor> feed{{"x", host("x")}};
+    if (c.residual) feed["r"] = host("r");
+    // 4 samples of 36 x 4 tiles x 128 channels a chunk: 16 samples in 4 chunks
+    Runtime& device = c.small_bindings ? small_binding_runtime(4 * 36 * 4 * 128 + 64) : rt();
+    HostTensor got = run(device, *g_, feed, {"out"}).at("out");
+    HostTensor want = ops::ref::conv2d(host("x"), host("w"), c.bias ? &host("b") : nullptr, same,
+                                       c.residual ? &host("r") : nullptr, c.residual ? 2.0f : 1.0f);
+    // F(4x4, 3x3)'s transforms (coefficients up to 8, U's 1/24) cost precision: about
+    // 1e-5 of the output's range here, 5-10x the direct kernel's
+    expect_close(got, want, 3e-5, 1e-6, "winograd conv2d " + to_string(c.x));
+  }
+  // not for graphs built for GPUs, nor below 128 channels or 64 tiles
+  for (auto [cpu, shape] :
+       {std::pair{false, Shape{1, 128, 32, 32}}, {true, Shape{1, 64, 32, 32}}, {true, Shape{3, 128, 16, 16}}}) {
+    reset();
+    g_->set_cpu_kernels(cpu);
+    ops::conv2d(in("x", random_tensor(shape, rng)), param("w", random_tensor({128, shape[1], 3, 3}, rng)), Value{}, same);
+    EXPECT_NE(g_->nodes().back().op->name(), "conv2d_3x3_winograd") << cpu << " " << to_string(shape);
+  }
+}
+
 TEST_P(OpTest, GroupNormWithAndWithoutSilu) {
   // H * W % 4 != 0 runs the one-kernel GroupNorm; the others the three steps over
   // texels: one chunk per slice (2 x 64 x 6 x 10), chunks ending mid-channel and a

@@ -36,6 +36,7 @@ struct PlanRequest {
   int64_t max_batch = 0;           // 0: as many members per U-Net call as fit
   int64_t context_tokens = 2;      // empty-text embedding length
   uint64_t budget = 0;             // device bytes (0: unlimited)
+  bool cpu_kernels = false;        // graphs for a CPU device (Graph::set_cpu_kernels)
 };
 
 // Sizes every stage with shape-only graphs (no weights needed).

@@ -173,6 +173,7 @@ Executor& Pipeline::encoder(int64_t H, int64_t W, DType dt) {
   if (!b.exec) {
     models::Weights w = weights("vae", dt);
     b.graph = std::make_unique<Graph>(dt);
+    b.graph->set_cpu_kernels(rt_.context().cpu_kernels());
     Value mean = models::build_vae_encoder(*b.graph, w, vae_cfg_, b.graph->input("image", {1, 3, H, W}, DType::f32));
     b.graph->mark_output(mean, "mean");
     make_room(key, graph_memory(*b.graph).total());
@@ -187,6 +188,7 @@ Executor& Pipeline::decoder(int64_t h, int64_t w, DType dt) {
   if (!b.exec) {
     models::Weights wt = weights("vae", dt);
     b.graph = std::make_unique<Graph>(dt);
+    b.graph->set_cpu_kernels(rt_.context().cpu_kernels());
     Value img = models::build_vae_decoder(*b.graph, wt, vae_cfg_,
                                           b.graph->input("latent", {1, vae_cfg_.latent_channels, h, w}, DType::f32));
     b.graph->mark_output(img, "image");
@@ -202,6 +204,7 @@ Executor& Pipeline::unet(int64_t batch, int64_t h, int64_t w) {
     models::Weights wt = weights("unet", precision_);
     b.graph = std::make_unique<Graph>(precision_);
     Graph& g = *b.graph;
+    g.set_cpu_kernels(rt_.context().cpu_kernels());
     Value y = models::build_unet(g, wt, unet_cfg_, g.input("sample", {batch, unet_cfg_.in_channels, h, w}, DType::f32),
                                  g.input("t", {batch}),
                                  g.input("context", {batch, empty_embed_.shape[1], empty_embed_.shape[2]}, DType::f32));
@@ -257,6 +260,7 @@ RunPlan Pipeline::plan(int64_t H, int64_t W, int64_t ensemble, int64_t max_batch
   r.height = H, r.width = W, r.ensemble = ensemble, r.max_batch = max_batch;
   r.context_tokens = empty_embed_.shape[1];
   r.budget = rt_.allocator().budget();
+  r.cpu_kernels = rt_.context().cpu_kernels();
   return plans_[key] = plan_run(unet_cfg_, vae_cfg_, precision_, r);
 }
 

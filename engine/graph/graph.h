@@ -84,6 +84,11 @@ class Graph {
   void mark_output(Value v, const std::string& name);
 
   DType activation_dtype() const { return activation_dtype_; }
+  // Set by a builder whose graph will run on a CPU device (Context::cpu_kernels):
+  // ops may then choose forms that only pay there, such as Winograd convolutions.
+  // Any graph runs on any device; this only steers speed and memory.
+  void set_cpu_kernels(bool on) { cpu_kernels_ = on; }
+  bool cpu_kernels() const { return cpu_kernels_; }
   const std::vector<ValueInfo>& values() const { return values_; }
   const std::vector<Node>& nodes() const { return nodes_; }
   const ValueInfo& value(int id) const { return values_.at(id); }
@@ -94,6 +99,7 @@ class Graph {
 
  private:
   DType activation_dtype_;
+  bool cpu_kernels_ = false;
   std::vector<ValueInfo> values_;
   std::vector<Node> nodes_;
 };

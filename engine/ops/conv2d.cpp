@@ -253,6 +253,8 @@ Value conv2d(Value x, Value weight, Value bias, const Conv2dParams& p, Value res
   const bool fast = weight.dim(2) == 3 && weight.dim(3) == 3 && p.stride_w == s && p.pad_w == pad &&
                     p.bottom() == 1 && p.right() == 1 && (s == 1 ? pad == 1 : s == 2 && (pad == 0 || pad == 1)) &&
                     x.dim(3) % 4 == 0 && OW % 4 == 0 && weight.dim(0) % 8 == 0;
+  if (fast && s == 1)
+    if (std::optional<Value> y = winograd_conv3x3(x, weight, bias, residual, output_scale)) return *y;
   std::optional<Value> wt = fast ? blocked_weight(weight) : std::nullopt;
   std::vector<Value> inputs{x, wt ? *wt : weight};
   if (bias) inputs.push_back(bias);

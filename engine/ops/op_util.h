@@ -1,6 +1,7 @@
 // Helpers shared by the op files (not part of the public op API).
 #pragma once
 #include <memory>
+#include <optional>
 #include <span>
 #include <string>
 #include <utility>
@@ -72,5 +73,10 @@ void record_gemm(Dispatcher& d, const std::string& label, const GemmSpec& s, con
                  const TensorRef* bias, const TensorRef* residual, const TensorRef& out);
 
 Value conv1x1_as_gemm(Value x, Value weight, Value bias, Value residual, float output_scale);
+
+// A 3x3, stride-1, padding-1 convolution as Winograd F(4x4, 3x3)
+// (conv2d_winograd.cpp), where the graph is built for a CPU device and the shape
+// gains from it; nullopt where the direct kernel should run.
+std::optional<Value> winograd_conv3x3(Value x, Value weight, Value bias, Value residual, float output_scale);
 
 }  // namespace diffcalib::ops::detail

@@ -1,0 +1,60 @@
+#version 450
+#extension GL_GOOGLE_include_directive : require
+#extension GL_EXT_control_flow_attributes : require
+// Output transform of the Winograd F(4x4, 3x3) convolution: each invocation reads
+// M[xi][t][c] for the 36 xi of one tile and 4 channels (vec4 texels, the 4
+// channels), computes the 4x4 outputs A^T M A, adds the bias, the residual and
+// divides as the direct kernel does ((conv + bias + residual) / div), and writes
+// each channel's 4 rows as vec4 texels along W.
+#include "common.glsl"
+layout(local_size_x = 8, local_size_y = 8) in;  // x: channel quads, y: tiles
+layout(constant_id = 0) const int HAS_BIAS = 1;
+layout(constant_id = 1) const int RESIDUAL = 0;
+INPUT(0, M4);
+INPUT(1, BIASV);
+INPUT(2, R4);
+OUTPUT4(3, Y);
+layout(push_constant) uniform P {
+  int Co, H, Wd;           // the output's channels and size
+  int tiles_x, tiles, nt;
+  int m_off4, y_off4, y_sb4, r_off4;  // in texels
+  int bias_off;
+  float div;
+} p;
+
+// A^T applied to 6 values
+vec4[4] at(vec4 m[6]) {
+  return vec4[4](m[0] + m[1] + m[2] + m[3] + m[4], m[1] - m[2] + 2.0 * (m[3] - m[4]), m[1] + m[2] + 4.0 * (m[3] + m[4]),
+                 m[1] - m[2] + 8.0 * (m[3] - m[4]) + m[5]);
+}
+
+void main() {
+  const int q = int(gl_WorkGroupID.x * gl_WorkGroupSize.x + gl_LocalInvocationID.x);
+  const int t = int(gl_WorkGroupID.y * gl_WorkGroupSize.y + gl_LocalInvocationID.y);
+  if (4 * q >= p.Co || t >= p.nt) return;
+  const int b = t / p.tiles, tt = t % p.tiles, ty = tt / p.tiles_x, tx = tt % p.tiles_x;
+  const int co4 = p.Co >> 2;
+
+  vec4 e[6][4];  // A^T along each row of M
+  [[unroll]] for (int i = 0; i < 6; ++i) {
+    vec4 m[6];
+    [[unroll]] for (int j = 0; j < 6; ++j) m[j] = texelFetch(M4, p.m_off4 + ((i * 6 + j) * p.nt + t) * co4 + q);
+    e[i] = at(m);
+  }
+  vec4 o[4][4];  // o[row][column], components = channels
+  [[unroll]] for (int j = 0; j < 4; ++j) {
+    vec4 col[4] = at(vec4[6](e[0][j], e[1][j], e[2][j], e[3][j], e[4][j], e[5][j]));
+    [[unroll]] for (int i = 0; i < 4; ++i) o[i][j] = col[i];
+  }
+  const int row4 = p.Wd >> 2, plane4 = p.H * row4;
+  [[unroll]] for (int c = 0; c < 4; ++c) {
+    const int co = 4 * q + c;
+    const float bias = HAS_BIAS == 1 ? LOAD(BIASV, p.bias_off + co) : 0.0;
+    [[unroll]] for (int i = 0; i < 4; ++i) {
+      const int y = b * p.y_sb4 + co * plane4 + (4 * ty + i) * row4 + tx;
+      vec4 v = vec4(o[i][0][c], o[i][1][c], o[i][2][c], o[i][3][c]) + bias;
+      if (RESIDUAL == 1) v = texelFetch(R4, p.r_off4 + y) + v;
+      STORE4(Y, p.y_off4 + y, v / p.div);
+    }
+  }
+}
