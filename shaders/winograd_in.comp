@@ -14,7 +14,7 @@ OUTPUT4(1, V);
 layout(push_constant) uniform P {
   int Ci, H, Wd;           // the input's channels and size
   int tiles_x, tiles;      // tiles across, tiles of one sample
-  int nt;                  // tiles of this dispatch (its samples')
+  int t0, nt;              // this dispatch's tiles: t0 .. t0 + nt - 1 of the window's samples
   int x_off4, x_sb4, v_off4;  // in texels
 } p;
 
@@ -28,7 +28,7 @@ void main() {
   const int q = int(gl_WorkGroupID.x * gl_WorkGroupSize.x + gl_LocalInvocationID.x);
   const int t = int(gl_WorkGroupID.y * gl_WorkGroupSize.y + gl_LocalInvocationID.y);
   if (4 * q >= p.Ci || t >= p.nt) return;
-  const int b = t / p.tiles, tt = t % p.tiles, ty = tt / p.tiles_x, tx = tt % p.tiles_x;
+  const int tg = p.t0 + t, b = tg / p.tiles, tt = tg % p.tiles, ty = tt / p.tiles_x, tx = tt % p.tiles_x;
   const int row4 = p.Wd >> 2, plane4 = p.H * row4;
   const bool has_left = tx > 0, has_right = tx + 1 < p.tiles_x;
 

@@ -16,7 +16,7 @@ INPUT(2, R4);
 OUTPUT4(3, Y);
 layout(push_constant) uniform P {
   int Co, H, Wd;           // the output's channels and size
-  int tiles_x, tiles, nt;
+  int tiles_x, tiles, t0, nt;  // this dispatch's tiles: t0 .. t0 + nt - 1 of the window's samples
   int m_off4, y_off4, y_sb4, r_off4;  // in texels
   int bias_off;
   float div;
@@ -32,7 +32,7 @@ void main() {
   const int q = int(gl_WorkGroupID.x * gl_WorkGroupSize.x + gl_LocalInvocationID.x);
   const int t = int(gl_WorkGroupID.y * gl_WorkGroupSize.y + gl_LocalInvocationID.y);
   if (4 * q >= p.Co || t >= p.nt) return;
-  const int b = t / p.tiles, tt = t % p.tiles, ty = tt / p.tiles_x, tx = tt % p.tiles_x;
+  const int tg = p.t0 + t, b = tg / p.tiles, tt = tg % p.tiles, ty = tt / p.tiles_x, tx = tt % p.tiles_x;
   const int co4 = p.Co >> 2;
 
   vec4 e[6][4];  // A^T along each row of M

@@ -225,12 +225,15 @@ TEST_P(OpTest, Conv2dWinograd) {
     Shape x;
     int64_t co;
     bool bias, residual;
-    bool small_bindings = false;  // chunks of fewer samples than the workspaces hold
+    uint64_t binding_elements = 0;  // a device limit: chunks smaller than the workspaces (0: none)
   };
   for (const C& c : std::vector<C>{{{1, 128, 32, 32}, 128, true, false},
                                    {{4, 132, 16, 20}, 136, true, true},
                                    {{3, 128, 24, 16}, 128, false, true},
-                                   {{16, 128, 8, 8}, 128, true, true, true}}) {
+                                   // 4 samples of 36 x 4 tiles x 128 channels a chunk: 16 samples in 4 chunks
+                                   {{16, 128, 8, 8}, 128, true, true, 4 * 36 * 4 * 128 + 64},
+                                   // chunks of 12 tiles, ending inside the samples of 20
+                                   {{4, 128, 16, 20}, 128, true, true, 12 * 36 * 128 + 64}}) {
     reset();
     g_->set_cpu_kernels(true);
     HostTensor w = random_tensor({c.co, c.x[1], 3, 3}, rng), b = random_tensor({c.co}, rng);
@@ -242,8 +245,7 @@ TEST_P(OpTest, Conv2dWinograd) {
     g_->mark_output(y, "out");
     std::map<std::string, HostTensor> feed{{"x", host("x")}};
     if (c.residual) feed["r"] = host("r");
-    // 4 samples of 36 x 4 tiles x 128 channels a chunk: 16 samples in 4 chunks
-    Runtime& device = c.small_bindings ? small_binding_runtime(4 * 36 * 4 * 128 + 64) : rt();
+    Runtime& device = c.binding_elements ? small_binding_runtime(c.binding_elements) : rt();
     HostTensor got = run(device, *g_, feed, {"out"}).at("out");
     HostTensor want = ops::ref::conv2d(host("x"), host("w"), c.bias ? &host("b") : nullptr, same,
                                        c.residual ? &host("r") : nullptr, c.residual ? 2.0f : 1.0f);

@@ -18,7 +18,8 @@ namespace diffcalib::ops::detail {
 namespace {
 
 // Elements one chunk's V or M may hold: 64 MiB in fp32, within one binding of
-// every device we run on (lavapipe: 128 MiB).
+// every device we run on (lavapipe: 128 MiB). Larger convolutions run in chunks of
+// tiles, which may end inside a sample.
 constexpr int64_t kChunkElements = int64_t{1} << 24;
 
 // G of F(4x4, 3x3)
@@ -71,47 +72,61 @@ class WinogradConvNode : public Op {
     const int64_t B = x.shape[0], Ci = x.shape[1], H = x.shape[2], W = x.shape[3], Co = out.shape[1];
     const int64_t tiles_x = W / 4, tiles = (H / 4) * tiles_x;
     const uint64_t x_per = static_cast<uint64_t>(Ci * H * W), y_per = static_cast<uint64_t>(Co * H * W);
-    // samples per chunk: as many as the workspaces hold and the device's bindings take
-    // (V and M are bound as vec4 texels by the transforms and as scalars by the GEMM)
+    // Tiles per chunk: as many as the workspaces hold and the device's bindings take (V
+    // and M are bound as vec4 texels by the transforms and as scalars by the GEMM); a
+    // chunk may end inside a sample. Samples per window of x and y: those of a chunk,
+    // at least one, as many as a binding takes.
     const uint64_t limit = d.max_binding_elements() - 64;
-    const uint64_t vm_per = static_cast<uint64_t>(36 * tiles * std::max(Ci, Co));
-    const int64_t chunk = std::min<int64_t>(v.shape[1] / tiles, static_cast<int64_t>(limit / std::max({vm_per, x_per, y_per})));
-    check(chunk >= 1, name(), ": one sample of ", x.shape, " -> ", out.shape, " exceeds the device's binding limit");
-    for (int64_t b0 = 0; b0 < B; b0 += chunk) {
-      const int64_t nb = std::min(chunk, B - b0), nt = nb * tiles;
+    const int64_t chunk = std::min<int64_t>(v.shape[1], static_cast<int64_t>(limit / static_cast<uint64_t>(36 * std::max(Ci, Co))));
+    const int64_t per_window = std::min<int64_t>(std::max<int64_t>(1, chunk / tiles), static_cast<int64_t>(limit / std::max(x_per, y_per)));
+    check(chunk >= 1 && per_window >= 1, name(), ": one sample of ", x.shape, " -> ", out.shape,
+          " exceeds the device's binding limit");
+    for (int64_t b0 = 0; b0 < B; b0 += per_window) {
+      const int64_t nb = std::min(per_window, B - b0);
       auto wx = d.window_vec4(x, static_cast<uint64_t>(b0) * x_per, static_cast<uint64_t>(nb) * x_per);
-      auto wv = d.window_vec4(v, 0, static_cast<uint64_t>(36 * nt * Ci));
-      auto wm = d.window_vec4(m, 0, static_cast<uint64_t>(36 * nt * Co));
       auto wy = d.window_vec4(out, static_cast<uint64_t>(b0) * y_per, static_cast<uint64_t>(nb) * y_per);
       std::optional<Window> wr = residual_ ? d.window_vec4(res, static_cast<uint64_t>(b0) * y_per,
                                                            static_cast<uint64_t>(nb) * y_per)
                                            : d.window_vec4(res, 0, 4);
-      check(wx && wv && wm && wy && wr, name(), ": operands are not texel-aligned (internal error)");
-      struct {
-        int32_t Ci, H, Wd, tiles_x, tiles, nt, x_off4, x_sb4, v_off4;
-      } pin{i32(Ci), i32(H), i32(W), i32(tiles_x), i32(tiles), i32(nt), i32(wx->shift / 4), i32(x_per / 4),
-            i32(wv->shift / 4)};
-      d.dispatch("winograd_in", {}, {*wx}, *wv, pin, {ceil_div(Ci / 4, 8), ceil_div(nt, 8), 1}, name() + "_in");
-
-      GemmSpec s;
-      s.batch = 36, s.M = nt, s.N = Co, s.K = Ci;
-      s.a = {nt * Ci, Ci, 1};
-      s.bm = {Ci * Co, Co, 1};
-      s.c = {nt * Co, Co, 1};
-      record_gemm(d, name(), s, v, u, nullptr, nullptr, m);
-
-      Window wb = bias_ ? d.whole(bias) : d.window(bias, 0, 1);
-      struct {
-        int32_t Co, H, Wd, tiles_x, tiles, nt, m_off4, y_off4, y_sb4, r_off4, bias_off;
-        float div;
-      } pout{i32(Co), i32(H), i32(W), i32(tiles_x), i32(tiles), i32(nt), i32(wm->shift / 4), i32(wy->shift / 4),
-             i32(y_per / 4), i32(wr->shift / 4), i32(wb.shift), output_scale_};
-      d.dispatch("winograd_out", {bias_ ? 1u : 0u, residual_ ? 1u : 0u}, {*wm, wb, *wr}, *wy, pout,
-                 {ceil_div(Co / 4, 8), ceil_div(nt, 8), 1}, name() + "_out");
+      for (int64_t t0 = 0; t0 < nb * tiles; t0 += chunk) {
+        record_chunk(d, u, bias, v, m, out, *wx, *wy, *wr, Ci, H, W, Co, t0, std::min(chunk, nb * tiles - t0));
+      }
     }
   }
 
  private:
+  // Tiles [t0, t0 + nt) of the samples in windows wx and wy (tile t of sample b is b * tiles + t).
+  void record_chunk(Dispatcher& d, const TensorRef& u, const TensorRef& bias, const TensorRef& v, const TensorRef& m,
+                    const TensorRef& out, const Window& wx, const Window& wy, const Window& wr, int64_t Ci,
+                    int64_t H, int64_t W, int64_t Co, int64_t t0, int64_t nt) const {
+    const int64_t tiles_x = W / 4, tiles = (H / 4) * tiles_x;
+    auto wv = d.window_vec4(v, 0, static_cast<uint64_t>(36 * nt * Ci));
+    auto wm = d.window_vec4(m, 0, static_cast<uint64_t>(36 * nt * Co));
+    check(wv && wm, name(), ": workspaces are not texel-aligned (internal error)");
+    struct {
+      int32_t Ci, H, Wd, tiles_x, tiles, t0, nt, x_off4, x_sb4, v_off4;
+    } pin{i32(Ci), i32(H), i32(W), i32(tiles_x), i32(tiles), i32(t0), i32(nt), i32(wx.shift / 4), i32(Ci * H * W / 4),
+          i32(wv->shift / 4)};
+    d.dispatch("winograd_in", {}, {wx}, *wv, pin, {ceil_div(Ci / 4, 8), ceil_div(nt, 8), 1}, name() + "_in");
+
+    GemmSpec s;
+    s.batch = 36, s.M = nt, s.N = Co, s.K = Ci;
+    s.a = {nt * Ci, Ci, 1};
+    s.bm = {Ci * Co, Co, 1};
+    s.c = {nt * Co, Co, 1};
+    record_gemm(d, name(), s, v, u, nullptr, nullptr, m);
+
+    Window wb = bias_ ? d.whole(bias) : d.window(bias, 0, 1);
+    struct {
+      int32_t Co, H, Wd, tiles_x, tiles, t0, nt, m_off4, y_off4, y_sb4, r_off4, bias_off;
+      float div;
+    } pout{i32(Co), i32(H), i32(W), i32(tiles_x), i32(tiles), i32(t0), i32(nt), i32(wm->shift / 4),
+           i32(wy.shift / 4), i32(Co * H * W / 4), i32(wr.shift / 4), i32(wb.shift), output_scale_};
+    d.dispatch("winograd_out", {bias_ ? 1u : 0u, residual_ ? 1u : 0u}, {*wm, wb, wr}, wy, pout,
+               {ceil_div(Co / 4, 8), ceil_div(nt, 8), 1}, name() + "_out");
+    (void)out;
+  }
+
   bool bias_, residual_;
   float output_scale_;
 };
@@ -135,15 +150,15 @@ std::optional<Value> winograd_conv3x3(Value x, Value weight, Value bias, Value r
   // graphs are there to halve memory, which 4x the weights would undo.
   const bool applies = enabled && g.cpu_kernels() && g.activation_dtype() == DType::f32 && w.dtype == DType::f32 &&
                        w.kind == ValueKind::param && H % 4 == 0 && W % 4 == 0 && B * tiles >= 64 && Ci % 4 == 0 &&
-                       Co % 4 == 0 && std::min(Ci, Co) >= 128 && Co <= 640 &&
-                       36 * tiles * std::max(Ci, Co) <= kChunkElements;
+                       Co % 4 == 0 && std::min(Ci, Co) >= 128 && Co <= 640;
   if (!applies) return std::nullopt;
-  const int64_t chunk = std::min(B, kChunkElements / (36 * tiles * std::max(Ci, Co)));
+  // the workspaces: as many tiles as kChunkElements holds (242 at 1920 input channels, the most of SD-2.1 here)
+  const int64_t chunk = std::min(B * tiles, kChunkElements / (36 * std::max(Ci, Co)));
   std::vector<Value> inputs{x, winograd_weight(weight)};
   if (bias) inputs.push_back(bias);
   if (residual) inputs.push_back(residual);
-  inputs.push_back(workspace(g, {36, chunk * tiles, Ci}, DType::f32));
-  inputs.push_back(workspace(g, {36, chunk * tiles, Co}, DType::f32));
+  inputs.push_back(workspace(g, {36, chunk, Ci}, DType::f32));
+  inputs.push_back(workspace(g, {36, chunk, Co}, DType::f32));
   return add_node<WinogradConvNode>(g, inputs, {B, Co, H, W}, static_cast<bool>(bias), static_cast<bool>(residual),
                                     output_scale);
 }
