@@ -208,8 +208,8 @@ TEST_P(OpTest, Conv2dAnyKernelStridePadding) {
   }
 }
 
-// Graphs built for CPU devices run 3x3 stride-1 convolutions over 64+ tiles of 4x4
-// with 128+ channels as Winograd F(4x4, 3x3) (on any device: the GPU kernel
+// Graphs built for CPU devices run 3x3 stride-1 convolutions over 64+ tiles of 4x4 a
+// sample with 128+ channels as Winograd F(4x4, 3x3) (on any device: the GPU kernel
 // variants run its GEMM too). Tiles at every border, batches, no bias, residuals.
 TEST_P(OpTest, Conv2dWinograd) {
   const ops::Conv2dParams same{1, 1, 1, 1};
@@ -228,12 +228,12 @@ TEST_P(OpTest, Conv2dWinograd) {
     uint64_t binding_elements = 0;  // a device limit: chunks smaller than the workspaces (0: none)
   };
   for (const C& c : std::vector<C>{{{1, 128, 32, 32}, 128, true, false},
-                                   {{4, 132, 16, 20}, 136, true, true},
-                                   {{3, 128, 24, 16}, 128, false, true},
-                                   // 4 samples of 36 x 4 tiles x 128 channels a chunk: 16 samples in 4 chunks
-                                   {{16, 128, 8, 8}, 128, true, true, 4 * 36 * 4 * 128 + 64},
-                                   // chunks of 12 tiles, ending inside the samples of 20
-                                   {{4, 128, 16, 20}, 128, true, true, 12 * 36 * 128 + 64}}) {
+                                   {{2, 132, 32, 32}, 136, true, true},
+                                   {{1, 128, 36, 32}, 128, false, true},
+                                   // chunks of 64 tiles, one sample a window
+                                   {{2, 128, 32, 32}, 128, true, true, 64 * 36 * 128 + 64},
+                                   // chunks of 40 tiles, ending inside the samples of 72
+                                   {{2, 128, 32, 36}, 128, true, true, 40 * 36 * 128 + 64}}) {
     reset();
     g_->set_cpu_kernels(true);
     HostTensor w = random_tensor({c.co, c.x[1], 3, 3}, rng), b = random_tensor({c.co}, rng);
@@ -253,9 +253,27 @@ TEST_P(OpTest, Conv2dWinograd) {
     // 1e-5 of the output's range here, 5-10x the direct kernel's
     expect_close(got, want, 3e-5, 1e-6, "winograd conv2d " + to_string(c.x));
   }
-  // not for graphs built for GPUs, nor below 128 channels or 64 tiles
-  for (auto [cpu, shape] :
-       {std::pair{false, Shape{1, 128, 32, 32}}, {true, Shape{1, 64, 32, 32}}, {true, Shape{3, 128, 16, 16}}}) {
+  // a sample's bits do not depend on the samples beside it (chunks of 40 tiles, so the
+  // GEMMs' rows split differently in the two runs)
+  {
+    HostTensor xs = random_tensor({3, 128, 32, 36}, rng), w = random_tensor({128, 128, 3, 3}, rng);
+    auto run_batch = [&](const HostTensor& x, uint64_t binding_elements) {
+      Graph g(DType::f32);
+      g.set_cpu_kernels(true);
+      Value y = ops::conv2d(g.input("x", x.shape), g.param("w", w, DType::f32), Value{}, same);
+      g.mark_output(y, "out");
+      return run(small_binding_runtime(binding_elements), g, {{"x", x}}, {"out"}).at("out");
+    };
+    HostTensor one({1, 128, 32, 36});
+    const size_t per = one.data.size();
+    std::copy(xs.data.begin() + per, xs.data.begin() + 2 * per, one.data.begin());
+    HostTensor all = run_batch(xs, 40 * 36 * 128 + 64), alone = run_batch(one, 64 * 36 * 128 + 64);
+    EXPECT_TRUE(std::equal(alone.data.begin(), alone.data.end(), all.data.begin() + per));
+  }
+  // not for graphs built for GPUs, nor below 128 channels or 64 tiles a sample, however
+  // many samples (a member's result must not depend on its batch)
+  for (auto [cpu, shape] : {std::pair{false, Shape{1, 128, 32, 32}}, {true, Shape{1, 64, 32, 32}},
+                            {true, Shape{3, 128, 16, 16}}, {true, Shape{8, 128, 16, 16}}}) {
     reset();
     g_->set_cpu_kernels(cpu);
     ops::conv2d(in("x", random_tensor(shape, rng)), param("w", random_tensor({128, shape[1], 3, 3}, rng)), Value{}, same);

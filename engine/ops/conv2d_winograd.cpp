@@ -1,6 +1,6 @@
 // 3x3 stride-1 convolutions as Winograd F(4x4, 3x3) (Lavin and Gray, 2016) for
 // graphs built for CPU devices: each 4x4 output tile costs 36 products per
-// channel pair instead of 144. Three stages per chunk of samples, each a dispatch
+// channel pair instead of 144. Three stages per chunk of tiles, each a dispatch
 // (or the GEMM's): shaders/winograd_in.comp transforms the input tiles into
 // V [36, tiles, Ci]; 36 GEMMs V[xi] U[xi] give M [36, tiles, Co]
 // (detail::record_gemm, the vec4 kernel reading U along Co); shaders/winograd_out.comp
@@ -77,8 +77,9 @@ class WinogradConvNode : public Op {
     // chunk may end inside a sample. Samples per window of x and y: those of a chunk,
     // at least one, as many as a binding takes.
     const uint64_t limit = d.max_binding_elements() - 64;
-    const int64_t chunk = std::min<int64_t>(v.shape[1], static_cast<int64_t>(limit / static_cast<uint64_t>(36 * std::max(Ci, Co))));
-    const int64_t per_window = std::min<int64_t>(std::max<int64_t>(1, chunk / tiles), static_cast<int64_t>(limit / std::max(x_per, y_per)));
+    const auto fit = [limit](uint64_t per_item) { return static_cast<int64_t>(limit / per_item); };
+    const int64_t chunk = std::min<int64_t>(v.shape[1], fit(static_cast<uint64_t>(36 * std::max(Ci, Co))));
+    const int64_t per_window = std::min<int64_t>(std::max<int64_t>(1, chunk / tiles), fit(std::max(x_per, y_per)));
     check(chunk >= 1 && per_window >= 1, name(), ": one sample of ", x.shape, " -> ", out.shape,
           " exceeds the device's binding limit");
     for (int64_t b0 = 0; b0 < B; b0 += per_window) {
@@ -89,7 +90,7 @@ class WinogradConvNode : public Op {
                                                            static_cast<uint64_t>(nb) * y_per)
                                            : d.window_vec4(res, 0, 4);
       for (int64_t t0 = 0; t0 < nb * tiles; t0 += chunk) {
-        record_chunk(d, u, bias, v, m, out, *wx, *wy, *wr, Ci, H, W, Co, t0, std::min(chunk, nb * tiles - t0));
+        record_chunk(d, u, bias, v, m, *wx, *wy, *wr, Ci, H, W, Co, t0, std::min(chunk, nb * tiles - t0));
       }
     }
   }
@@ -97,8 +98,8 @@ class WinogradConvNode : public Op {
  private:
   // Tiles [t0, t0 + nt) of the samples in windows wx and wy (tile t of sample b is b * tiles + t).
   void record_chunk(Dispatcher& d, const TensorRef& u, const TensorRef& bias, const TensorRef& v, const TensorRef& m,
-                    const TensorRef& out, const Window& wx, const Window& wy, const Window& wr, int64_t Ci,
-                    int64_t H, int64_t W, int64_t Co, int64_t t0, int64_t nt) const {
+                    const Window& wx, const Window& wy, const Window& wr, int64_t Ci, int64_t H, int64_t W, int64_t Co,
+                    int64_t t0, int64_t nt) const {
     const int64_t tiles_x = W / 4, tiles = (H / 4) * tiles_x;
     auto wv = d.window_vec4(v, 0, static_cast<uint64_t>(36 * nt * Ci));
     auto wm = d.window_vec4(m, 0, static_cast<uint64_t>(36 * nt * Co));
@@ -124,7 +125,6 @@ class WinogradConvNode : public Op {
            i32(wy.shift / 4), i32(Co * H * W / 4), i32(wr.shift / 4), i32(wb.shift), output_scale_};
     d.dispatch("winograd_out", {bias_ ? 1u : 0u, residual_ ? 1u : 0u}, {*wm, wb, wr}, wy, pout,
                {ceil_div(Co / 4, 8), ceil_div(nt, 8), 1}, name() + "_out");
-    (void)out;
   }
 
   bool bias_, residual_;
@@ -143,13 +143,15 @@ std::optional<Value> winograd_conv3x3(Value x, Value weight, Value bias, Value r
   const ValueInfo& w = g.value(g.storage_of(weight.id()));
   const int64_t tiles = (H / 4) * (W / 4);
   // Where it pays on lavapipe (`bench --op conv`, README's Performance section): 64
-  // tiles or more (the GEMMs' rows: fewer, and the 4x weights stream from memory with
-  // too little reuse; SD-2.1's 16x16 level of one sample gains 0-10 %), 128 channels
-  // or more (64 gain nothing), at most 640 output channels (the weights grow 4x). fp32
-  // graphs only: U rounded to fp16 is off by 4e-3 of the output's range, and fp16
-  // graphs are there to halve memory, which 4x the weights would undo.
+  // tiles a sample or more (the GEMMs' rows: fewer, and the 4x weights stream from
+  // memory with too little reuse; SD-2.1's 16x16 level of one sample gains 0-10 %),
+  // 128 channels or more (64 gain nothing), at most 640 output channels (the weights
+  // grow 4x). Not counted over the batch: a member's bits must not depend on how many
+  // members share its U-Net call (the memory plan's member batches). fp32 graphs only:
+  // U rounded to fp16 is off by 4e-3 of the output's range, and fp16 graphs are there
+  // to halve memory, which 4x the weights would undo.
   const bool applies = enabled && g.cpu_kernels() && g.activation_dtype() == DType::f32 && w.dtype == DType::f32 &&
-                       w.kind == ValueKind::param && H % 4 == 0 && W % 4 == 0 && B * tiles >= 64 && Ci % 4 == 0 &&
+                       w.kind == ValueKind::param && H % 4 == 0 && W % 4 == 0 && tiles >= 64 && Ci % 4 == 0 &&
                        Co % 4 == 0 && std::min(Ci, Co) >= 128 && Co <= 640;
   if (!applies) return std::nullopt;
   // the workspaces: as many tiles as kChunkElements holds (242 at 1920 input channels, the most of SD-2.1 here)
