@@ -1,5 +1,7 @@
 // 2-D convolution: implicit GEMM in shaders/conv2d.comp (kernel size as
-// specialization constants: the 3x3 loops unroll), 1x1 stride-1 through the GEMM.
+// specialization constants: the 3x3 loops unroll), 1x1 stride-1 through the GEMM,
+// 3x3 through the vec4 kernel below or, in graphs built for CPU devices, as
+// Winograd F(4x4, 3x3) (conv2d_winograd.cpp).
 #include <algorithm>
 #include <optional>
 

@@ -7,7 +7,6 @@
 // transforms M back and adds bias and residual. U = G g G^T is computed once per
 // parameter on the host, [36, Ci, Co]: 4x the weights of the direct kernel.
 #include <algorithm>
-#include <array>
 #include <cstdlib>
 #include <string>
 
