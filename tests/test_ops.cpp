@@ -176,9 +176,10 @@ TEST_P(OpTest, Conv2dAnyKernelStridePadding) {
       {{1, 16, 128, 128}, 16, 3, {1, 1, 1, 1}, true, true},  // the shipped VAE's 128x128 level
       {{1, 3, 128, 128}, 16, 3, {1, 1, 1, 1}, true, false},  // its conv_in
       {{1, 16, 128, 128}, 16, 3, {2, 2, 0, 0, 1, 1}, true, false},  // its first downsample
-      {{2, 300, 4, 8}, 16, 3, {1, 1, 1, 1}, true, true},   // vec4 3x3 over 3 channel slices (CPU devices, fp32)
-      {{1, 260, 4, 8}, 48, 3, {1, 1, 1, 1}, true, false},  // 3 slices x 3 weight blocks of 16 channels
-      {{1, 130, 8, 8}, 24, 3, {1, 1, 1, 1}, true, true},   // 2 slices x 3 weight blocks of 8 channels
+      {{3, 300, 4, 8}, 16, 3, {1, 1, 1, 1}, true, true},   // vec4 3x3 over 3 channel slices (CPU devices, fp32)
+      {{1, 260, 4, 20}, 48, 3, {1, 1, 1, 1}, true, false}, // 3 slices x 3 weight blocks of 16 channels
+      {{2, 130, 8, 8}, 24, 3, {1, 1, 1, 1}, true, true},   // 2 slices x 3 weight blocks of 8 channels
+      {{1, 260, 4, 4}, 48, 3, {1, 1, 1, 1}, true, true},   // 16 pixels: all channels at once
       {{1, 5, 10, 32}, 16, 3, {1, 1, 1, 1}, true, true},   // 4-row tiles, the last one half outside the image
       {{2, 3, 9, 36}, 8, 3, {1, 1, 1, 1}, false, false},  // 4-row tiles of 4 pixels, batch 2
       {{1, 160, 8, 32}, 8, 3, {1, 1, 1, 1}, true, true},   // 4-row tiles over 2 channel slices
@@ -188,9 +189,9 @@ TEST_P(OpTest, Conv2dAnyKernelStridePadding) {
       {{1, 5, 8, 24}, 16, 3, {2, 2, 1, 1}, false, false},  // stride 2, 4-pixel tiles (12 output columns)
       {{1, 3, 40, 64}, 8, 3, {2, 2, 1, 1}, true, false},   // stride 2, 4-row tiles
       {{1, 4, 34, 32}, 8, 3, {2, 2, 0, 0, 1, 1}, true, true},  // the VAE's pad, 4-row tiles, the last one partial
-      {{1, 140, 8, 16}, 16, 3, {2, 2, 1, 1}, true, false}, // stride 2 over 2 channel slices
+      {{1, 140, 16, 24}, 16, 3, {2, 2, 1, 1}, true, false}, // stride 2 over 2 channel slices
       {{1, 20, 4, 4}, 32, 3, {1, 1, 1, 1}, true, true},    // single rows of 16 channels (the 4x4 level)
-      {{1, 140, 8, 8}, 48, 3, {1, 1, 1, 1}, false, true},  // single rows of 16 channels, 2 channel slices
+      {{1, 140, 8, 16}, 48, 3, {1, 1, 1, 1}, false, true}, // single rows of 16 channels, 2 channel slices
   };
   for (const C& c : cases) {
     reset();
@@ -411,11 +412,11 @@ TEST(StorageOutputs, Fp16OutputsRoundToNearestEven) {
 
 // CPU devices add a 3x3 convolution's input channels in slices; an fp16 output must
 // still be rounded once, from fp32 partial sums (the workspace), not after every
-// slice. 520 channels make 5 slices: rounding each partial sum would leave many
-// outputs an ulp off the double reference rounded to fp16.
+// slice. 520 channels make 5 slices (2 x 64 pixels: more than 64, so sliced): rounding each
+// partial sum would leave many outputs an ulp off the double reference rounded to fp16.
 TEST(Conv2dFp16, ChannelSlicesRoundOnce) {
   std::mt19937 rng(8);
-  HostTensor x = random_tensor({1, 520, 4, 16}, rng), w = random_tensor({16, 520, 3, 3}, rng);
+  HostTensor x = random_tensor({2, 520, 4, 16}, rng), w = random_tensor({16, 520, 3, 3}, rng);
   HostTensor b = random_tensor({16}, rng);
   for (HostTensor* t : {&x, &w, &b})
     for (float& v : t->data) v = round_to_half(v);
@@ -429,7 +430,9 @@ TEST(Conv2dFp16, ChannelSlicesRoundOnce) {
   for (size_t i = 0; i < ref.data.size(); ++i) {
     const float want = round_to_half(ref.data[i]);
     const float ulp = std::ldexp(1.0f, std::ilogb(std::max(std::abs(want), 6.1e-5f)) - 10);
-    EXPECT_LE(std::abs(y.data[i] - want), ulp) << i;
+    // 2 ulps: the fp32 sum of 4,680 products can move a result near zero one ulp of
+    // fp16 further; the exact count below is what tells one rounding from five
+    EXPECT_LE(std::abs(y.data[i] - want), 2 * ulp) << i;
     exact += y.data[i] == want;
   }
   EXPECT_GE(exact, ref.data.size() * 97 / 100);

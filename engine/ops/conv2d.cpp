@@ -200,8 +200,13 @@ class Conv3x3Vec4Node : public Op {
       // to the partial sums, so the slice's weights and input rows stay in cache
       // (lavapipe: 22-28 -> 40-45 GFLOP/s at 640-1280 channels). The sums stay fp32:
       // an fp16 Y gets them from the workspace in the last slice (rounding each one
-      // would lose bits), and without a workspace takes all channels at once.
-      const bool sliced = d.cpu_device() && Ci > kCpuChannelSlice && (out.dtype == DType::f32 || acc);
+      // would lose bits), and without a workspace takes all channels at once. Not for 64
+      // pixels or fewer a dispatch, whose weights stream once either way: interleaved
+      // `bench --op conv`, 5 rounds, medians: one 4x4 image of 1280 -> 1280 channels 31.3
+      // -> 27.2 ms, 2560 -> 1280 71.2 -> 53.8; 8x8 2560 -> 1280 (4 rounds) 87-98 -> 72-96;
+      // 8x8 1280 and 10 samples of 4x4 did not move.
+      const bool sliced = d.cpu_device() && Ci > kCpuChannelSlice && nb * Ho * Wo > 64 &&
+                          (out.dtype == DType::f32 || acc);
       const int64_t cc = sliced ? kCpuChannelSlice : Ci;
       for (int64_t c0 = 0; c0 < Ci; c0 += cc) {
         const bool first = c0 == 0, last = c0 + cc >= Ci;
