@@ -126,7 +126,11 @@ void record_gemm(Dispatcher& d, const std::string& label, const GemmSpec& s, con
         // K in slices of kCpuKSlice, each dispatch adding to C, so the operand strips
         // stay in cache (lavapipe, K 2880-8640: about 1.4x). fp32 outputs only: an
         // fp16 C would round every partial sum.
-        const int64_t kc = out.dtype == DType::f32 && s.K > kCpuKSlice ? kCpuKSlice : s.K;
+        // Two full slices at least: K = 1280 (768 + 512) ran as fast or faster whole
+        // (interleaved `bench --op gemm`, 4 rounds, 2026-12-16: 1024 x 320 x 1280 23.5-30.8
+        // -> 18.7-27.0 ms, 9216 x 320 x 1280 161-229 -> 160-183, 576 and 256 x 1280 x 1280
+        // unchanged), while K = 2560 and 5120 keep gaining from slices.
+        const int64_t kc = out.dtype == DType::f32 && s.K >= 2 * kCpuKSlice ? kCpuKSlice : s.K;
         // C as vec4 texels where its rows are whole texels: two stores a row instead
         // of eight (lavapipe, 1024 x 1024 x 64 scores: see the README)
         std::optional<Window> wc4;
