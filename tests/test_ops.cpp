@@ -355,7 +355,10 @@ TEST_P(OpTest, ConcatAndUpsample) {
   reset();
   got = run_one(ops::concat({in("a", random_tensor({3, 5}, rng)), in("b", random_tensor({3, 2}, rng))}, -1));
   expect_close(got, ops::ref::concat({&host("a"), &host("b")}, -1), 0, 0, "concat last");
-  for (auto [h, w, oh, ow] : std::vector<std::array<int64_t, 4>>{{3, 5, 6, 10}, {4, 4, 7, 9}, {5, 3, 5, 3}, {7, 7, 3, 2}}) {
+  // {3, 6, 6, 12} and {40, 34, 80, 68}: exact 2x with even rows (the vec4 kernel; the second's
+  // grid stride wraps rows)
+  for (auto [h, w, oh, ow] : std::vector<std::array<int64_t, 4>>{
+           {3, 5, 6, 10}, {4, 4, 7, 9}, {5, 3, 5, 3}, {7, 7, 3, 2}, {3, 6, 6, 12}, {40, 34, 80, 68}}) {
     reset();
     got = run_one(ops::upsample_nearest(in("x", random_tensor({2, 3, h, w}, rng)), oh, ow));
     expect_close(got, ops::ref::upsample_nearest(host("x"), oh, ow), 0, 0, "upsample");

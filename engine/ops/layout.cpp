@@ -60,6 +60,16 @@ class UpsampleNode : public Op {
     // torch: scale = in / out as a float, src = min(floor(dst * scale), in - 1)
     const float sh = static_cast<float>(H) / static_cast<float>(OH), sw = static_cast<float>(W) / static_cast<float>(OW);
     for_chunks(planes, d.slices_per_binding(std::max(in_plane, out_plane), name()), [&](uint64_t first, uint64_t n) {
+      // exactly 2x with even input rows: whole output texels (upsample2x_vec4.comp)
+      auto wx4 = d.window_vec4(in[0], first * in_plane, n * in_plane);
+      auto wy4 = d.window_vec4(out, first * out_plane, n * out_plane);
+      if (OH == 2 * H && OW == 2 * W && W % 2 == 0 && wx4 && wy4) {
+        struct {
+          uint32_t n4, d4, W, x_off, y_off4;
+        } push{u32(n * out_plane / 4), u32(OW / 4), u32(W), wx4->shift, wy4->shift / 4};
+        d.dispatch("upsample2x_vec4", {}, {*wx4}, *wy4, push, d.groups_1d(n * out_plane / 4, 64), name());
+        return;
+      }
       Window wx = d.window(in[0], first * in_plane, n * in_plane), wy = d.window(out, first * out_plane, n * out_plane);
       struct {
         uint32_t n, H, W, OH, OW, x_off, y_off;
