@@ -355,6 +355,12 @@ TEST_P(OpTest, ConcatAndUpsample) {
   reset();
   got = run_one(ops::concat({in("a", random_tensor({3, 5}, rng)), in("b", random_tensor({3, 2}, rng))}, -1));
   expect_close(got, ops::ref::concat({&host("a"), &host("b")}, -1), 0, 0, "concat last");
+  // rows of whole texels (the vec4 kernel); the second's grid stride wraps rows
+  for (auto [c1, c2, hw] : std::vector<std::array<int64_t, 3>>{{3, 5, 4}, {40, 24, 16}}) {
+    reset();
+    got = run_one(ops::concat({in("a", random_tensor({2, c1, hw, 2 * hw}, rng)), in("b", random_tensor({2, c2, hw, 2 * hw}, rng))}, 1));
+    expect_close(got, ops::ref::concat({&host("a"), &host("b")}, 1), 0, 0, "concat texel rows");
+  }
   // {3, 6, 6, 12} and {40, 34, 80, 68}: exact 2x with even rows (the vec4 kernel; the second's
   // grid stride wraps rows)
   for (auto [h, w, oh, ow] : std::vector<std::array<int64_t, 4>>{

@@ -1,5 +1,6 @@
-// Data movement: concatenation (shaders/copy_slice.comp, one dispatch per input)
-// and nearest upsampling (shaders/upsample_nearest.comp).
+// Data movement: concatenation (shaders/copy_slice.comp, one dispatch per input;
+// copy_slice_vec4.comp for rows of whole texels) and nearest upsampling
+// (shaders/upsample_nearest.comp; upsample2x_vec4.comp for exactly 2x, even rows).
 #include <cmath>
 
 #include "engine/ops/op_util.h"
@@ -24,6 +25,16 @@ class ConcatNode : public Op {
     for (const TensorRef& x : in) {
       const uint64_t inner_in = static_cast<uint64_t>(x.shape[dim_] * inner);
       auto copy = [&](uint64_t x_first, uint64_t rows, uint64_t cols, uint64_t y_first, uint64_t y_stride) {
+        // rows of whole texels: the vec4 kernel
+        auto wx4 = d.window_vec4(x, x_first, rows * cols);
+        auto wy4 = d.window_vec4(out, y_first, (rows - 1) * y_stride + cols);
+        if (cols % 4 == 0 && y_stride % 4 == 0 && wx4 && wy4) {
+          struct {
+            uint32_t n4, in4, out4, x_off4, y_off4;
+          } push{u32(rows * cols / 4), u32(cols / 4), u32(y_stride / 4), wx4->shift / 4, wy4->shift / 4};
+          d.dispatch("copy_slice_vec4", {}, {*wx4}, *wy4, push, d.groups_1d(rows * cols / 4, 64), name());
+          return;
+        }
         Window wx = d.window(x, x_first, rows * cols);
         Window wy = d.window(out, y_first, (rows - 1) * y_stride + cols);
         struct {
