@@ -65,7 +65,10 @@ std::string case_name(const ::testing::TestParamInfo<std::tuple<DType, bool>>& i
 
 TEST_P(OpTest, BinaryBroadcasts) {
   const std::vector<std::pair<Shape, Shape>> cases = {
-      {{7}, {7}}, {{3, 5, 7}, {7}}, {{2, 3, 5, 7}, {2, 3, 1, 1}}, {{2, 1, 5}, {1, 4, 1}}, {{2, 320, 3, 5}, {2, 320, 1, 1}}};
+      {{7}, {7}}, {{3, 5, 7}, {7}}, {{2, 3, 5, 7}, {2, 3, 1, 1}}, {{2, 1, 5}, {1, 4, 1}}, {{2, 320, 3, 5}, {2, 320, 1, 1}},
+      // rows of whole texels with one value a row, either side (the vec4 kernel); the
+      // last's grid stride wraps rows
+      {{2, 320, 4, 6}, {2, 320, 1, 1}}, {{2, 7, 1, 1}, {2, 7, 4, 4}}, {{2, 512, 4, 5}, {2, 512, 1, 1}}};
   for (auto op : {ops::BinaryOp::add, ops::BinaryOp::mul, ops::BinaryOp::sub})
     for (const auto& [sa, sb] : cases) {
       reset();

@@ -1,7 +1,9 @@
-// Elementwise ops: binary with broadcasting (shaders/binary.comp), unary
-// (shaders/unary.comp) and GEGLU (shaders/geglu.comp).
+// Elementwise ops: binary with broadcasting (shaders/binary.comp; binary_rows_vec4.comp
+// for [rows, D] outputs in whole texels), unary (shaders/unary.comp) and GEGLU
+// (shaders/geglu.comp; geglu_vec4.comp for whole texels).
 #include <algorithm>
 #include <cmath>
+#include <optional>
 
 #include "engine/ops/op_util.h"
 #include "engine/ops/ops.h"
@@ -90,6 +92,7 @@ class BinaryNode : public Op {
         for (int i = k + 1; i < 4; ++i) hi += static_cast<uint64_t>((c.dims[i] - 1) * st[i]);
         return d.window(t, lo, hi - lo);
       };
+      if (record_rows_vec4(d, in, out, c, k, first, count)) return;
       Window wa = span_of(in[0], c.sa), wb = span_of(in[1], c.sb);
       Window wy = d.window(out, first * inner, count * inner);
       int64_t dims[4] = {c.dims[0], c.dims[1], c.dims[2], c.dims[3]};
@@ -105,6 +108,42 @@ class BinaryNode : public Op {
   }
 
  private:
+  // shaders/binary_rows_vec4.comp for outputs that collapse to [rows, D], D % 4 == 0,
+  // where each operand is a full [rows, D] or one value a row (rows = dims[2] of this
+  // chunk, D = dims[3]); false where it does not apply.
+  bool record_rows_vec4(Dispatcher& d, std::span<const TensorRef> in, const TensorRef& out, const Collapsed& c, int k,
+                        uint64_t first, uint64_t count) const {
+    if (c.dims[0] != 1 || c.dims[1] != 1 || k != 2 || c.dims[3] % 4 != 0) return false;
+    const uint64_t D = static_cast<uint64_t>(c.dims[3]);
+    struct Operand {
+      bool full;
+      uint64_t row;
+    };
+    auto kind = [&](const int64_t* st) -> std::optional<Operand> {
+      if (st[3] == 1 && st[2] % 4 == 0) return Operand{true, static_cast<uint64_t>(st[2])};
+      if (st[3] == 0) return Operand{false, static_cast<uint64_t>(st[2])};
+      return std::nullopt;
+    };
+    const auto ka = kind(c.sa), kb = kind(c.sb);
+    if (!ka || !kb) return false;
+    auto window_of = [&](const TensorRef& t, const Operand& o) {
+      const uint64_t lo = first * o.row, len = (count - 1) * o.row + (o.full ? D : 1);
+      return d.window_vec4(t, lo / 4 * 4, len + lo % 4);  // a per-row operand may start inside a texel
+    };
+    auto wa = window_of(in[0], *ka), wb = window_of(in[1], *kb);
+    auto wy = d.window_vec4(out, first * D, count * D);
+    if (!wa || !wb || !wy) return false;
+    const uint32_t a_off = wa->shift + u32(first * ka->row % 4), b_off = wb->shift + u32(first * kb->row % 4);
+    if ((ka->full && a_off % 4 != 0) || (kb->full && b_off % 4 != 0)) return false;
+    struct {
+      uint32_t n4, d4, a_off, a_row, b_off, b_row, y_off4;
+      float scale;
+    } push{u32(count * D / 4), u32(D / 4), a_off, u32(ka->row), b_off, u32(kb->row), wy->shift / 4, scale_};
+    d.dispatch("binary_rows_vec4", {static_cast<uint32_t>(op_), ka->full ? 1u : 0u, kb->full ? 1u : 0u}, {*wa, *wb},
+               *wy, push, d.groups_1d(count * D / 4, 64), name());
+    return true;
+  }
+
   BinaryOp op_;
   float scale_;
 };
