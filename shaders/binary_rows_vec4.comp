@@ -3,8 +3,8 @@
 // binary.comp for outputs that collapse to [rows, D], D % 4 == 0, each operand
 // either a full [rows, D] (row stride a multiple of 4) or one value per row (the
 // time embedding added over a feature map): each item is one output texel, and its
-// row and column follow the grid stride by addition (as geglu_vec4.comp) instead of
-// four integer divisions per element.
+// row and column follow the grid stride by addition (GRID_LOOP_ROWS) instead of four
+// integer divisions per element.
 #include "common.glsl"
 layout(local_size_x = WG1) in;
 layout(constant_id = 0) const int OP = 0;       // 0 add, 1 mul, 2 sub
@@ -23,16 +23,10 @@ vec4 operand(const int full, uint off, uint row_stride, uint row, uint c, const 
 }
 
 void main() {
-  const uint stride = gl_NumWorkGroups.x * WG1;
-  const uint stride_rows = stride / p.d4, stride_cols = stride % p.d4;
-  uint i = gl_WorkGroupID.x * WG1 + gl_LocalInvocationID.x;
-  uint row = i / p.d4, c = i % p.d4;
-  for (; i < p.n4; i += stride) {
-    const vec4 a = operand(A_FULL, p.a_off, p.a_row, row, c, true);
-    const vec4 b = operand(B_FULL, p.b_off, p.b_row, row, c, false);
+  GRID_LOOP_ROWS(i, rc, p.n4, p.d4) {
+    const vec4 a = operand(A_FULL, p.a_off, p.a_row, rc.row, rc.col, true);
+    const vec4 b = operand(B_FULL, p.b_off, p.b_row, rc.row, rc.col, false);
     const vec4 y = OP == 1 ? a * b : (OP == 2 ? a - b : a + b);
     STORE4(Y, p.y_off4 + i, y * p.scale);
-    row += stride_rows, c += stride_cols;
-    if (c >= p.d4) c -= p.d4, ++row;
   }
 }

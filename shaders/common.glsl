@@ -50,6 +50,23 @@ vec4 fp16_checked(vec4 v) { return vec4(fp16_checked(v.x), fp16_checked(v.y), fp
 #define GRID_LOOP(i, n) \
   for (uint i = gl_WorkGroupID.x * WG1 + gl_LocalInvocationID.x; i < (n); i += gl_NumWorkGroups.x * WG1)
 
+// The row and column of item i of a grid-stride loop over rows of d items, kept by
+// addition as i steps: lavapipe's x86 targets have no SIMD integer division, so a /
+// and % per item cost more than most kernels' arithmetic (the *_vec4.comp kernels).
+struct RowCursor {
+  uint row, col, d, step_rows, step_cols;
+};
+RowCursor row_cursor(uint i, uint stride, uint d) { return RowCursor(i / d, i % d, d, stride / d, stride % d); }
+void advance(inout RowCursor c) {
+  c.row += c.step_rows, c.col += c.step_cols;
+  if (c.col >= c.d) c.col -= c.d, ++c.row;
+}
+// A grid-stride loop over n items of rows d long, with `rc` the item's RowCursor.
+#define GRID_LOOP_ROWS(i, rc, n, d)                                                         \
+  const uint i##_stride = gl_NumWorkGroups.x * WG1;                                         \
+  uint i = gl_WorkGroupID.x * WG1 + gl_LocalInvocationID.x;                                 \
+  for (RowCursor rc = row_cursor(i, i##_stride, (d)); i < (n); i += i##_stride, advance(rc))
+
 float silu(float x) { return x / (1.0 + exp(-x)); }
 
 // erf from the Chebyshev fit of erfc in Numerical Recipes (fractional error of

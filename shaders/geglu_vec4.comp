@@ -2,9 +2,8 @@
 #extension GL_GOOGLE_include_directive : require
 // geglu.comp for rows of whole vec4 texels (D % 4 == 0, aligned windows): each item
 // is 4 outputs, read as two vec4 fetches and written as one vec4 store. The row and
-// column of an item follow the grid stride by addition (integer division has no
-// SIMD instruction on lavapipe's x86 targets, so a division per item costs more
-// than the GELU).
+// column of an item follow the grid stride by addition (GRID_LOOP_ROWS: a division
+// per item cost more than the GELU).
 #include "common.glsl"
 layout(local_size_x = WG1) in;
 INPUT(0, X4);
@@ -14,15 +13,9 @@ layout(push_constant) uniform P { uint n4, d4, x_off4, y_off4; } p;  // in texel
 vec4 gelu4(vec4 x) { return vec4(gelu(x.x), gelu(x.y), gelu(x.z), gelu(x.w)); }
 
 void main() {
-  const uint stride = gl_NumWorkGroups.x * WG1;
-  const uint stride_rows = stride / p.d4, stride_cols = stride % p.d4;
-  uint i = gl_WorkGroupID.x * WG1 + gl_LocalInvocationID.x;
-  uint row = i / p.d4, c = i % p.d4;
-  for (; i < p.n4; i += stride) {
-    const uint base = p.x_off4 + row * 2u * p.d4 + c;
+  GRID_LOOP_ROWS(i, rc, p.n4, p.d4) {
+    const uint base = p.x_off4 + rc.row * 2u * p.d4 + rc.col;
     const vec4 h = texelFetch(X4, int(base)), g = texelFetch(X4, int(base + p.d4));
     STORE4(Y, p.y_off4 + i, h * gelu4(g));
-    row += stride_rows, c += stride_cols;
-    if (c >= p.d4) c -= p.d4, ++row;
   }
 }
