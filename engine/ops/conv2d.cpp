@@ -103,18 +103,15 @@ int64_t weight_block(int64_t Co) { return Co % 16 == 0 ? 16 : 8; }
 // parameters give shape-only blocks.
 std::optional<Value> blocked_weight(Value w) {
   Graph& g = *w.graph();
-  const ValueInfo& info = g.value(g.storage_of(w.id()));
-  if (info.kind != ValueKind::param) return std::nullopt;
-  const std::string name = info.name + "^blocked";
-  if (int id = g.find(name); id >= 0) return Value(&g, id);
+  if (g.value(g.storage_of(w.id())).kind != ValueKind::param) return std::nullopt;
   const int64_t Co = w.dim(0), taps = numel(w.shape()) / Co, bw = weight_block(Co);
-  const Shape shape{Co / bw, taps, bw};
-  if (info.shape_only) return g.shape_only_param(name, shape, info.dtype);
-  std::vector<float> t(info.data.size());
-  for (int64_t co = 0; co < Co; ++co)
-    for (int64_t k = 0; k < taps; ++k)
-      t[static_cast<size_t>((co / bw * taps + k) * bw + co % bw)] = info.data[static_cast<size_t>(co * taps + k)];
-  return g.param(name, shape, std::move(t), info.dtype);
+  return derived_param(w, "^blocked", {Co / bw, taps, bw}, [&](const std::vector<float>& v) {
+    std::vector<float> t(v.size());
+    for (int64_t co = 0; co < Co; ++co)
+      for (int64_t k = 0; k < taps; ++k)
+        t[static_cast<size_t>((co / bw * taps + k) * bw + co % bw)] = v[static_cast<size_t>(co * taps + k)];
+    return t;
+  });
 }
 
 // 3x3, stride 1 or 2, over rows of whole vec4 texels (shaders/conv3x3_vec4.comp), with

@@ -32,26 +32,22 @@ constexpr double kG[6][3] = {{1.0 / 4, 0, 0},
 // The transformed weights of a parameter w [Co, Ci, 3, 3]: U [36, Ci, Co] with
 // U[6i + j][ci][co] = (G w[co][ci] G^T)[i][j], made once per parameter.
 Value winograd_weight(Value w) {
-  Graph& g = *w.graph();
-  const ValueInfo& info = g.value(g.storage_of(w.id()));
-  const std::string name = info.name + "^winograd";
-  if (int id = g.find(name); id >= 0) return Value(&g, id);
   const int64_t Co = w.dim(0), Ci = w.dim(1);
-  const Shape shape{36, Ci, Co};
-  if (info.shape_only) return g.shape_only_param(name, shape, info.dtype);
-  std::vector<float> u(static_cast<size_t>(36 * Ci * Co));
-  for (int64_t co = 0; co < Co; ++co)
-    for (int64_t ci = 0; ci < Ci; ++ci) {
-      const float* k = &info.data[static_cast<size_t>((co * Ci + ci) * 9)];
-      double gk[6][3];  // G k
-      for (int i = 0; i < 6; ++i)
-        for (int c = 0; c < 3; ++c) gk[i][c] = kG[i][0] * k[c] + kG[i][1] * k[3 + c] + kG[i][2] * k[6 + c];
-      for (int i = 0; i < 6; ++i)
-        for (int j = 0; j < 6; ++j)
-          u[static_cast<size_t>(((i * 6 + j) * Ci + ci) * Co + co)] =
-              static_cast<float>(gk[i][0] * kG[j][0] + gk[i][1] * kG[j][1] + gk[i][2] * kG[j][2]);
-    }
-  return g.param(name, shape, std::move(u), info.dtype);
+  return derived_param(w, "^winograd", {36, Ci, Co}, [&](const std::vector<float>& v) {
+    std::vector<float> u(static_cast<size_t>(36 * Ci * Co));
+    for (int64_t co = 0; co < Co; ++co)
+      for (int64_t ci = 0; ci < Ci; ++ci) {
+        const float* k = &v[static_cast<size_t>((co * Ci + ci) * 9)];
+        double gk[6][3];  // G k
+        for (int i = 0; i < 6; ++i)
+          for (int c = 0; c < 3; ++c) gk[i][c] = kG[i][0] * k[c] + kG[i][1] * k[3 + c] + kG[i][2] * k[6 + c];
+        for (int i = 0; i < 6; ++i)
+          for (int j = 0; j < 6; ++j)
+            u[static_cast<size_t>(((i * 6 + j) * Ci + ci) * Co + co)] =
+                static_cast<float>(gk[i][0] * kG[j][0] + gk[i][1] * kG[j][1] + gk[i][2] * kG[j][2]);
+      }
+    return u;
+  });
 }
 
 class WinogradConvNode : public Op {

@@ -1,5 +1,6 @@
 // Helpers shared by the op files (not part of the public op API).
 #pragma once
+#include <functional>
 #include <memory>
 #include <optional>
 #include <span>
@@ -42,6 +43,21 @@ class WorkspaceNode : public Op {
 };
 inline Value workspace(Graph& g, const Shape& shape, DType dtype) {
   return g.add(std::make_unique<WorkspaceNode>(), {}, shape, dtype);
+}
+
+// A parameter made once from parameter `w` (a weight in the layout a kernel reads):
+// named after w's storage with `suffix`, found again on the next call, and
+// shape-only when w is. `make` maps w's values to the new ones.
+inline Value derived_param(Value w, const std::string& suffix, const Shape& shape,
+                           const std::function<std::vector<float>(const std::vector<float>&)>& make) {
+  Graph& g = *w.graph();
+  const int storage = g.storage_of(w.id());
+  const std::string name = g.value(storage).name + suffix;
+  if (int id = g.find(name); id >= 0) return Value(&g, id);
+  const DType dtype = g.value(storage).dtype;
+  if (g.value(storage).shape_only) return g.shape_only_param(name, shape, dtype);
+  std::vector<float> data = make(g.value(storage).data);  // before g.param: it may move w's info
+  return g.param(name, shape, std::move(data), dtype);
 }
 
 // Runs `body(first, count)` over [0, total) in chunks of at most `per_chunk` items.
