@@ -20,6 +20,7 @@ layout(constant_id = 4) const int BIAS = 0;      // 0 none, 1 per column n, 2 pe
 layout(constant_id = 5) const int RESIDUAL = 0;
 layout(constant_id = 6) const int NT = 0;        // 1: B(k, n) at n * b_sn + k
 layout(constant_id = 7) const int TM = 8;        // rows of C per invocation (8 or 16)
+layout(constant_id = 8) const int R4 = 0;        // 1: R bound as vec4 texels (VEC4_OUT only)
 #if H8
 layout(set = 0, binding = 0) uniform usamplerBuffer A4;
 layout(set = 0, binding = 1) uniform usamplerBuffer B4;
@@ -137,6 +138,16 @@ void main() {
 #endif
   }
 
+#if VEC4_OUT
+  // the bias of this invocation's 8 columns, fetched once rather than once a row
+  vec4 bias_n[2] = vec4[2](vec4(0.0), vec4(0.0));
+  if (BIAS == 1) {
+    [[unroll]] for (int h = 0; h < 2; ++h) {
+      const int n = p.bias_off + n0 + 4 * h;
+      if (n0 + 4 * h < p.N) bias_n[h] = vec4(LOAD(BIASV, n), LOAD(BIASV, n + 1), LOAD(BIASV, n + 2), LOAD(BIASV, n + 3));
+    }
+  }
+#endif
   [[unroll]] for (int i = 0; i < TM; ++i) {
     int m = m0 + i;
     if (m >= p.M) break;
@@ -147,11 +158,12 @@ void main() {
       int n = n0 + 4 * h;
       if (n >= p.N) break;
       vec4 v = acc[i][h] * p.alpha;
-      if (BIAS == 1) v += vec4(LOAD(BIASV, p.bias_off + n), LOAD(BIASV, p.bias_off + n + 1), LOAD(BIASV, p.bias_off + n + 2),
-                               LOAD(BIASV, p.bias_off + n + 3));
+      if (BIAS == 1) v += bias_n[h];
       if (BIAS == 2) v += LOAD(BIASV, p.bias_off + m);
       int c = b * p.c_sb + m * p.c_sm + n;
-      if (RESIDUAL == 1) v = vec4(LOAD(R, p.r_off + c), LOAD(R, p.r_off + c + 1), LOAD(R, p.r_off + c + 2), LOAD(R, p.r_off + c + 3)) + v;
+      if (RESIDUAL == 1 && R4 == 1) v = texelFetch(R, (p.r_off + c) >> 2) + v;
+      if (RESIDUAL == 1 && R4 == 0)
+        v = vec4(LOAD(R, p.r_off + c), LOAD(R, p.r_off + c + 1), LOAD(R, p.r_off + c + 2), LOAD(R, p.r_off + c + 3)) + v;
       STORE4(C, (p.c_off + c) >> 2, v / p.div);
     }
 #else

@@ -136,17 +136,24 @@ void record_gemm(Dispatcher& d, const std::string& label, const GemmSpec& s, con
         std::optional<Window> wc4;
         if (s.c.c == 1 && s.N % 4 == 0 && s.c.r % 4 == 0 && s.c.b % 4 == 0) wc4 = d.window_vec4(out, c_first, c_count);
         if (wc4) push.c_off = i32(wc4->shift);
+        // with C as vec4 texels, the residual (or the partial sums of earlier K slices)
+        // is read the same way: one fetch where four scalar ones were
+        const std::optional<Window> wr4 = wc4 && s.residual ? d.window_vec4(res, c_first, c_count) : std::nullopt;
         for (int64_t k0 = 0; k0 < s.K; k0 += kc) {
           const bool first = k0 == 0, last = k0 + kc >= s.K;
+          const bool reads = !first || s.residual;  // binding 3 is read
+          const std::optional<Window>& r4 = first ? wr4 : wc4;
+          const bool vec4_r = reads && r4.has_value();
           auto p = push;
           p.K = i32(std::min(kc, s.K - k0));
           p.a_off = i32(wa4->shift + k0);
           p.b_off = i32(wb4->shift + k0 * (nt ? 1 : s.bm.r));
           p.div = last ? s.div : 1.0f;
           if (!first) p.r_off = i32(wc.shift);
+          if (vec4_r) p.r_off = i32(r4->shift);
           const char* shader = packed ? (wc4 ? "gemm_h8_o4" : "gemm_h8") : (wc4 ? "gemm_vec4_o4" : "gemm_vec4");
-          d.dispatch(shader, {8, 8, 8, 8, first ? bias_kind : 0u, first ? residual : 1u, nt, tm},
-                     {*wa4, *wb4, wbias, first ? wr : wc}, wc4 ? *wc4 : wc, p, groups, label);
+          d.dispatch(shader, {8, 8, 8, 8, first ? bias_kind : 0u, first ? residual : 1u, nt, tm, vec4_r ? 1u : 0u},
+                     {*wa4, *wb4, wbias, vec4_r ? *r4 : first ? wr : wc}, wc4 ? *wc4 : wc, p, groups, label);
         }
         continue;
       }
