@@ -141,9 +141,8 @@ void record_gemm(Dispatcher& d, const std::string& label, const GemmSpec& s, con
         const std::optional<Window> wr4 = wc4 && s.residual ? d.window_vec4(res, c_first, c_count) : std::nullopt;
         for (int64_t k0 = 0; k0 < s.K; k0 += kc) {
           const bool first = k0 == 0, last = k0 + kc >= s.K;
-          const bool reads = !first || s.residual;  // binding 3 is read
-          const std::optional<Window>& r4 = first ? wr4 : wc4;
-          const bool vec4_r = reads && r4.has_value();
+          const std::optional<Window>& r4 = first ? wr4 : wc4;  // what binding 3 reads, as vec4 texels
+          const bool vec4_r = (!first || s.residual) && r4.has_value();
           auto p = push;
           p.K = i32(std::min(kc, s.K - k0));
           p.a_off = i32(wa4->shift + k0);

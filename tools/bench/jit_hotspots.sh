@@ -32,8 +32,9 @@ for tool in perf gdb python3; do
   command -v "$tool" >/dev/null || { echo "jit_hotspots: $tool is not installed" >&2; exit 2; }
 done
 
+pid=""
 work=$(mktemp -d)
-trap 'kill "$pid" 2>/dev/null || true; rm -rf "$work"' EXIT
+trap '[ -z "$pid" ] || kill "$pid" 2>/dev/null || true; rm -rf "$work"' EXIT
 "$@" >"$work/command.out" 2>&1 &
 pid=$!
 sleep "$warm"
