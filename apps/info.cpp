@@ -136,29 +136,19 @@ void print_model(const InfoOptions& o) {
   for (int64_t ch : vcfg.block_out_channels) std::printf(" %lld", static_cast<long long>(ch));
   std::printf(", %d resnets per block, scaling factor %g\n", vcfg.layers_per_block, vcfg.scaling_factor);
 
-  // Build each graph with shape-only weights at the requested size and measure it.
+  // Each stage's graph with shape-only weights at the requested size, as the pipeline
+  // builds it (diffusion/memory_plan.h).
   const int64_t h = H / f, w = W / f, E = o.batch;
-  models::Weights uw(nullptr, dt, "unet");
-  Graph ug(dt);
-  ug.set_cpu_kernels(cpu);
-  Value y = models::build_unet(ug, uw, ucfg, ug.input("sample", {E, ucfg.in_channels, h, w}, dt), ug.input("t", {E}),
-                               ug.input("context", {E, 2, ucfg.cross_attention_dim}, dt));
-  ug.mark_output(y, "out");
-  GraphMemory mu = graph_memory(ug);
-  models::Weights vw(nullptr, dt, "vae");
-  Graph eg(dt), dg(dt);
-  eg.set_cpu_kernels(cpu);
-  dg.set_cpu_kernels(cpu);
-  eg.mark_output(models::build_vae_encoder(eg, vw, vcfg, eg.input("image", {1, vcfg.in_channels, H, W}, dt)), "mean");
-  uint64_t encoder_parameters = vw.parameter_count();
-  dg.mark_output(models::build_vae_decoder(dg, vw, vcfg, dg.input("latent", {1, vcfg.latent_channels, h, w}, dt)), "out");
-  GraphMemory me = graph_memory(eg), md = graph_memory(dg);
+  const diffusion::StageMemory u = diffusion::unet_memory(ucfg, dt, E, h, w, 2, cpu);
+  const diffusion::StageMemory enc = diffusion::encoder_memory(vcfg, dt, H, W, cpu);
+  const diffusion::StageMemory dec = diffusion::decoder_memory(vcfg, dt, h, w, cpu);
+  const GraphMemory &mu = u.memory, &me = enc.memory, &md = dec.memory;
 
-  std::printf("parameters: U-Net %s (checkpoint: %s)\n", with_commas(uw.parameter_count()).c_str(),
+  std::printf("parameters: U-Net %s (checkpoint: %s)\n", with_commas(u.parameters).c_str(),
               checkpoint("unet").c_str());
   std::printf("            VAE %s = encoder %s + decoder %s (checkpoint: %s)\n",
-              with_commas(vw.parameter_count()).c_str(), with_commas(encoder_parameters).c_str(),
-              with_commas(vw.parameter_count() - encoder_parameters).c_str(), checkpoint("vae").c_str());
+              with_commas(enc.parameters + dec.parameters).c_str(), with_commas(enc.parameters).c_str(),
+              with_commas(dec.parameters).c_str(), checkpoint("vae").c_str());
   std::printf("device memory, %s, %s kernels, %lldx%lld (latent %lldx%lld), ensemble batch %lld:\n", o.precision.c_str(),
               o.kernels.c_str(),
               static_cast<long long>(W), static_cast<long long>(H), static_cast<long long>(w), static_cast<long long>(h),

@@ -39,6 +39,17 @@ struct PlanRequest {
   bool cpu_kernels = false;        // graphs for a CPU device (Graph::set_cpu_kernels)
 };
 
+// One stage's executor measured from a shape-only graph (no weights needed), built
+// as the pipeline builds it, and the parameters that graph reads.
+struct StageMemory {
+  GraphMemory memory;
+  uint64_t parameters = 0;
+};
+StageMemory unet_memory(const models::UNetConfig& c, DType dt, int64_t batch, int64_t h, int64_t w, int64_t tokens,
+                        bool cpu_kernels);
+StageMemory encoder_memory(const models::VaeConfig& c, DType dt, int64_t H, int64_t W, bool cpu_kernels);
+StageMemory decoder_memory(const models::VaeConfig& c, DType dt, int64_t h, int64_t w, bool cpu_kernels);
+
 // Sizes every stage with shape-only graphs (no weights needed).
 RunPlan plan_run(const models::UNetConfig& unet, const models::VaeConfig& vae, DType precision, const PlanRequest& r);
 
