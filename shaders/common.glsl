@@ -3,7 +3,12 @@
 // OUT_FORMAT = r32f or r16f, or an fp32 storage buffer) and small index helpers.
 // Arithmetic is fp32.
 
-#define INPUT(b, name) layout(set = 0, binding = b) uniform samplerBuffer name
+// Inputs are declared as textureBuffer (an image with no sampler, fetched with
+// texelFetch through GL_EXT_samplerless_texture_functions), not samplerBuffer:
+// a sampled image of Dim Buffer is invalid in SPIR-V 1.6 and newer drivers warn
+// about it (Mesa 25 lavapipe, through the validation callback).
+#extension GL_EXT_samplerless_texture_functions : require
+#define INPUT(b, name) layout(set = 0, binding = b) uniform textureBuffer name
 // OUTPUT4: an output written 4 elements per store (Dispatcher::window_vec4); texel
 // i holds elements 4i..4i+3. STORAGE_OUT = 1 (the "f32s" and "f16s" variants): the
 // output is a storage buffer, which lavapipe writes several times faster than a

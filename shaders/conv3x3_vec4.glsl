@@ -30,7 +30,7 @@ layout(constant_id = 8) const int PAD = 1;  // top and left padding: 1, or 0 (S 
 layout(constant_id = 9) const int BW4 = 4;  // texels across a block of the weights (CO4 <= BW4)
 INPUT(0, X4);
 #if H8
-layout(set = 0, binding = 1) uniform usamplerBuffer W4;
+layout(set = 0, binding = 1) uniform utextureBuffer W4;
 // out[c] = the 4 output channels c of a tap, called for c = 0 .. CO4 - 1 (c a
 // constant): an even c fetches packed texel i, 8 channels, and fills out[c] and
 // out[c + 1]; an odd c was filled by the call before.

@@ -22,8 +22,8 @@ layout(constant_id = 6) const int NT = 0;        // 1: B(k, n) at n * b_sn + k
 layout(constant_id = 7) const int TM = 8;        // rows of C per invocation (8 or 16)
 layout(constant_id = 8) const int R4 = 0;        // 1: R bound as vec4 texels (VEC4_OUT only)
 #if H8
-layout(set = 0, binding = 0) uniform usamplerBuffer A4;
-layout(set = 0, binding = 1) uniform usamplerBuffer B4;
+layout(set = 0, binding = 0) uniform utextureBuffer A4;
+layout(set = 0, binding = 1) uniform utextureBuffer B4;
 #define KT 8  // k per texel
 #else
 INPUT(0, A4);

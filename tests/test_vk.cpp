@@ -5,6 +5,7 @@
 #include <filesystem>
 
 #include "engine/error.h"
+#include "engine/vk/shader_registry.h"
 #include "tests/testing.h"
 
 using namespace diffcalib;
@@ -102,4 +103,28 @@ TEST(Vk, TestsRunUnderTheValidationLayer) {
   const char* off = std::getenv("DIFFCALIB_TEST_NO_VALIDATION");
   if (off && std::string(off) == "1") return;  // explicitly disabled by the developer
   EXPECT_TRUE(runtime().context().validation_enabled());
+}
+
+// Inputs are uniform texel buffers declared as images without a sampler
+// (textureBuffer). A samplerBuffer declaration compiles to OpTypeSampledImage of
+// Dim Buffer, which SPIR-V 1.6 forbids and Mesa 25's lavapipe reports through the
+// validation callback on every pipeline: no embedded module may contain one.
+TEST(Vk, EmbeddedShadersDeclareNoSampledImages) {
+  constexpr uint32_t kMagic = 0x07230203, kOpTypeSampledImage = 27;
+  const auto shaders = vk::embedded_shaders();
+  ASSERT_FALSE(shaders.empty());
+  for (const auto& s : shaders) {
+    const std::string name = std::string(s.name) + " (" + s.variant + ")";
+    ASSERT_GT(s.words, 5u) << name;
+    ASSERT_EQ(s.code[0], kMagic) << name;
+    size_t sampled_images = 0, i = 5;  // after the header
+    while (i < s.words) {
+      const uint32_t count = s.code[i] >> 16, opcode = s.code[i] & 0xffffu;
+      ASSERT_GT(count, 0u) << name << ": malformed instruction at word " << i;
+      if (opcode == kOpTypeSampledImage) ++sampled_images;
+      i += count;
+    }
+    EXPECT_EQ(i, s.words) << name << ": the last instruction runs past the module";
+    EXPECT_EQ(sampled_images, 0u) << name;
+  }
 }
