@@ -216,7 +216,7 @@ void run_model_bench(const BenchOptions& o) {
     const double warmup = steps.front();
     steps.erase(steps.begin());
     const double step = median_of(steps);
-    nlohmann::json j = {{"device", rt.context().info().name}, {"precision", o.precision},
+    nlohmann::json j = {{"device", rt.context().info().name}, {"driver", rt.context().info().driver}, {"precision", o.precision},
                         {"processing_res", std::to_string(W) + "x" + std::to_string(H)}, {"ensemble", o.ensemble},
                         {"steps", o.steps}, {"setup_ms", setup_ms}, {"warmup_ms", warmup}, {"unet_step_ms", step},
                         {"unet_steps_ms", steps},
@@ -232,7 +232,7 @@ void run_model_bench(const BenchOptions& o) {
   calib::solve_4dof(r.incident);  // timed, result unused
   auto t2 = std::chrono::steady_clock::now();
   const double step = median_of(r.step_ms);
-  nlohmann::json j = {{"device", rt.context().info().name}, {"precision", o.precision},
+  nlohmann::json j = {{"device", rt.context().info().name}, {"driver", rt.context().info().driver}, {"precision", o.precision},
                       {"processing_res", std::to_string(W) + "x" + std::to_string(H)}, {"ensemble", o.ensemble},
                       {"steps", o.steps}, {"setup_ms", setup_ms}, {"vae_encode_ms", r.encode_ms},
                       {"unet_step_ms", step}, {"unet_steps_ms", r.step_ms}, {"vae_decode_ms", r.decode_ms},
@@ -264,8 +264,8 @@ void run_bench(const BenchOptions& o) {
   Runtime rt(ro);
   DType dt = o.precision == "fp16" ? DType::f16 : DType::f32;
   if (!o.json)
-    std::printf("device: %s, %s, median of %d\n%-10s %-26s %10s %10s %12s %12s\n", rt.context().info().name.c_str(),
-                o.precision.c_str(), o.reps, "op", "shape", "ms", "GFLOP/s", "sgemm ms", "sgemm GF/s");
+    std::printf("device: %s (%s), %s, median of %d\n%-10s %-26s %10s %10s %12s %12s\n", rt.context().info().name.c_str(),
+                rt.context().info().driver.c_str(), o.precision.c_str(), o.reps, "op", "shape", "ms", "GFLOP/s", "sgemm ms", "sgemm GF/s");
   for (const Case& c : cases) {
     Result r = run_case(rt, c, dt, o.reps);
     std::string shape;
@@ -276,10 +276,12 @@ void run_bench(const BenchOptions& o) {
     double rate = r.gflop > 0 ? r.gflop / (r.ms * 1e-3) : 0;
     double blas_rate = r.blas_ms > 0 ? r.gflop / (r.blas_ms * 1e-3) : 0;
     if (o.json) {
-      std::printf("{\"device\": \"%s\", \"precision\": \"%s\", \"op\": \"%s\", \"shape\": [%s], \"ms\": %.3f, "
-                  "\"gflop\": %.3f, \"gflops_per_s\": %.2f, \"gb_per_s\": %.2f, \"sgemm_ms\": %.3f, \"sgemm_gflops_per_s\": %.2f}\n",
-                  rt.context().info().name.c_str(), o.precision.c_str(), c.op.c_str(), shape.c_str(), r.ms, r.gflop,
-                  rate, r.bytes > 0 ? r.bytes / (r.ms * 1e6) : 0.0, r.blas_ms, blas_rate);
+      const nlohmann::json j = {{"device", rt.context().info().name}, {"driver", rt.context().info().driver},
+                                {"precision", o.precision}, {"op", c.op}, {"shape", c.shape}, {"ms", r.ms},
+                                {"gflop", r.gflop}, {"gflops_per_s", rate},
+                                {"gb_per_s", r.bytes > 0 ? r.bytes / (r.ms * 1e6) : 0.0}, {"sgemm_ms", r.blas_ms},
+                                {"sgemm_gflops_per_s", blas_rate}};
+      std::printf("%s\n", j.dump().c_str());
     } else {
       std::string bandwidth;
       if (r.bytes > 0) bandwidth = "  (" + std::to_string(r.bytes / (r.ms * 1e6)) + " GB/s)";

@@ -54,8 +54,9 @@ std::string with_commas(uint64_t v) {
 void print_devices(const InfoOptions& o) {
   std::printf("Vulkan devices:\n");
   for (const auto& d : vk::Context::list_devices())
-    std::printf("  %u: %s (%s, %.1f GiB device-local)\n", d.index, d.name.c_str(), type_name(d.type),
-                static_cast<double>(d.device_local_bytes) / (1 << 30));
+    std::printf("  %u: %s (%s, %.1f GiB device-local%s%s)\n", d.index, d.name.c_str(), type_name(d.type),
+                static_cast<double>(d.device_local_bytes) / (1 << 30), d.driver.empty() ? "" : "; driver ",
+                d.driver.c_str());
   vk::ContextOptions co;
   co.device = o.device;
   co.cache_dir = "-";

@@ -393,6 +393,8 @@ TEST(BenchCli, ModelBenchReportsTheContractKeysAndMedians) {
                         "peak_device_bytes", "unet_gflop", "unet_gflops_per_s"})
     EXPECT_TRUE(j.contains(k)) << k << " missing from " << r.out;
   ASSERT_EQ(j["unet_steps_ms"].size(), 4u);
+  // timings are only comparable on one driver: the JSON names it (lavapipe is Vulkan 1.3)
+  EXPECT_NE(j.value("driver", std::string()).find("Mesa"), std::string::npos) << r.out;
   EXPECT_DOUBLE_EQ(j["unet_step_ms"].get<double>(), median(j["unet_steps_ms"].get<std::vector<double>>()));
   EXPECT_GT(j["unet_gflop"].get<double>(), 0);
   EXPECT_NEAR(j["unet_gflops_per_s"].get<double>(), j["unet_gflop"].get<double>() / (j["unet_step_ms"].get<double>() * 1e-3),
@@ -405,4 +407,14 @@ TEST(BenchCli, ModelBenchReportsTheContractKeysAndMedians) {
   ASSERT_EQ(j["unet_steps_ms"].size(), 3u);
   EXPECT_GT(j["warmup_ms"].get<double>(), 0);
   EXPECT_DOUBLE_EQ(j["unet_step_ms"].get<double>(), median(j["unet_steps_ms"].get<std::vector<double>>()));
+
+  // a single kernel: one JSON object a line, with the same device and driver
+  r = run_cli("bench --op gemm --shape 24,16,8 --reps 2 --json");
+  ASSERT_EQ(r.code, 0) << r.err;
+  j = nlohmann::json::parse(r.out, nullptr, false);
+  ASSERT_FALSE(j.is_discarded()) << r.out;
+  EXPECT_EQ(j["op"], "gemm");
+  EXPECT_EQ(j["shape"], nlohmann::json::array({24, 16, 8}));
+  EXPECT_DOUBLE_EQ(j["gflop"].get<double>(), 2.0 * 24 * 16 * 8 * 1e-9);
+  EXPECT_NE(j.value("driver", std::string()).find("Mesa"), std::string::npos) << r.out;
 }

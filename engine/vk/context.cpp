@@ -107,6 +107,15 @@ DeviceInfo describe(VkPhysicalDevice pd, uint32_t index) {
   info.name = p.deviceName;
   info.type = p.deviceType;
   info.api_version = p.apiVersion;
+  if (p.apiVersion >= VK_API_VERSION_1_2) {
+    VkPhysicalDeviceDriverProperties d{VK_STRUCTURE_TYPE_PHYSICAL_DEVICE_DRIVER_PROPERTIES};
+    VkPhysicalDeviceProperties2 p2{VK_STRUCTURE_TYPE_PHYSICAL_DEVICE_PROPERTIES_2};
+    p2.pNext = &d;
+    vkGetPhysicalDeviceProperties2(pd, &p2);
+    const std::string name(d.driverName, strnlen(d.driverName, VK_MAX_DRIVER_NAME_SIZE));
+    const std::string version(d.driverInfo, strnlen(d.driverInfo, VK_MAX_DRIVER_INFO_SIZE));
+    info.driver = version.empty() ? name : name.empty() ? version : name + ", " + version;
+  }
   for (uint32_t i = 0; i < m.memoryHeapCount; ++i)
     if (m.memoryHeaps[i].flags & VK_MEMORY_HEAP_DEVICE_LOCAL_BIT)
       info.device_local_bytes = std::max<uint64_t>(info.device_local_bytes, m.memoryHeaps[i].size);

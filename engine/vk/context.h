@@ -21,6 +21,9 @@ struct DeviceInfo {
   VkPhysicalDeviceType type = VK_PHYSICAL_DEVICE_TYPE_OTHER;
   uint32_t api_version = 0;
   uint64_t device_local_bytes = 0;
+  // The driver's name and version string (VkPhysicalDeviceDriverProperties, Vulkan
+  // 1.2), e.g. "llvmpipe, Mesa 22.3.6 (LLVM 15.0.6)"; empty on 1.0 / 1.1 devices.
+  std::string driver;
 };
 
 struct ContextOptions {
