@@ -128,3 +128,14 @@ TEST(Vk, EmbeddedShadersDeclareNoSampledImages) {
     EXPECT_EQ(sampled_images, 0u) << name;
   }
 }
+
+// GPU timestamps wrap at 2^timestampValidBits (36 on some GPUs): a pair that
+// straddles the wrap still measures the ticks in between.
+TEST(Vk, TimestampDifferencesSurviveTheCounterWrapping) {
+  EXPECT_EQ(vk::timestamp_ticks(100, 350, 64), 250u);
+  EXPECT_EQ(vk::timestamp_ticks(100, 350, 36), 250u);
+  const uint64_t top36 = (1ull << 36) - 1;
+  EXPECT_EQ(vk::timestamp_ticks(top36 - 9, 20, 36), 30u);  // 10 ticks to the wrap, 20 after
+  EXPECT_EQ(vk::timestamp_ticks(~0ull - 4, 5, 64), 10u);
+  EXPECT_EQ(vk::timestamp_ticks(7, 7, 36), 0u);
+}

@@ -299,6 +299,7 @@ void Context::create_device() {
   vkGetPhysicalDeviceQueueFamilyProperties(physical_, &nq, nullptr);
   std::vector<VkQueueFamilyProperties> qf(nq);
   vkGetPhysicalDeviceQueueFamilyProperties(physical_, &nq, qf.data());
+  limits_.timestamp_valid_bits = qf[queue_family_].timestampValidBits;
   limits_.timestamps = qf[queue_family_].timestampValidBits > 0 && l.timestampComputeAndGraphics;
 
   VkPhysicalDeviceShaderFloat16Int8Features f16{VK_STRUCTURE_TYPE_PHYSICAL_DEVICE_SHADER_FLOAT16_INT8_FEATURES};

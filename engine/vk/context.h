@@ -57,6 +57,7 @@ struct DeviceLimits {
   uint32_t subgroup_size = 1;
   uint32_t max_push_constants = 128;
   float timestamp_period_ns = 1.0f;
+  uint32_t timestamp_valid_bits = 64;  // of the compute queue: ticks wrap at 2^bits (36 on some GPUs)
   bool timestamps = false;
   bool float16_arithmetic = false;
   bool storage16 = false;

@@ -223,9 +223,12 @@ std::vector<std::pair<std::string, double>> Program::timings() const {
   check_vk(vkGetQueryPoolResults(ctx_.device(), queries_, 0, queries_used_, ticks.size() * sizeof(uint64_t),
                                  ticks.data(), sizeof(uint64_t), VK_QUERY_RESULT_64_BIT | VK_QUERY_RESULT_WAIT_BIT),
            "vkGetQueryPoolResults");
-  double ns = ctx_.limits().timestamp_period_ns;
+  const double ns = ctx_.limits().timestamp_period_ns;
+  out.reserve(labels_.size());
   for (size_t i = 0; i < labels_.size(); ++i)
-    out.emplace_back(labels_[i], static_cast<double>(ticks[2 * i + 1] - ticks[2 * i]) * ns * 1e-6);
+    out.emplace_back(labels_[i], static_cast<double>(timestamp_ticks(ticks[2 * i], ticks[2 * i + 1],
+                                                                     ctx_.limits().timestamp_valid_bits)) *
+                                     ns * 1e-6);
   return out;
 }
 

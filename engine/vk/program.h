@@ -34,6 +34,14 @@ struct TensorBinding {
   VkDeviceSize bytes() const { return elements * (f16 ? 2 : 4); }
 };
 
+// Ticks from start to end of a timestamp pair whose counter has valid_bits bits:
+// the difference modulo 2^valid_bits, so a counter that wrapped in between still
+// gives the elapsed ticks (Vulkan leaves the bits above valid_bits zero).
+inline uint64_t timestamp_ticks(uint64_t start, uint64_t end, uint32_t valid_bits) {
+  const uint64_t mask = valid_bits >= 64 ? ~0ull : (1ull << valid_bits) - 1;
+  return (end - start) & mask;
+}
+
 class Program {
  public:
   explicit Program(Context& ctx);
