@@ -459,8 +459,7 @@ class SplitTest : public VulkanTest {
 
 // With a per-binding limit of 4096 elements every op below must split its dispatch
 // into windows; the result must not change.
-TEST_F(SplitTest, OpsSplitWhenTensorsExceedOneBinding) {
-  Runtime& small = small_binding_runtime(4096);
+void expect_split_graph_unchanged(Runtime& small, std::mt19937& rng) {
   Graph g;
   // conv1 splits by sample (2400 elements each), conv2 by output channel (4800 per sample),
   // group norm between (sample, group) slices.
@@ -499,6 +498,33 @@ TEST_F(SplitTest, OpsSplitWhenTensorsExceedOneBinding) {
   // (attention over these large tokens is ill-conditioned against a reference fed
   // double-rounded tokens; the bit comparison above covers it)
   expect_close(got["cat"], ops::ref::concat({&rs, &rc}, 1), 1e-5, 1e-6, "split concat");
+}
+
+TEST_F(SplitTest, OpsSplitWhenTensorsExceedOneBinding) { expect_split_graph_unchanged(small_binding_runtime(4096), rng); }
+
+// The same windows with buffer offsets aligned to 256 bytes, the most the Vulkan
+// spec lets a device ask (lavapipe asks 16): views then start up to 63 fp32
+// elements before their window, and every kernel must honour that shift.
+TEST_F(SplitTest, WindowsHonourTheStrictestOffsetAlignment) {
+  RuntimeOptions o;
+  o.context.validation = runtime().context().validation_enabled();
+  o.context.max_binding_elements = 4096;
+  o.context.min_offset_alignment = 256;
+  Runtime strict(o);
+  ASSERT_EQ(strict.context().limits().min_texel_offset_alignment, 256u);
+  ASSERT_EQ(strict.context().limits().min_storage_offset_alignment, 256u);
+  expect_split_graph_unchanged(strict, rng);
+
+  Graph g;
+  HostTensor x = random_tensor({300, 50}, rng), w = random_tensor({30, 50}, rng);
+  g.mark_output(ops::linear(g.input("x", x.shape), g.param("w", w, DType::f32)), "y");
+  auto got = run(strict, g, {{"x", x}}, {"y"});
+  EXPECT_EQ(got["y"].data, run(runtime(), g, {{"x", x}}, {"y"})["y"].data);
+  expect_close(got["y"], ops::ref::linear(x, w, nullptr, nullptr), 2e-6, 1e-6, "split linear, 256-byte offsets");
+  for (const auto& m : strict.context().take_validation_messages()) ADD_FAILURE() << "validation: " << m;
+
+  o.context.min_offset_alignment = 96;
+  EXPECT_THROW(Runtime bad(o), Error);
 }
 
 TEST_F(SplitTest, GemmSplitsRowsOfOneLargeMatrix) {

@@ -17,12 +17,21 @@ bool validation_wanted() {
   const char* off = std::getenv("DIFFCALIB_TEST_NO_VALIDATION");
   return !(off && std::string(off) == "1");
 }
+
+// DIFFCALIB_TEST_OFFSET_ALIGNMENT=256 runs the tests' runtimes with buffer-offset
+// alignments raised to that many bytes (ContextOptions::min_offset_alignment).
+vk::ContextOptions test_context() {
+  vk::ContextOptions c;
+  c.validation = validation_wanted();
+  if (const char* a = std::getenv("DIFFCALIB_TEST_OFFSET_ALIGNMENT")) c.min_offset_alignment = std::strtoull(a, nullptr, 10);
+  return c;
+}
 }  // namespace
 
 Runtime& runtime() {
   static std::unique_ptr<Runtime> rt = [] {
     RuntimeOptions o;
-    o.context.validation = validation_wanted();
+    o.context = test_context();
     return std::make_unique<Runtime>(o);
   }();
   return *rt;
@@ -30,7 +39,7 @@ Runtime& runtime() {
 
 std::unique_ptr<Runtime> budget_runtime(uint64_t max_device_memory) {
   RuntimeOptions o;
-  o.context.validation = validation_wanted();
+  o.context = test_context();
   o.max_device_memory = max_device_memory;
   return std::make_unique<Runtime>(o);
 }
@@ -38,7 +47,7 @@ std::unique_ptr<Runtime> budget_runtime(uint64_t max_device_memory) {
 Runtime& gpu_kernel_runtime() {
   static std::unique_ptr<Runtime> rt = [] {
     RuntimeOptions o;
-    o.context.validation = validation_wanted();
+    o.context = test_context();
     o.context.kernels = "gpu";
     return std::make_unique<Runtime>(o);
   }();
@@ -68,7 +77,7 @@ std::vector<std::string> take_all_validation_messages() {
 Runtime& texel_output_runtime() {
   static std::unique_ptr<Runtime> rt = [] {
     RuntimeOptions o;
-    o.context.validation = validation_wanted();
+    o.context = test_context();
     o.context.storage_outputs = false;
     return std::make_unique<Runtime>(o);
   }();
@@ -79,7 +88,7 @@ Runtime& small_binding_runtime(uint64_t elements) {
   auto& rt = small_runtimes()[elements];
   if (!rt) {
     RuntimeOptions o;
-    o.context.validation = validation_wanted();
+    o.context = test_context();
     o.context.max_binding_elements = elements;
     rt = std::make_unique<Runtime>(o);
   }

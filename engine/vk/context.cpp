@@ -1,6 +1,7 @@
 #include "engine/vk/context.h"
 
 #include <algorithm>
+#include <bit>
 #include <cctype>
 #include <cstdlib>
 #include <cstring>
@@ -176,6 +177,9 @@ std::vector<DeviceInfo> Context::list_devices() {
 Context::Context(const ContextOptions& options) {
   const char* env_validation = std::getenv("DIFFCALIB_VALIDATION");
   bool validation = options.validation || (env_validation && std::string(env_validation) == "1");
+  check(options.min_offset_alignment == 0 ||
+            (std::has_single_bit(options.min_offset_alignment) && options.min_offset_alignment <= 256),
+        "min_offset_alignment must be a power of two up to 256, not ", options.min_offset_alignment);
   try {
     create_instance(validation);
     std::string selector = options.device;
@@ -189,6 +193,10 @@ Context::Context(const ContextOptions& options) {
   }
   if (options.max_binding_elements)
     limits_.max_texel_buffer_elements = std::min(limits_.max_texel_buffer_elements, options.max_binding_elements);
+  if (options.min_offset_alignment) {
+    limits_.min_texel_offset_alignment = std::max(limits_.min_texel_offset_alignment, options.min_offset_alignment);
+    limits_.min_storage_offset_alignment = std::max(limits_.min_storage_offset_alignment, options.min_offset_alignment);
+  }
   std::string kernels = options.kernels;
   if (kernels.empty())
     if (const char* env = std::getenv("DIFFCALIB_KERNELS")) kernels = env;

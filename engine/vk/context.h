@@ -38,6 +38,10 @@ struct ContextOptions {
   std::string kernels;
   // Overrides the per-binding element limit (tests use it to exercise split dispatches).
   uint64_t max_binding_elements = 0;
+  // Raises minTexelBufferOffsetAlignment and minStorageBufferOffsetAlignment to at
+  // least this many bytes (tests use 256, the most the Vulkan spec allows, to run
+  // lavapipe's 16 as strictly as any GPU could be).
+  uint64_t min_offset_alignment = 0;
   // fp32 outputs bound as storage buffers where they fit maxStorageBufferRange (see
   // Dispatcher::dispatch); false, or DIFFCALIB_STORAGE_OUTPUTS=0: always storage texel buffers.
   bool storage_outputs = true;
