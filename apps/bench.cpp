@@ -188,6 +188,11 @@ void add_profile(nlohmann::json& j, const diffusion::Pipeline& pipe) {
 }
 
 // The real pipeline on a model folder (random weights are fine): one JSON object.
+// The device and driver a timing was taken on: timings compare only on one driver.
+nlohmann::json device_json(Runtime& rt) {
+  return {{"device", rt.context().info().name}, {"driver", rt.context().info().driver}};
+}
+
 void run_model_bench(const BenchOptions& o) {
   check(o.precision == "fp32" || o.precision == "fp16", "--precision must be fp16 or fp32");
   RuntimeOptions ro;
@@ -216,12 +221,11 @@ void run_model_bench(const BenchOptions& o) {
     const double warmup = steps.front();
     steps.erase(steps.begin());
     const double step = median_of(steps);
-    nlohmann::json j = {{"device", rt.context().info().name}, {"driver", rt.context().info().driver}, {"precision", o.precision},
-                        {"processing_res", std::to_string(W) + "x" + std::to_string(H)}, {"ensemble", o.ensemble},
-                        {"steps", o.steps}, {"setup_ms", setup_ms}, {"warmup_ms", warmup}, {"unet_step_ms", step},
-                        {"unet_steps_ms", steps},
-                        {"peak_device_bytes", rt.allocator().stats().peak}, {"unet_gflop", gflop},
-                        {"unet_gflops_per_s", gflop / (step * 1e-3)}};
+    nlohmann::json j = device_json(rt);
+    j.update({{"precision", o.precision}, {"processing_res", std::to_string(W) + "x" + std::to_string(H)},
+              {"ensemble", o.ensemble}, {"steps", o.steps}, {"setup_ms", setup_ms}, {"warmup_ms", warmup},
+              {"unet_step_ms", step}, {"unet_steps_ms", steps}, {"peak_device_bytes", rt.allocator().stats().peak},
+              {"unet_gflop", gflop}, {"unet_gflops_per_s", gflop / (step * 1e-3)}});
     if (o.profile) add_profile(j, pipe);
     std::printf("%s\n", o.json ? j.dump().c_str() : j.dump(2).c_str());
     return;
@@ -232,15 +236,15 @@ void run_model_bench(const BenchOptions& o) {
   calib::solve_4dof(r.incident);  // timed, result unused
   auto t2 = std::chrono::steady_clock::now();
   const double step = median_of(r.step_ms);
-  nlohmann::json j = {{"device", rt.context().info().name}, {"driver", rt.context().info().driver}, {"precision", o.precision},
-                      {"processing_res", std::to_string(W) + "x" + std::to_string(H)}, {"ensemble", o.ensemble},
-                      {"steps", o.steps}, {"setup_ms", setup_ms}, {"vae_encode_ms", r.encode_ms},
-                      {"unet_step_ms", step}, {"unet_steps_ms", r.step_ms}, {"vae_decode_ms", r.decode_ms},
-                      {"solve_ms", std::chrono::duration<double, std::milli>(t2 - t1).count()},
-                      {"total_ms", std::chrono::duration<double, std::milli>(t2 - t0).count()},
-                      {"peak_device_bytes", rt.allocator().stats().peak},
-                      {"reserved_device_bytes", rt.allocator().stats().reserved}, {"unet_gflop", gflop},
-                      {"unet_gflops_per_s", gflop / (step * 1e-3)}};
+  nlohmann::json j = device_json(rt);
+  j.update({{"precision", o.precision}, {"processing_res", std::to_string(W) + "x" + std::to_string(H)},
+            {"ensemble", o.ensemble}, {"steps", o.steps}, {"setup_ms", setup_ms}, {"vae_encode_ms", r.encode_ms},
+            {"unet_step_ms", step}, {"unet_steps_ms", r.step_ms}, {"vae_decode_ms", r.decode_ms},
+            {"solve_ms", std::chrono::duration<double, std::milli>(t2 - t1).count()},
+            {"total_ms", std::chrono::duration<double, std::milli>(t2 - t0).count()},
+            {"peak_device_bytes", rt.allocator().stats().peak},
+            {"reserved_device_bytes", rt.allocator().stats().reserved}, {"unet_gflop", gflop},
+            {"unet_gflops_per_s", gflop / (step * 1e-3)}});
   if (o.profile) add_profile(j, pipe);
   std::printf("%s\n", o.json ? j.dump().c_str() : j.dump(2).c_str());
 }
@@ -264,8 +268,9 @@ void run_bench(const BenchOptions& o) {
   Runtime rt(ro);
   DType dt = o.precision == "fp16" ? DType::f16 : DType::f32;
   if (!o.json)
-    std::printf("device: %s (%s), %s, median of %d\n%-10s %-26s %10s %10s %12s %12s\n", rt.context().info().name.c_str(),
-                rt.context().info().driver.c_str(), o.precision.c_str(), o.reps, "op", "shape", "ms", "GFLOP/s", "sgemm ms", "sgemm GF/s");
+    std::printf("device: %s (%s), %s, median of %d\n%-10s %-26s %10s %10s %12s %12s\n",
+                rt.context().info().name.c_str(), rt.context().info().driver.c_str(), o.precision.c_str(), o.reps, "op",
+                "shape", "ms", "GFLOP/s", "sgemm ms", "sgemm GF/s");
   for (const Case& c : cases) {
     Result r = run_case(rt, c, dt, o.reps);
     std::string shape;
@@ -276,11 +281,10 @@ void run_bench(const BenchOptions& o) {
     double rate = r.gflop > 0 ? r.gflop / (r.ms * 1e-3) : 0;
     double blas_rate = r.blas_ms > 0 ? r.gflop / (r.blas_ms * 1e-3) : 0;
     if (o.json) {
-      const nlohmann::json j = {{"device", rt.context().info().name}, {"driver", rt.context().info().driver},
-                                {"precision", o.precision}, {"op", c.op}, {"shape", c.shape}, {"ms", r.ms},
-                                {"gflop", r.gflop}, {"gflops_per_s", rate},
-                                {"gb_per_s", r.bytes > 0 ? r.bytes / (r.ms * 1e6) : 0.0}, {"sgemm_ms", r.blas_ms},
-                                {"sgemm_gflops_per_s", blas_rate}};
+      nlohmann::json j = device_json(rt);
+      j.update({{"precision", o.precision}, {"op", c.op}, {"shape", c.shape}, {"ms", r.ms}, {"gflop", r.gflop},
+                {"gflops_per_s", rate}, {"gb_per_s", r.bytes > 0 ? r.bytes / (r.ms * 1e6) : 0.0},
+                {"sgemm_ms", r.blas_ms}, {"sgemm_gflops_per_s", blas_rate}});
       std::printf("%s\n", j.dump().c_str());
     } else {
       std::string bandwidth;

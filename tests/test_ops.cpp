@@ -500,7 +500,9 @@ void expect_split_graph_unchanged(Runtime& small, std::mt19937& rng) {
   expect_close(got["cat"], ops::ref::concat({&rs, &rc}, 1), 1e-5, 1e-6, "split concat");
 }
 
-TEST_F(SplitTest, OpsSplitWhenTensorsExceedOneBinding) { expect_split_graph_unchanged(small_binding_runtime(4096), rng); }
+TEST_F(SplitTest, OpsSplitWhenTensorsExceedOneBinding) {
+  expect_split_graph_unchanged(small_binding_runtime(4096), rng);
+}
 
 // The same windows with buffer offsets aligned to 256 bytes, the most the Vulkan
 // spec lets a device ask (lavapipe asks 16): views then start up to 63 fp32

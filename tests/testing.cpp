@@ -23,7 +23,8 @@ bool validation_wanted() {
 vk::ContextOptions test_context() {
   vk::ContextOptions c;
   c.validation = validation_wanted();
-  if (const char* a = std::getenv("DIFFCALIB_TEST_OFFSET_ALIGNMENT")) c.min_offset_alignment = std::strtoull(a, nullptr, 10);
+  if (const char* a = std::getenv("DIFFCALIB_TEST_OFFSET_ALIGNMENT"))
+    c.min_offset_alignment = std::strtoull(a, nullptr, 10);
   return c;
 }
 }  // namespace
