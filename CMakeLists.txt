@@ -54,7 +54,7 @@ set_source_files_properties(calib/c_api.cpp PROPERTIES COMPILE_DEFINITIONS DIFFC
 target_link_libraries(diffcalib_engine PUBLIC Vulkan::Vulkan Threads::Threads PRIVATE diffcalib_shaders PkgConfig::OIIO PkgConfig::HDF5 Eigen3::Eigen)
 
 find_package(BLAS)
-add_executable(diffcalib apps/diffcalib.cpp apps/run_app.cpp apps/bench.cpp apps/info.cpp apps/calibrate.cpp apps/eval.cpp)
+add_executable(diffcalib apps/diffcalib.cpp apps/run_app.cpp apps/bench.cpp apps/info.cpp apps/device_check.cpp apps/calibrate.cpp apps/eval.cpp)
 target_link_libraries(diffcalib PRIVATE diffcalib_engine Eigen3::Eigen)
 if(BLAS_FOUND)
   target_link_libraries(diffcalib PRIVATE ${BLAS_LIBRARIES})
@@ -63,7 +63,7 @@ endif()
 install(TARGETS diffcalib RUNTIME DESTINATION ${CMAKE_INSTALL_BINDIR})
 # info + bench only, without OpenImageIO / HDF5 / BLAS at run time (--as-needed drops
 # the libraries it never calls), to carry to a machine with nothing but a Vulkan driver.
-add_executable(diffcalib-devcheck apps/devcheck.cpp apps/run_app.cpp apps/bench.cpp apps/info.cpp)
+add_executable(diffcalib-devcheck apps/devcheck.cpp apps/run_app.cpp apps/bench.cpp apps/info.cpp apps/device_check.cpp)
 target_link_libraries(diffcalib-devcheck PRIVATE diffcalib_engine Eigen3::Eigen)
 target_link_options(diffcalib-devcheck PRIVATE -Wl,--as-needed)
 

@@ -5,6 +5,7 @@
 #include <filesystem>
 
 #include "apps/commands.h"
+#include "apps/device_check.h"
 #include "apps/options.h"
 #include "engine/diffusion/memory_plan.h"
 #include "engine/diffusion/pipeline.h"
@@ -37,6 +38,7 @@ struct InfoOptions {
   std::string precision = "fp16";
   double max_device_memory_gib = 0;
   std::string kernels = "gpu";
+  bool check = false;
 };
 
 std::string mib(uint64_t b) { return std::to_string((b + (1 << 19)) >> 20) + " MiB"; }
@@ -75,6 +77,15 @@ void print_devices(const InfoOptions& o) {
   std::printf("  outputs: %s\n", !ctx.storage_outputs() ? "storage texel buffers (DIFFCALIB_STORAGE_OUTPUTS=0)"
                                   : l.storage16 ? "storage buffers up to the range above, fp32 and fp16"
                                                 : "storage buffers up to the range above for fp32, texel buffers for fp16");
+  if (!o.check) return;
+  RuntimeOptions ro;
+  ro.context = co;
+  Runtime rt(ro);
+  std::printf("check: each kernel family on %s, against the CPU reference\n", rt.context().info().name.c_str());
+  std::fflush(stdout);
+  if (const int failed = check_device(rt))
+    fail(failed, " kernel check(s) differ from the CPU reference on ", rt.context().info().name, " (",
+         rt.context().info().driver, ")");
 }
 
 void print_model(const InfoOptions& o) {
@@ -188,6 +199,9 @@ void add_info_command(CLI::App& app) {
                   "gpu | cpu: memory of the GPU kernels (default) or of CPU devices' (fp32 Winograd weights, 4x)");
   cmd->add_option("--max-device-memory", o->max_device_memory_gib,
                   "GiB: show how a run fits this budget (members per U-Net call, VAE decode tiles)");
+  cmd->add_flag("--check", o->check,
+                 "without DIR: also run each kernel family on the device in fp32 and fp16 against its CPU "
+                 "reference; exit 1 if one differs");
   cmd->callback([o] {
     if (o->dir.empty())
       print_devices(*o);

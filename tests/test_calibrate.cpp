@@ -418,3 +418,18 @@ TEST(BenchCli, ModelBenchReportsTheContractKeysAndMedians) {
   EXPECT_DOUBLE_EQ(j["gflop"].get<double>(), 2.0 * 24 * 16 * 8 * 1e-9);
   EXPECT_NE(j.value("driver", std::string()).find("Mesa"), std::string::npos) << r.out;
 }
+
+// `diffcalib info --check` runs each kernel family on the device in fp32 and fp16
+// against its CPU reference: on lavapipe all of them match and it exits 0 (a
+// kernel broken on purpose made it print DIFFERS and exit 1 with one line).
+TEST(InfoCli, CheckComparesEveryKernelFamilyWithItsReference) {
+  for (const char* kernels : {"", "DIFFCALIB_KERNELS=gpu "}) {
+    CliRun r = run_command(std::string(kernels) + DIFFCALIB_BINARY + " info --check");
+    ASSERT_EQ(r.code, 0) << kernels << r.err;
+    EXPECT_NE(r.out.find("26 of 26 kernel checks match the CPU reference"), std::string::npos) << r.out;
+    size_t ok = 0;
+    for (size_t at = r.out.find("  ok\n"); at != std::string::npos; at = r.out.find("  ok\n", at + 1)) ++ok;
+    EXPECT_EQ(ok, 26u) << r.out;
+    EXPECT_EQ(r.out.find("DIFFERS"), std::string::npos) << r.out;
+  }
+}

@@ -3,6 +3,7 @@
 # with devcheck/ carried; see pack_devcheck.sh). Prints the device and driver, then
 # on the same SD-2.1-shaped random model (configs from make_sd21_folder.py, random
 # weights on both sides):
+#   0. `info --check`: each kernel family in fp32 and fp16 against its CPU reference;
 #   1. the engine's whole pipeline at RES with ENSEMBLE members (default 768, 10), fp16;
 #   2. one U-Net call, engine and PyTorch (if the machine has torch with CUDA), same batch;
 #   3. the engine's kernels at SD-2.1 768 shapes, fp16.
@@ -26,7 +27,9 @@ log() { echo "== $*" | tee -a "$OUT/log.txt"; }
 
 log "machine"
 { nvidia-smi || echo "no nvidia-smi"; uname -a; } > "$OUT/machine.txt" 2>&1
-"$bin" info > "$OUT/devices.txt" 2>&1 || log "devcheck info failed: $(tail -1 "$OUT/devices.txt")"
+# the devices, then every kernel family against its CPU reference on the selected
+# one: timings of wrong results would mean nothing
+timeout 120 "$bin" info --check > "$OUT/devices.txt" 2>&1 || log "devcheck info --check failed: $(tail -1 "$OUT/devices.txt")"
 cat "$OUT/devices.txt"
 
 model=$OUT/sd21cfg
