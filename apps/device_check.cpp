@@ -26,7 +26,8 @@ struct Tol {
 // One case: a graph of one op over random inputs, on the device and on the CPU.
 class Case {
  public:
-  explicit Case(DType dt) : dt_(dt), g_(dt) {}
+  // cpu_kernels: the graph picks the kernels the pipeline would on this device (Winograd on CPU devices)
+  Case(DType dt, bool cpu_kernels) : dt_(dt), g_(dt) { g_.set_cpu_kernels(cpu_kernels); }
   Value in(const std::string& name, const Shape& s, float lo = -1.0f, float hi = 1.0f) {
     host_[name] = stored(random(s, lo, hi));
     feed_.push_back(name);
@@ -79,9 +80,10 @@ struct Check {
   std::function<std::pair<Value, HostTensor>(Case&)> build;  // the device value and its reference
 };
 
-// a convolution of x [B, Ci, H, W] to co channels, kernel k, stride, "same" padding, with bias
-Check conv_check(const char* name, Shape x, int64_t co, int k, int stride) {
-  return {name, {2e-6, 1e-6}, {2e-3, 1e-5}, [=](Case& c) {
+// a convolution of x [B, Ci, H, W] to co channels, kernel k, stride, "same" padding, with bias;
+// fp32_rtol 3e-5 where CPU devices take F(4x4, 3x3) Winograd (its transforms cost precision)
+Check conv_check(const char* name, Shape x, int64_t co, int k, int stride, double fp32_rtol = 2e-6) {
+  return {name, {fp32_rtol, 1e-6}, {2e-3, 1e-5}, [=](Case& c) {
             const auto p = ops::Conv2dParams::same(k, stride);
             Value y = ops::conv2d(c.in("x", x), c.param("w", {co, x[1], k, k}), c.param("b", {co}), p);
             return std::pair{y, ops::ref::conv2d(c.host("x"), c.host("w"), &c.host("b"), p)};
@@ -114,6 +116,7 @@ std::vector<Check> checks() {
       conv_check("conv 3x3 1x64x8x8 -> 64 (vec4 tiles)", {1, 64, 8, 8}, 64, 3, 1),
       conv_check("conv 3x3 stride 2 2x8x12x10 -> 16", {2, 8, 12, 10}, 16, 3, 2),
       conv_check("conv 1x1 2x32x7x9 -> 20", {2, 32, 7, 9}, 20, 1, 1),
+      conv_check("conv 3x3 1x128x32x32 -> 128 (Winograd, CPU fp32)", {1, 128, 32, 32}, 128, 3, 1, 3e-5),
       {"group norm + SiLU 2x32x9x7, 8 groups", {1e-5, 1e-6}, {2e-3, 1e-5},
        [](Case& c) {
          Value y = ops::group_norm(c.in("x", {2, 32, 9, 7}), 8, c.param("g", {32}), c.param("b", {32}), 1e-5f, true);
@@ -150,13 +153,13 @@ int check_device(Runtime& rt) {
   int failed = 0, total = 0;
   for (const Check& check : checks()) {
     for (DType dt : {DType::f32, DType::f16}) {
-      Case c(dt);
+      Case c(dt, rt.context().cpu_kernels());
       auto [value, want] = check.build(c);
       const auto [err, tol] = c.run(rt, value, want, dt == DType::f16 ? check.fp16 : check.fp32);
       const bool ok = err <= tol;
       failed += ok ? 0 : 1;
       ++total;
-      std::printf("  %-46s %s  max error %.2e (tolerance %.2e)  %s\n", check.name, dt == DType::f16 ? "fp16" : "fp32",
+      std::printf("  %-50s %s  max error %.2e (tolerance %.2e)  %s\n", check.name, dt == DType::f16 ? "fp16" : "fp32",
                   err, tol, ok ? "ok" : "DIFFERS");
     }
   }

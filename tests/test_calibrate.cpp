@@ -426,10 +426,10 @@ TEST(InfoCli, CheckComparesEveryKernelFamilyWithItsReference) {
   for (const char* kernels : {"", "DIFFCALIB_KERNELS=gpu "}) {
     CliRun r = run_command(std::string(kernels) + DIFFCALIB_BINARY + " info --check");
     ASSERT_EQ(r.code, 0) << kernels << r.err;
-    EXPECT_NE(r.out.find("26 of 26 kernel checks match the CPU reference"), std::string::npos) << r.out;
+    EXPECT_NE(r.out.find("28 of 28 kernel checks match the CPU reference"), std::string::npos) << r.out;
     size_t ok = 0;
     for (size_t at = r.out.find("  ok\n"); at != std::string::npos; at = r.out.find("  ok\n", at + 1)) ++ok;
-    EXPECT_EQ(ok, 26u) << r.out;
+    EXPECT_EQ(ok, 28u) << r.out;
     EXPECT_EQ(r.out.find("DIFFERS"), std::string::npos) << r.out;
   }
 }
