@@ -7,6 +7,7 @@
 
 #include <cmath>
 #include <cstdio>
+#include <exception>
 #include <functional>
 #include <map>
 #include <random>
@@ -153,14 +154,20 @@ int check_device(Runtime& rt) {
   int failed = 0, total = 0;
   for (const Check& check : checks()) {
     for (DType dt : {DType::f32, DType::f16}) {
-      Case c(dt, rt.context().cpu_kernels());
-      auto [value, want] = check.build(c);
-      const auto [err, tol] = c.run(rt, value, want, dt == DType::f16 ? check.fp16 : check.fp32);
-      const bool ok = err <= tol;
-      failed += ok ? 0 : 1;
+      const char* precision = dt == DType::f16 ? "fp16" : "fp32";
       ++total;
-      std::printf("  %-50s %s  max error %.2e (tolerance %.2e)  %s\n", check.name, dt == DType::f16 ? "fp16" : "fp32",
-                  err, tol, ok ? "ok" : "DIFFERS");
+      try {  // a kernel the driver cannot build or run fails its check, and the others still run
+        Case c(dt, rt.context().cpu_kernels());
+        auto [value, want] = check.build(c);
+        const auto [err, tol] = c.run(rt, value, want, dt == DType::f16 ? check.fp16 : check.fp32);
+        const bool ok = err <= tol;
+        failed += ok ? 0 : 1;
+        std::printf("  %-50s %s  max error %.2e (tolerance %.2e)  %s\n", check.name, precision, err, tol,
+                    ok ? "ok" : "DIFFERS");
+      } catch (const std::exception& e) {
+        ++failed;
+        std::printf("  %-50s %s  FAILED: %s\n", check.name, precision, e.what());
+      }
     }
   }
   std::printf("%d of %d kernel checks match the CPU reference\n", total - failed, total);
