@@ -203,6 +203,7 @@ void add_info_command(CLI::App& app) {
                  "without DIR: also run each kernel family on the device in fp32 and fp16 against its CPU "
                  "reference; exit 1 if one differs");
   cmd->callback([o] {
+    check(!o->check || o->dir.empty(), "--check checks the device, not a model folder: give it without DIR");
     if (o->dir.empty())
       print_devices(*o);
     else
