@@ -5,7 +5,6 @@
 // Tolerances are the op tests' (tests/test_ops.cpp): max |err| <= atol + rtol * max |ref|.
 #include "apps/device_check.h"
 
-#include <cmath>
 #include <cstdio>
 #include <exception>
 #include <functional>
@@ -45,14 +44,8 @@ class Case {
     Executor ex(rt, g_);
     for (const auto& name : feed_) ex.set_input(name, host_.at(name).data);
     ex.run();
-    const HostTensor got = ex.read("out");
-    double err = got.shape == want.shape ? 0.0 : INFINITY, ref = 0.0;
-    for (size_t i = 0; i < want.data.size() && i < got.data.size(); ++i) {
-      const double e = std::abs(double(got.data[i]) - want.data[i]);
-      if (!(e <= err)) err = std::isnan(e) ? INFINITY : e;
-      ref = std::max(ref, std::abs(double(want.data[i])));
-    }
-    return {err, tol.atol + tol.rtol * ref};
+    const Diff d = compare(ex.read("out"), want);
+    return {d.max_abs, tol.atol + tol.rtol * d.max_ref};
   }
 
  private:

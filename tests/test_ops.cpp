@@ -500,6 +500,17 @@ void expect_split_graph_unchanged(Runtime& small, std::mt19937& rng) {
   expect_close(got["cat"], ops::ref::concat({&rs, &rc}, 1), 1e-5, 1e-6, "split concat");
 }
 
+// One 300 x 50 -> 30 linear layer, whose rows split under a 4096-element binding
+// limit: the CPU reference, and the same bits as the unsplit runtime.
+void expect_split_linear_matches(Runtime& split, std::mt19937& rng, const std::string& what) {
+  Graph g;
+  HostTensor x = random_tensor({300, 50}, rng), w = random_tensor({30, 50}, rng);
+  g.mark_output(ops::linear(g.input("x", x.shape), g.param("w", w, DType::f32)), "y");
+  auto got = run(split, g, {{"x", x}}, {"y"});
+  EXPECT_EQ(got["y"].data, run(runtime(), g, {{"x", x}}, {"y"})["y"].data) << what;
+  expect_close(got["y"], ops::ref::linear(x, w, nullptr, nullptr), 2e-6, 1e-6, what);
+}
+
 TEST_F(SplitTest, OpsSplitWhenTensorsExceedOneBinding) {
   expect_split_graph_unchanged(small_binding_runtime(4096), rng);
 }
@@ -516,13 +527,7 @@ TEST_F(SplitTest, WindowsHonourTheStrictestOffsetAlignment) {
   ASSERT_EQ(strict.context().limits().min_texel_offset_alignment, 256u);
   ASSERT_EQ(strict.context().limits().min_storage_offset_alignment, 256u);
   expect_split_graph_unchanged(strict, rng);
-
-  Graph g;
-  HostTensor x = random_tensor({300, 50}, rng), w = random_tensor({30, 50}, rng);
-  g.mark_output(ops::linear(g.input("x", x.shape), g.param("w", w, DType::f32)), "y");
-  auto got = run(strict, g, {{"x", x}}, {"y"});
-  EXPECT_EQ(got["y"].data, run(runtime(), g, {{"x", x}}, {"y"})["y"].data);
-  expect_close(got["y"], ops::ref::linear(x, w, nullptr, nullptr), 2e-6, 1e-6, "split linear, 256-byte offsets");
+  expect_split_linear_matches(strict, rng, "split linear, 256-byte offsets");
   for (const auto& m : strict.context().take_validation_messages()) ADD_FAILURE() << "validation: " << m;
 
   o.context.min_offset_alignment = 96;
@@ -530,12 +535,7 @@ TEST_F(SplitTest, WindowsHonourTheStrictestOffsetAlignment) {
 }
 
 TEST_F(SplitTest, GemmSplitsRowsOfOneLargeMatrix) {
-  Runtime& small = small_binding_runtime(4096);
-  Graph g;
-  HostTensor x = random_tensor({300, 50}, rng), w = random_tensor({30, 50}, rng);
-  g.mark_output(ops::linear(g.input("x", x.shape), g.param("w", w, DType::f32)), "y");
-  auto got = run(small, g, {{"x", x}}, {"y"});
-  expect_close(got["y"], ops::ref::linear(x, w, nullptr, nullptr), 2e-6, 1e-6, "split linear");
+  expect_split_linear_matches(small_binding_runtime(4096), rng, "split linear");
 }
 
 // A real tensor above lavapipe's 128 MiB storage-buffer range (160 MiB of fp32).

@@ -129,16 +129,6 @@ HostTensor rounded_to_half(const HostTensor& t) {
   return r;
 }
 
-Diff compare(const HostTensor& got, const HostTensor& want) {
-  Diff d;
-  for (size_t i = 0; i < want.data.size(); ++i) {
-    double e = std::abs(double(got.data[i]) - want.data[i]);
-    if (!(e <= d.max_abs)) d.max_abs = std::isnan(e) ? INFINITY : e;
-    d.max_ref = std::max(d.max_ref, std::abs(double(want.data[i])));
-  }
-  return d;
-}
-
 void expect_close(const HostTensor& got, const HostTensor& want, double rtol, double atol, const std::string& what) {
   ASSERT_EQ(got.shape, want.shape) << what;
   Diff d = compare(got, want);

@@ -55,10 +55,8 @@ class TempDirTest : public ::testing::Test {
 HostTensor random_tensor(const Shape& s, std::mt19937& rng, float lo = -1.0f, float hi = 1.0f);
 HostTensor rounded_to_half(const HostTensor& t);
 
-struct Diff {
-  double max_abs = 0, max_ref = 0;
-};
-Diff compare(const HostTensor& got, const HostTensor& want);
+using diffcalib::compare;  // engine/graph/tensor.h
+using diffcalib::Diff;
 
 // Asserts max |got - want| <= atol + rtol * max |want|, printing both.
 void expect_close(const HostTensor& got, const HostTensor& want, double rtol, double atol, const std::string& what);

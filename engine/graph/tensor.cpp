@@ -1,5 +1,6 @@
 #include "engine/graph/tensor.h"
 
+#include <algorithm>
 #include <bit>
 #include <cmath>
 
@@ -52,6 +53,17 @@ float half_to_float(uint16_t h) {
     x = sign | ((e + 112) << 23) | (m << 13);
   }
   return std::bit_cast<float>(x);
+}
+
+Diff compare(const HostTensor& got, const HostTensor& want) {
+  Diff d;
+  if (got.shape != want.shape || got.data.size() != want.data.size()) d.max_abs = INFINITY;
+  for (size_t i = 0; i < want.data.size() && i < got.data.size(); ++i) {
+    const double e = std::abs(double(got.data[i]) - want.data[i]);
+    if (!(e <= d.max_abs)) d.max_abs = std::isnan(e) ? INFINITY : e;
+    d.max_ref = std::max(d.max_ref, std::abs(double(want.data[i])));
+  }
+  return d;
 }
 
 }  // namespace diffcalib

@@ -44,4 +44,12 @@ struct HostTensor {
   float operator[](size_t i) const { return data[i]; }
 };
 
+// How far `got` is from `want`: the largest |got - want| (infinite for a NaN or a
+// shape mismatch) and the largest |want|, for tolerances atol + rtol * max_ref
+// (the op tests and `diffcalib info --check`).
+struct Diff {
+  double max_abs = 0, max_ref = 0;
+};
+Diff compare(const HostTensor& got, const HostTensor& want);
+
 }  // namespace diffcalib
