@@ -1,4 +1,4 @@
-// `diffcalib bench --op gemm|matmul|conv|attention|groupnorm [--shape ...]`: one kernel
+// `diffcalib bench --op gemm|geglu|matmul|conv|attention|groupnorm [--shape ...]`: one kernel
 // on the device, timed with GPU timestamps, beside OpenBLAS sgemm on the same
 // GEMM shape (conv as its implicit GEMM) in the same run. Defaults are SD-2.1
 // shapes at 768x768 (96x96 latent).
@@ -63,14 +63,15 @@ std::vector<int64_t> parse_shape(const std::string& s) {
 
 struct Case {
   std::string op;
-  // gemm: M,N,K  matmul: B,M,N,K  conv: B,Ci,H,W,Co,k  attention: B,Nq,Nk,heads,D  groupnorm: B,C,H,W
+  // gemm, geglu: M,N,K  matmul: B,M,N,K  conv: B,Ci,H,W,Co,k  attention: B,Nq,Nk,heads,D  groupnorm: B,C,H,W
   std::vector<int64_t> shape;
 };
 
 std::vector<Case> default_cases(const std::string& op) {
   std::vector<Case> all = {
       {"gemm", {9216, 320, 320}},   {"gemm", {9216, 2560, 320}}, {"gemm", {9216, 320, 1280}},
-      {"gemm", {2304, 640, 640}},   {"gemm", {576, 1280, 1280}}, {"conv", {1, 320, 96, 96, 320, 3}},
+      {"gemm", {2304, 640, 640}},   {"gemm", {576, 1280, 1280}}, {"geglu", {9216, 1280, 320}},
+      {"conv", {1, 320, 96, 96, 320, 3}},
       {"conv", {1, 640, 48, 48, 640, 3}}, {"conv", {1, 1280, 24, 24, 1280, 3}},
       {"attention", {1, 9216, 9216, 5, 64}}, {"attention", {1, 9216, 2, 5, 64}}, {"attention", {1, 2304, 2304, 10, 64}},
       {"groupnorm", {1, 320, 96, 96}},
@@ -83,6 +84,7 @@ std::vector<Case> default_cases(const std::string& op) {
 
 struct Result {
   double ms = 0, gflop = 0, bytes = 0, blas_ms = 0;
+  double unfused_ms = 0;  // geglu: the projection and the GEGLU as two ops, timed in turn with the fused one
 };
 
 double blas_gemm_ms(int64_t M, int64_t N, int64_t K, int reps) {
@@ -104,8 +106,20 @@ double blas_gemm_ms(int64_t M, int64_t N, int64_t K, int reps) {
 #endif
 }
 
-Result run_case(Runtime& rt, const Case& c, DType dt, int reps) {
-  Graph g(dt);
+// One case's graph with random inputs (seeded, so two builds of a case see the same
+// values); `unfused`: geglu as linear + geglu. Sets the GEMM shape OpenBLAS is timed on
+// and the bytes a memory-bound op moves.
+struct Built {
+  std::unique_ptr<Graph> g;
+  std::map<std::string, std::vector<float>> feed;
+  int64_t gm = 0, gn = 0, gk = 0;
+  double bytes = 0;
+};
+
+Built build_case(Runtime& rt, const Case& c, DType dt, bool unfused) {
+  Built b;
+  b.g = std::make_unique<Graph>(dt);
+  Graph& g = *b.g;
   g.set_cpu_kernels(rt.context().cpu_kernels());
   std::mt19937 rng(1);
   std::uniform_real_distribution<float> u(-1, 1);
@@ -114,19 +128,23 @@ Result run_case(Runtime& rt, const Case& c, DType dt, int reps) {
     for (auto& x : v) x = u(rng);
     return v;
   };
-  std::map<std::string, std::vector<float>> feed;
   auto input = [&](const std::string& n, const Shape& s) {
-    feed[n] = rnd(s);
+    b.feed[n] = rnd(s);
     return g.input(n, s, dt);
   };
   const auto& s = c.shape;
   Value out;
-  Result r;
-  int64_t gm = 0, gn = 0, gk = 0;
   if (c.op == "gemm") {
     check(s.size() == 3, "gemm --shape is M,N,K");
     out = ops::linear(input("x", {s[0], s[2]}), g.param("w", {s[1], s[2]}, rnd({s[1], s[2]}), dt));
-    gm = s[0], gn = s[1], gk = s[2];
+    b.gm = s[0], b.gn = s[1], b.gk = s[2];
+  } else if (c.op == "geglu") {
+    check(s.size() == 3, "geglu --shape is M,N,K (x [M, K], projection to 2N, N outputs)");
+    Value x = input("x", {s[0], s[2]});
+    Value w = g.param("w", {2 * s[1], s[2]}, rnd({2 * s[1], s[2]}), dt);
+    Value bias = g.param("b", {2 * s[1]}, rnd({2 * s[1]}), dt);
+    out = unfused ? ops::geglu(ops::linear(x, w, bias)) : ops::linear_geglu(x, w, bias);
+    b.gm = s[0], b.gn = 2 * s[1], b.gk = s[2];
   } else if (c.op == "matmul") {
     check(s.size() == 4, "matmul --shape is B,M,N,K");
     out = ops::matmul(input("a", {s[0], s[1], s[3]}), g.param("b", {s[0], s[3], s[2]}, rnd({s[0], s[3], s[2]}), dt));
@@ -135,7 +153,7 @@ Result run_case(Runtime& rt, const Case& c, DType dt, int reps) {
     out = ops::conv2d(input("x", {s[0], s[1], s[2], s[3]}),
                       g.param("w", {s[4], s[1], s[5], s[5]}, rnd({s[4], s[1], s[5], s[5]}), dt),
                       g.param("b", {s[4]}, rnd({s[4]}), dt), ops::Conv2dParams::same(static_cast<int>(s[5])));
-    gm = s[4], gn = s[0] * s[2] * s[3], gk = s[1] * s[5] * s[5];
+    b.gm = s[4], b.gn = s[0] * s[2] * s[3], b.gk = s[1] * s[5] * s[5];
   } else if (c.op == "attention") {
     check(s.size() == 5, "attention --shape is B,Nq,Nk,heads,D");
     out = ops::attention(input("q", {s[0], s[1], s[3] * s[4]}), input("k", {s[0], s[2], s[3] * s[4]}),
@@ -144,27 +162,42 @@ Result run_case(Runtime& rt, const Case& c, DType dt, int reps) {
     check(s.size() == 4, "groupnorm --shape is B,C,H,W");
     out = ops::group_norm(input("x", {s[0], s[1], s[2], s[3]}), 32, g.param("g", {s[1]}, rnd({s[1]}), DType::f32),
                           g.param("b", {s[1]}, rnd({s[1]}), DType::f32), 1e-5f, true);
-    r.bytes = 2.0 * static_cast<double>(numel({s[0], s[1], s[2], s[3]}) * dtype_size(dt));
+    b.bytes = 2.0 * static_cast<double>(numel({s[0], s[1], s[2], s[3]}) * dtype_size(dt));
   } else {
-    fail("--op must be gemm, matmul, conv, attention or groupnorm, not '", c.op, "'");
+    fail("--op must be gemm, geglu, matmul, conv, attention or groupnorm, not '", c.op, "'");
   }
   g.mark_output(out, "out");
+  return b;
+}
+
+Result run_case(Runtime& rt, const Case& c, DType dt, int reps) {
+  std::vector<Built> builds;
+  builds.push_back(build_case(rt, c, dt, false));
+  if (c.op == "geglu") builds.push_back(build_case(rt, c, dt, true));
   ExecutorOptions eo;
   eo.timing = true;
-  Executor ex(rt, g, eo);
-  for (auto& [n, v] : feed) ex.set_input(n, v);
-  std::vector<double> times;
-  for (int i = 0; i < reps + 1; ++i) {
-    auto t0 = std::chrono::steady_clock::now();
-    ex.run();
-    auto t1 = std::chrono::steady_clock::now();
-    double gpu = 0;
-    for (auto& [label, ms] : ex.timings()) gpu += ms;
-    if (i) times.push_back(gpu > 0 ? gpu : std::chrono::duration<double, std::milli>(t1 - t0).count());
+  std::vector<std::unique_ptr<Executor>> exs;
+  for (Built& b : builds) {
+    exs.push_back(std::make_unique<Executor>(rt, *b.g, eo));
+    for (auto& [n, v] : b.feed) exs.back()->set_input(n, v);
   }
-  r.ms = median_of(times);
-  r.gflop = ex.flops() * 1e-9;
-  if (gm) r.blas_ms = blas_gemm_ms(gm, gn, gk, reps);
+  // the graphs in turn, rep by rep, so a change in the machine's speed meets each alike
+  std::vector<std::vector<double>> times(exs.size());
+  for (int i = 0; i < reps + 1; ++i)
+    for (size_t e = 0; e < exs.size(); ++e) {
+      auto t0 = std::chrono::steady_clock::now();
+      exs[e]->run();
+      auto t1 = std::chrono::steady_clock::now();
+      double gpu = 0;
+      for (auto& [label, ms] : exs[e]->timings()) gpu += ms;
+      if (i) times[e].push_back(gpu > 0 ? gpu : std::chrono::duration<double, std::milli>(t1 - t0).count());
+    }
+  Result r;
+  r.ms = median_of(times[0]);
+  if (exs.size() > 1) r.unfused_ms = median_of(times[1]);
+  r.gflop = exs[0]->flops() * 1e-9;
+  r.bytes = builds[0].bytes;
+  if (builds[0].gm) r.blas_ms = blas_gemm_ms(builds[0].gm, builds[0].gn, builds[0].gk, reps);
   return r;
 }
 
@@ -262,7 +295,7 @@ void run_bench(const BenchOptions& o) {
     std::vector<int64_t> shape = parse_shape(o.shape);
     cases.push_back({o.op, std::move(shape)});
   }
-  check(!cases.empty(), "--op must be gemm, matmul, conv, attention or groupnorm, not '", o.op, "'");
+  check(!cases.empty(), "--op must be gemm, geglu, matmul, conv, attention or groupnorm, not '", o.op, "'");
   RuntimeOptions ro;
   ro.context.device = o.device;
   Runtime rt(ro);
@@ -285,10 +318,12 @@ void run_bench(const BenchOptions& o) {
       j.update({{"precision", o.precision}, {"op", c.op}, {"shape", c.shape}, {"ms", r.ms}, {"gflop", r.gflop},
                 {"gflops_per_s", rate}, {"gb_per_s", r.bytes > 0 ? r.bytes / (r.ms * 1e6) : 0.0},
                 {"sgemm_ms", r.blas_ms}, {"sgemm_gflops_per_s", blas_rate}});
+      if (c.op == "geglu") j["unfused_ms"] = r.unfused_ms;
       std::printf("%s\n", j.dump().c_str());
     } else {
       std::string bandwidth;
       if (r.bytes > 0) bandwidth = "  (" + std::to_string(r.bytes / (r.ms * 1e6)) + " GB/s)";
+      if (c.op == "geglu") bandwidth = "  (unfused " + std::to_string(r.unfused_ms) + " ms)";
       std::printf("%-10s %-26s %10.2f %10.2f %12.2f %12.2f%s\n", c.op.c_str(), shape.c_str(), r.ms, rate, r.blas_ms,
                   blas_rate, bandwidth.c_str());
     }
@@ -306,9 +341,9 @@ void add_bench_command(CLI::App& app) {
   cmd->add_option("--ensemble", o->ensemble, "with --model: members in the U-Net batch (1)");
   cmd->add_option("--steps", o->steps, "with --model: DDIM steps (2)");
   cmd->add_option("--max-device-memory", o->max_device_memory_gib, "GiB the allocator may reserve (default: the device heap; 3/4 of RAM on CPU devices)");
-  cmd->add_option("--op", o->op, "gemm | matmul | conv | attention | groupnorm (default: all SD-2.1 768x768 shapes)");
+  cmd->add_option("--op", o->op, "gemm | geglu | matmul | conv | attention | groupnorm (default: all SD-2.1 768x768 shapes)");
   cmd->add_option("--shape", o->shape,
-                  "gemm M,N,K | matmul B,M,N,K | conv B,Ci,H,W,Co,k | attention B,Nq,Nk,heads,D | groupnorm B,C,H,W");
+                  "gemm M,N,K | geglu M,N,K | matmul B,M,N,K | conv B,Ci,H,W,Co,k | attention B,Nq,Nk,heads,D | groupnorm B,C,H,W");
   cmd->add_option("--precision", o->precision, "fp32 | fp16");
   cmd->add_option("--device", o->device, "device index or name substring");
   cmd->add_option("--reps", o->reps, "timed repetitions (median reported)");

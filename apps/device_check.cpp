@@ -131,6 +131,11 @@ std::vector<Check> checks() {
          Value y = ops::geglu(c.in("x", {3, 77, 128}, -4.0f, 4.0f));
          return std::pair{y, ops::ref::geglu(c.host("x"))};
        }},
+      {"linear + GEGLU 2x20x128 -> 2x20x512 (fused epilogue)", {2e-6, 1e-6}, {2e-3, 1e-5},
+       [](Case& c) {
+         Value y = ops::linear_geglu(c.in("x", {2, 20, 128}), c.param("w", {1024, 128}), c.param("b", {1024}));
+         return std::pair{y, ops::ref::geglu(ops::ref::linear(c.host("x"), c.host("w"), &c.host("b"), nullptr))};
+       }},
       {"upsample x2 and concat 2x12x5x7", {1e-7, 1e-7}, {1e-3, 1e-7},
        [](Case& c) {
          Value a = c.in("a", {2, 12, 5, 7}), b = c.in("b", {2, 4, 10, 14});

@@ -11,6 +11,10 @@
 // of 4 k issues all its TM + 8 fetches before its 16 * TM vec4 FMAs. No shared memory, no
 // barriers: the kernel that reaches the texel-fetch limit on lavapipe (PERF-NOTES.md).
 // Same epilogue and push constants as gemm.comp; strides are in scalars.
+// GEGLU 1 (B transposed, or fp32 B along N; no residual, no K slices): C is
+// h * gelu(g), with h = A B[:, n] + bias[n] and g = A B[:, N + n] + bias[N + n] (B has
+// 2N columns, diffusers' GEGLU projection); an invocation then computes 4 columns
+// of h and the same 4 of g and writes 4 columns of C.
 #include "common.glsl"
 #ifndef H8
 #define H8 0
@@ -21,6 +25,7 @@ layout(constant_id = 5) const int RESIDUAL = 0;
 layout(constant_id = 6) const int NT = 0;        // 1: B(k, n) at n * b_sn + k
 layout(constant_id = 7) const int TM = 8;        // rows of C per invocation (8 or 16)
 layout(constant_id = 8) const int R4 = 0;        // 1: R bound as vec4 texels (VEC4_OUT only)
+layout(constant_id = 9) const int GEGLU = 0;
 #if H8
 layout(set = 0, binding = 0) uniform utextureBuffer A4;
 layout(set = 0, binding = 1) uniform utextureBuffer B4;
@@ -46,8 +51,11 @@ layout(push_constant) uniform P {
   float alpha, div;
 } p;
 
+vec4 gelu4(vec4 x) { return vec4(gelu(x.x), gelu(x.y), gelu(x.z), gelu(x.w)); }
+
 void main() {
-  const int n0 = int(gl_WorkGroupID.x * gl_WorkGroupSize.x + gl_LocalInvocationID.x) * 8;
+  const int cols = GEGLU == 1 ? 4 : 8;  // columns of C an invocation writes
+  const int n0 = int(gl_WorkGroupID.x * gl_WorkGroupSize.x + gl_LocalInvocationID.x) * cols;
   const int m0 = int(gl_WorkGroupID.y * gl_WorkGroupSize.y + gl_LocalInvocationID.y) * TM;
   const int b = int(gl_WorkGroupID.z);
   if (n0 >= p.N || m0 >= p.M) return;
@@ -60,7 +68,11 @@ void main() {
   if (NT == 1) {
     // TM rows of A and 8 rows of B^T per texel step: TM + 8 fetches, 8 * TM dot products
     int brow[8];
-    [[unroll]] for (int j = 0; j < 8; ++j) brow[j] = (p.b_off + b * p.b_sb + min(n0 + j, p.N - 1) * p.b_sn) / KT;
+    [[unroll]] for (int j = 0; j < 8; ++j) {
+      // GEGLU: rows 0-3 of h's columns, rows 4-7 of the same columns of g
+      const int n = GEGLU == 1 ? min(n0 + (j & 3), p.N - 1) + (j >> 2) * p.N : min(n0 + j, p.N - 1);
+      brow[j] = (p.b_off + b * p.b_sb + n * p.b_sn) / KT;
+    }
 #if H8
     for (int k = 0; k < p.K; k += 8) {
       uvec4 a[TM], bt[8];
@@ -93,7 +105,8 @@ void main() {
 #endif
   } else {
 #if H8
-    // B along N: one texel holds the 8 columns of this invocation
+    // B along N: one texel holds the 8 columns of this invocation (GEGLU: not
+    // dispatched in this layout)
     const int bcol = (p.b_off + b * p.b_sb + n0) >> 3;
     const int bstep = p.b_sk >> 3;
     for (int k = 0; k < p.K; k += 8) {
@@ -118,7 +131,7 @@ void main() {
 #else
     const int last4 = (p.N >> 2) - 1;
     const int bcol0 = ((p.b_off + b * p.b_sb) >> 2) + min(n0 >> 2, last4);
-    const int bcol1 = ((p.b_off + b * p.b_sb) >> 2) + min((n0 >> 2) + 1, last4);
+    const int bcol1 = ((p.b_off + b * p.b_sb) >> 2) + (GEGLU == 1 ? (p.N + n0) >> 2 : min((n0 >> 2) + 1, last4));
     const int bstep = p.b_sk >> 2;
     for (int k = 0; k < p.K; k += 4) {
       vec4 a[TM];
@@ -138,6 +151,29 @@ void main() {
 #endif
   }
 
+  if (GEGLU == 1) {
+    // h's and g's biases of this invocation's 4 columns (as acc[i][0] and acc[i][1])
+    vec4 bias_n[2] = vec4[2](vec4(0.0), vec4(0.0));
+    if (BIAS == 1) {
+      [[unroll]] for (int h = 0; h < 2; ++h) {
+        [[unroll]] for (int j = 0; j < 4; ++j) bias_n[h][j] = LOAD(BIASV, p.bias_off + min(n0 + j, p.N - 1) + h * p.N);
+      }
+    }
+    [[unroll]] for (int i = 0; i < TM; ++i) {
+      int m = m0 + i;
+      if (m >= p.M) break;
+      const vec4 v = (acc[i][0] * p.alpha + bias_n[0]) * gelu4(acc[i][1] * p.alpha + bias_n[1]);
+      const int c = b * p.c_sb + m * p.c_sm + n0 * p.c_sn;
+#if VEC4_OUT
+      STORE4(C, (p.c_off + c) >> 2, v);
+#else
+      [[unroll]] for (int j = 0; j < 4; ++j) {
+        if (n0 + j < p.N) STORE(C, p.c_off + c + j * p.c_sn, v[j]);
+      }
+#endif
+    }
+    return;
+  }
 #if VEC4_OUT
   // the bias of this invocation's 8 columns, fetched once rather than once a row
   vec4 bias_n[2] = vec4[2](vec4(0.0), vec4(0.0));

@@ -14,7 +14,7 @@ expect_error() {
 expect_error "no Vulkan device matches 'no-such-gpu'" info --device no-such-gpu
 expect_error "--kernels must be gpu or cpu, not 'npu'" info "$(dirname "$0")/data/sd21-config" --kernels npu
 expect_error "--check checks the device, not a model folder" info "$(dirname "$0")/data/sd21-config" --check
-expect_error "--op must be gemm, matmul, conv, attention or groupnorm" bench --op nope --shape 1,2,3
+expect_error "--op must be gemm, geglu, matmul, conv, attention or groupnorm" bench --op nope --shape 1,2,3
 expect_error "matmul --shape is B,M,N,K" bench --op matmul --shape 1,2,3
 expect_error "not a comma-separated list" bench --op gemm --shape 1,x,3
 expect_error "gemm --shape is M,N,K" bench --op gemm --shape 1,2

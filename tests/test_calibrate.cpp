@@ -417,6 +417,18 @@ TEST(BenchCli, ModelBenchReportsTheContractKeysAndMedians) {
   EXPECT_EQ(j["shape"], nlohmann::json::array({24, 16, 8}));
   EXPECT_DOUBLE_EQ(j["gflop"].get<double>(), 2.0 * 24 * 16 * 8 * 1e-9);
   EXPECT_NE(j.value("driver", std::string()).find("Mesa"), std::string::npos) << r.out;
+  EXPECT_FALSE(j.contains("unfused_ms"));
+
+  // the fused projection + GEGLU, timed beside the two ops it replaces; its FLOPs are
+  // the projection's (to 2N columns)
+  r = run_cli("bench --op geglu --shape 24,16,8 --reps 2 --json");
+  ASSERT_EQ(r.code, 0) << r.err;
+  j = nlohmann::json::parse(r.out, nullptr, false);
+  ASSERT_FALSE(j.is_discarded()) << r.out;
+  EXPECT_EQ(j["op"], "geglu");
+  EXPECT_DOUBLE_EQ(j["gflop"].get<double>(), 2.0 * 24 * 32 * 8 * 1e-9);
+  EXPECT_GT(j["ms"].get<double>(), 0);
+  EXPECT_GT(j["unfused_ms"].get<double>(), 0);
 }
 
 // `diffcalib info --check` runs each kernel family on the device in fp32 and fp16
@@ -426,10 +438,10 @@ TEST(InfoCli, CheckComparesEveryKernelFamilyWithItsReference) {
   for (const char* kernels : {"", "DIFFCALIB_KERNELS=gpu "}) {
     CliRun r = run_command(std::string(kernels) + DIFFCALIB_BINARY + " info --check");
     ASSERT_EQ(r.code, 0) << kernels << r.err;
-    EXPECT_NE(r.out.find("28 of 28 kernel checks match the CPU reference"), std::string::npos) << r.out;
+    EXPECT_NE(r.out.find("30 of 30 kernel checks match the CPU reference"), std::string::npos) << r.out;
     size_t ok = 0;
     for (size_t at = r.out.find("  ok\n"); at != std::string::npos; at = r.out.find("  ok\n", at + 1)) ++ok;
-    EXPECT_EQ(ok, 28u) << r.out;
+    EXPECT_EQ(ok, 30u) << r.out;
     EXPECT_EQ(r.out.find("DIFFERS"), std::string::npos) << r.out;
   }
 }

@@ -122,6 +122,32 @@ TEST_P(OpTest, LinearWithBiasAndResidual) {
   }
 }
 
+TEST_P(OpTest, LinearGegluMatchesGegluOfLinear) {
+  struct C {
+    Shape x;
+    int64_t n;  // output features (the weight has 2n rows)
+    bool bias;
+  };
+  // (3, 37, 64) -> 36 and (2, 20, 128) -> 512: the vec4 kernel (packed fp16 too), 16-row
+  // and ragged M, vec4 stores; (5, 40) -> 6: vec4 reads, scalar stores (N % 4 != 0);
+  // (2, 9, 30) -> 11: the generic kernel (K % 4 != 0); (4, 1600) -> 8: K longer than a
+  // slice (not sliced: the epilogue needs the whole sums)
+  for (const C& c : {C{{3, 37, 64}, 36, true}, C{{2, 20, 128}, 512, true}, C{{5, 40}, 6, true},
+                     C{{2, 9, 30}, 11, true}, C{{2, 9, 32}, 12, false}, C{{4, 1600}, 8, true}, C{{1, 1}, 1, true}}) {
+    reset();
+    HostTensor w = random_tensor({2 * c.n, c.x.back()}, rng), b = random_tensor({2 * c.n}, rng);
+    Value y = ops::linear_geglu(in("x", random_tensor(c.x, rng)), param("w", w), c.bias ? param("b", b) : Value{});
+    ASSERT_EQ(g_->nodes().back().op->name(), "linear_geglu");
+    HostTensor got = run_one(y);
+    HostTensor want = ops::ref::geglu(ops::ref::linear(host("x"), host("w"), c.bias ? &host("b") : nullptr, nullptr));
+    Shape ys = c.x;
+    ys.back() = c.n;
+    ASSERT_EQ(got.shape, ys);
+    Tol t = tol({2e-6, 1e-6}, {2e-3, 1e-5});
+    expect_close(got, want, t.rtol, t.atol, "linear_geglu " + to_string(c.x) + " -> " + std::to_string(c.n));
+  }
+}
+
 TEST_P(OpTest, LinearOverChannelsBothWays) {
   for (Shape s : {Shape{1, 8, 3, 5}, Shape{2, 33, 7, 6}, Shape{2, 16, 4, 6}}) {  // the last takes the vec4 GEMM
     reset();

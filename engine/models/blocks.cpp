@@ -81,7 +81,8 @@ Value transformer_2d(const Scope& s, Value x, Value context, const TransformerCo
     n = norm("norm2", h);
     h = attention(b / "attn2", n, context, c.heads, inner, h);
     n = norm("norm3", h);
-    Value ff = ops::geglu(linear(b / "ff" / "net" / 0 / "proj", n, 8 * inner));
+    const Scope proj = b / "ff" / "net" / 0 / "proj";
+    Value ff = ops::linear_geglu(n, proj.param("weight", {8 * inner, inner}), proj.param("bias", {8 * inner}));
     h = linear(b / "ff" / "net" / 2, ff, inner, true, h);
   }
   return ops::linear_to_channels(h, proj_weight(s / "proj_out", C, inner), (s / "proj_out").param("bias", {C}), x, H, W);

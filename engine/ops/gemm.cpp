@@ -51,6 +51,9 @@ void record_gemm(Dispatcher& d, const std::string& label, const GemmSpec& s, con
   const TensorRef& bias = bias_ref ? *bias_ref : A;
   const TensorRef& res = res_ref ? *res_ref : A;
   Tiles t = gemm_tiles(d);
+  check(!s.geglu || (!s.residual && s.alpha == 1.0f && s.div == 1.0f), label,
+        ": a GEGLU epilogue takes no residual or scale (internal error)");
+  const int64_t b_cols = s.geglu ? 2 * s.N : s.N;  // columns of B
 
   // Work in chunks of (batches, rows of M) whose bindings fit the device. Rows can
   // be split only when A's and C's rows are their outer axis.
@@ -61,7 +64,7 @@ void record_gemm(Dispatcher& d, const std::string& label, const GemmSpec& s, con
   int64_t batch_chunk = s.batch, row_chunk = s.M;
   auto fits = [&](int64_t nb, int64_t rows) {
     return batch_extent(s.a, rows, s.K, nb) <= limit && batch_extent(s.c, rows, s.N, nb) <= limit &&
-           (s.bm.b == 0 ? extent(s.bm, s.K, s.N) : batch_extent(s.bm, s.K, s.N, nb)) <= limit;
+           (s.bm.b == 0 ? extent(s.bm, s.K, b_cols) : batch_extent(s.bm, s.K, b_cols, nb)) <= limit;
   };
   while (batch_chunk > 1 && !fits(batch_chunk, s.M)) batch_chunk = (batch_chunk + 1) / 2;
   if (!fits(batch_chunk, s.M)) {
@@ -73,7 +76,8 @@ void record_gemm(Dispatcher& d, const std::string& label, const GemmSpec& s, con
   // fp16 operands are read packed, 8 halves a fetch, where the layout allows:
   // twice the FMAs per fetch of the vec4 kernel.
   const bool f16_operands = A.dtype == DType::f16 && B.dtype == DType::f16;
-  const Vec4Layout layout8 = d.cpu_device() && f16_operands ? vec4_layout(s, 8) : Vec4Layout::none;
+  Vec4Layout layout8 = d.cpu_device() && f16_operands ? vec4_layout(s, 8) : Vec4Layout::none;
+  if (s.geglu && layout8 == Vec4Layout::nn) layout8 = Vec4Layout::none;  // its 8-column texels hold h only
   const Vec4Layout layout4 = d.cpu_device() ? vec4_layout(s, 4) : Vec4Layout::none;
 
   for (int64_t b0 = 0; b0 < s.batch; b0 += batch_chunk) {
@@ -82,7 +86,7 @@ void record_gemm(Dispatcher& d, const std::string& label, const GemmSpec& s, con
       int64_t rows = std::min(row_chunk, s.M - m0);
       const uint64_t a_first = s.a_base + b0 * s.a.b + m0 * s.a.r, a_count = batch_extent(s.a, rows, s.K, nb);
       const uint64_t b_first = s.b_base + (s.bm.b == 0 ? 0 : b0 * s.bm.b);
-      const uint64_t b_count = s.bm.b == 0 ? extent(s.bm, s.K, s.N) : batch_extent(s.bm, s.K, s.N, nb);
+      const uint64_t b_count = s.bm.b == 0 ? extent(s.bm, s.K, b_cols) : batch_extent(s.bm, s.K, b_cols, nb);
       const uint64_t c_first = s.c_base + b0 * s.c.b + m0 * s.c.r, c_count = batch_extent(s.c, rows, s.N, nb);
       Window wa = d.window(A, a_first, a_count);
       Window wb = d.window(B, b_first, b_count);
@@ -112,16 +116,18 @@ void record_gemm(Dispatcher& d, const std::string& label, const GemmSpec& s, con
              i32(wb.shift), i32(s.bm.b), i32(s.bm.r), i32(s.bm.c), i32(wc.shift), i32(s.c.b), i32(s.c.r),
              i32(s.c.c), i32(wbias.shift), i32(wr.shift), s.alpha, s.div};
       const uint32_t bias_kind = static_cast<uint32_t>(s.bias), residual = s.residual ? 1u : 0u;
+      const uint32_t geglu = s.geglu ? 1u : 0u;
       if (!d.cpu_device()) {  // GPUs: shared-memory tiles
-        std::array<uint32_t, 3> groups{ceil_div(s.N, 64), ceil_div(rows, 64), static_cast<uint32_t>(nb)};
-        d.dispatch("gemm_tiled", {bias_kind, residual}, {wa, wb, wbias, wr}, wc, push, groups, label);
+        std::array<uint32_t, 3> groups{ceil_div(s.N, s.geglu ? 32 : 64), ceil_div(rows, 64), static_cast<uint32_t>(nb)};
+        d.dispatch("gemm_tiled", {bias_kind, residual, geglu}, {wa, wb, wbias, wr}, wc, push, groups, label);
         continue;
       }
       if (wa4 && wb4) {
         // 16 rows of C an invocation where M has them: on lavapipe about 10 % faster
         // at the SD-2.1 shapes than 8 (`bench --op gemm`, 40 -> 44 GFLOP/s typical)
         const uint32_t tm = rows >= 16 ? 16 : 8;
-        std::array<uint32_t, 3> groups{ceil_div(s.N, 8 * 8), ceil_div(rows, 8 * tm), static_cast<uint32_t>(nb)};
+        const int64_t cols = s.geglu ? 4 : 8;  // columns of C an invocation writes
+        std::array<uint32_t, 3> groups{ceil_div(s.N, 8 * cols), ceil_div(rows, 8 * tm), static_cast<uint32_t>(nb)};
         const uint32_t nt = layout == Vec4Layout::nt ? 1u : 0u;
         // K in slices of kCpuKSlice, each dispatch adding to C, so the operand strips
         // stay in cache (lavapipe, K 2880-8640: about 1.4x). fp32 outputs only: an
@@ -130,7 +136,8 @@ void record_gemm(Dispatcher& d, const std::string& label, const GemmSpec& s, con
         // (interleaved `bench --op gemm`, 4 rounds, 2026-12-16: 1024 x 320 x 1280 23.5-30.8
         // -> 18.7-27.0 ms, 9216 x 320 x 1280 161-229 -> 160-183, 576 and 256 x 1280 x 1280
         // unchanged), while K = 2560 and 5120 keep gaining from slices.
-        const int64_t kc = out.dtype == DType::f32 && s.K >= 2 * kCpuKSlice ? kCpuKSlice : s.K;
+        // (Not with GEGLU: its epilogue needs the whole sums.)
+        const int64_t kc = out.dtype == DType::f32 && s.K >= 2 * kCpuKSlice && !s.geglu ? kCpuKSlice : s.K;
         // C as vec4 texels where its rows are whole texels: two stores a row instead
         // of eight (lavapipe, 1024 x 1024 x 64 scores: see the README)
         std::optional<Window> wc4;
@@ -151,15 +158,16 @@ void record_gemm(Dispatcher& d, const std::string& label, const GemmSpec& s, con
           if (!first) p.r_off = i32(wc.shift);
           if (vec4_r) p.r_off = i32(r4->shift);
           const char* shader = packed ? (wc4 ? "gemm_h8_o4" : "gemm_h8") : (wc4 ? "gemm_vec4_o4" : "gemm_vec4");
-          d.dispatch(shader, {8, 8, 8, 8, first ? bias_kind : 0u, first ? residual : 1u, nt, tm, vec4_r ? 1u : 0u},
+          d.dispatch(shader,
+                     {8, 8, 8, 8, first ? bias_kind : 0u, first ? residual : 1u, nt, tm, vec4_r ? 1u : 0u, geglu},
                      {*wa4, *wb4, wbias, vec4_r ? *r4 : first ? wr : wc}, wc4 ? *wc4 : wc, p, groups, label);
         }
         continue;
       }
-      std::array<uint32_t, 3> groups{ceil_div(s.N, t.wg_x * t.tn), ceil_div(rows, t.wg_y * t.tm),
-                                     static_cast<uint32_t>(nb)};
-      d.dispatch("gemm", {t.wg_x, t.wg_y, t.tm, t.tn, bias_kind, residual}, {wa, wb, wbias, wr}, wc, push, groups,
-                 label);
+      std::array<uint32_t, 3> groups{ceil_div(s.N, t.wg_x * (s.geglu ? t.tn / 2 : t.tn)),
+                                     ceil_div(rows, t.wg_y * t.tm), static_cast<uint32_t>(nb)};
+      d.dispatch("gemm", {t.wg_x, t.wg_y, t.tm, t.tn, bias_kind, residual, geglu}, {wa, wb, wbias, wr}, wc, push,
+                 groups, label);
     }
   }
 }
@@ -173,7 +181,7 @@ class GemmNode : public Op {
   GemmNode(std::string name, GemmSpec s) : name_(std::move(name)), s_(s) {}
   std::string name() const override { return name_; }
   double flops(std::span<const TensorRef>, const TensorRef&) const override {
-    return 2.0 * static_cast<double>(s_.batch * s_.M * s_.N * s_.K);
+    return 2.0 * static_cast<double>(s_.batch * s_.M * s_.N * s_.K) * (s_.geglu ? 2.0 : 1.0);
   }
 
   void record(Dispatcher& d, std::span<const TensorRef> in, const TensorRef& out) const override {
@@ -241,6 +249,24 @@ Value linear(Value x, Value weight, Value bias, Value residual) {
   Shape out = x.shape();
   out.back() = N;
   return make_gemm("linear", s, x, weight, bias, residual, out);
+}
+
+Value linear_geglu(Value x, Value weight, Value bias) {
+  check(x.rank() >= 1, "linear_geglu: input has no dimensions");
+  const int64_t K = x.dim(-1);
+  check_weight("linear_geglu", weight, bias, K);
+  check(weight.dim(0) % 2 == 0, "linear_geglu: weight ", weight.shape(), " has an odd number of rows");
+  const int64_t N = weight.dim(0) / 2, M = numel(x.shape()) / K;
+  GemmSpec s;
+  s.M = M, s.N = N, s.K = K;
+  s.a = {0, K, 1};
+  s.bm = {0, 1, K};  // as in linear(): W[n][k] read along K
+  s.c = {0, N, 1};
+  s.bias = bias ? 1 : 0;
+  s.geglu = true;
+  Shape out = x.shape();
+  out.back() = N;
+  return make_gemm("linear_geglu", s, x, weight, bias, {}, out);
 }
 
 Value linear_from_channels(Value x, Value weight, Value bias) {

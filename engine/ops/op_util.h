@@ -82,6 +82,10 @@ struct GemmSpec {
   bool residual = false;
   float alpha = 1.0f;
   float div = 1.0f;  // the result is divided by this (diffusers' output_scale_factor)
+  // C(m, n) = h * gelu(g) with h, g the products' columns n and N + n (B has 2N
+  // columns, bias 2N entries): diffusers' GEGLU after its projection. No residual,
+  // no scale.
+  bool geglu = false;
 };
 
 // Records the dispatches of one GEMM (the kernel chosen for the device and layout).

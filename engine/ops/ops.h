@@ -31,6 +31,9 @@ Value geglu(Value x);
 // ---- gemm.cpp ----------------------------------------------------------------
 // Linear layer y = x W^T + b (+ residual): x [..., K], W [N, K], b [N] -> [..., N].
 Value linear(Value x, Value weight, Value bias = {}, Value residual = {});
+// geglu(linear(x, weight, bias)) (weight [2N, K], bias [2N] -> [..., N]) as one GEMM
+// whose epilogue applies the GEGLU: the [..., 2N] projection is never stored.
+Value linear_geglu(Value x, Value weight, Value bias = {});
 // The same over channels of an NCHW tensor: x [B, K, H, W] -> [B, H*W, N]
 // (diffusers' permute + reshape + proj_in, without a copy).
 Value linear_from_channels(Value x, Value weight, Value bias = {});
