@@ -343,7 +343,8 @@ TEST_P(OpTest, GroupNormWithAndWithoutSilu) {
 }
 
 TEST_P(OpTest, LayerNorm) {
-  for (Shape s : {Shape{1, 1}, Shape{2, 77, 320}, Shape{3, 5, 33}}) {
+  // {2, 77, 320} and {10, 256, 64}: the vec4 kernel; {3, 5, 33}, {1, 1}: the scalar one
+  for (Shape s : {Shape{1, 1}, Shape{2, 77, 320}, Shape{3, 5, 33}, Shape{10, 256, 64}}) {
     reset();
     Value y = ops::layer_norm(in("x", random_tensor(s, rng, -2, 3)), param("g", random_tensor({s.back()}, rng)),
                               param("b", random_tensor({s.back()}, rng)), 1e-5f);
@@ -351,6 +352,15 @@ TEST_P(OpTest, LayerNorm) {
     Tol t = tol({1e-5, 1e-6}, {2e-3, 1e-5});
     expect_close(got, ops::ref::layer_norm(host("x"), host("g"), host("b"), 1e-5f), t.rtol, t.atol, "layer_norm " + to_string(s));
   }
+  // rows whose mean is 1000x their spread: the one-pass sums are taken around a row's
+  // first value, so its variance does not cancel away
+  reset();
+  HostTensor x = random_tensor({4, 9, 64}, rng, -1, 1);
+  for (float& v : x.data) v = 500.0f + 0.5f * v;
+  Value y = ops::layer_norm(in("x", x), param("g", random_tensor({64}, rng)), param("b", random_tensor({64}, rng)), 1e-5f);
+  HostTensor got = run_one(y);
+  Tol t = tol({1e-4, 1e-6}, {2e-2, 1e-3});
+  expect_close(got, ops::ref::layer_norm(host("x"), host("g"), host("b"), 1e-5f), t.rtol, t.atol, "layer_norm offset");
 }
 
 TEST_P(OpTest, AttentionSelfAndCross) {
