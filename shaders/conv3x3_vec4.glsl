@@ -6,7 +6,8 @@
 // 8 or 4, W_out % TN == 0) x 4 * CO4 output channels. Per input channel it fetches
 // each input row the tile touches as S * TN / 4 + 2 vec4 texels (one either side)
 // and reuses them for the 3 kernel columns and every output row they feed; the
-// weights come blocked as [Co / (4 * BW4), Ci * 9, 4 * BW4] (conv2d.cpp), so 4
+// weights come blocked as [Cp / (4 * BW4), Ci * 9, 4 * BW4] (conv2d.cpp; Cp: Co rounded
+// up to eights, the extra channels zero and never stored), so 4
 // output channels of one tap are one vec4 fetch and the weights an invocation
 // reads are one contiguous run. S = 1, TN = 8, CO4 = 2, per input channel:
 // ROWS = 1, 30 fetches feed 576 FMAs; ROWS = 4, 42 fetches feed 2304 (conv2d.cpp
@@ -133,7 +134,8 @@ void main() {
     const int oy = oy0 + r;
     if (oy >= p.Ho) break;
     [[unroll]] for (int c = 0; c < 4 * CO4; ++c) {
-      const int co = co0 + c;  // Co % (4 * CO4) == 0: always in range
+      const int co = co0 + c;
+      if (co >= p.Co) break;  // the padding channels of a Co that is not a multiple of 4 * CO4
       const float bias = HAS_BIAS == 1 ? LOAD(BIASV, p.bias_off + co) : 0.0;
 #if VEC4_OUT
       [[unroll]] for (int q = 0; q < TN / 4; ++q) {

@@ -221,6 +221,13 @@ TEST_P(OpTest, Conv2dAnyKernelStridePadding) {
       {{1, 140, 16, 24}, 16, 3, {2, 2, 1, 1}, true, false}, // stride 2 over 2 channel slices
       {{1, 20, 4, 4}, 32, 3, {1, 1, 1, 1}, true, true},    // single rows of 16 channels (the 4x4 level)
       {{1, 140, 8, 16}, 48, 3, {1, 1, 1, 1}, false, true}, // single rows of 16 channels, 2 channel slices
+      // output channels padded to eights (never stored): the shipped VAE's conv_out,
+      // 12 as 16 in single rows (the 4x4 level), 20 as 24 over 2 channel slices, 6 with
+      // the VAE's stride-2 pad
+      {{1, 16, 128, 128}, 3, 3, {1, 1, 1, 1}, true, false},
+      {{2, 20, 4, 4}, 12, 3, {1, 1, 1, 1}, true, true},
+      {{1, 140, 8, 16}, 20, 3, {1, 1, 1, 1}, true, true},
+      {{1, 4, 16, 16}, 6, 3, {2, 2, 0, 0, 1, 1}, true, false},
   };
   for (const C& c : cases) {
     reset();

@@ -90,8 +90,14 @@ class Conv2dNode : public Op {
 constexpr int64_t kCpuChannelSlice = 128;
 
 // Output channels in one block of the 3x3 kernel's weights: 16 (an invocation's
-// most) where Co allows, else 8 (the fast path needs Co % 8 == 0).
+// most) where Co allows, else 8.
 int64_t weight_block(int64_t Co) { return Co % 16 == 0 ? 16 : 8; }
+
+// The output channels the vec4 kernel computes: Co rounded up to eights. The extra
+// ones have zero weights and are never stored (a VAE's conv_out to 3 channels: on
+// lavapipe 128 -> 3 channels at 256x256 took 81 ms through the generic kernel, and
+// 8 channels 34 ms through this one).
+int64_t padded_channels(int64_t Co) { return (Co + 7) / 8 * 8; }
 
 // A 3x3 weight parameter [Co, Ci, 3, 3] as the vec4 kernel reads it, made once per
 // parameter: [Co / BW, Ci * 9, BW], BW = weight_block(Co). The weights of one
@@ -104,9 +110,9 @@ int64_t weight_block(int64_t Co) { return Co % 16 == 0 ? 16 : 8; }
 std::optional<Value> blocked_weight(Value w) {
   Graph& g = *w.graph();
   if (g.value(g.storage_of(w.id())).kind != ValueKind::param) return std::nullopt;
-  const int64_t Co = w.dim(0), taps = numel(w.shape()) / Co, bw = weight_block(Co);
-  return derived_param(w, "^blocked", {Co / bw, taps, bw}, [&](const std::vector<float>& v) {
-    std::vector<float> t(v.size());
+  const int64_t Co = w.dim(0), taps = numel(w.shape()) / Co, Cp = padded_channels(Co), bw = weight_block(Cp);
+  return derived_param(w, "^blocked", {Cp / bw, taps, bw}, [&](const std::vector<float>& v) {
+    std::vector<float> t(static_cast<size_t>(Cp * taps), 0.0f);  // channels Co .. Cp - 1: zeros
     for (int64_t co = 0; co < Co; ++co)
       for (int64_t k = 0; k < taps; ++k)
         t[static_cast<size_t>((co / bw * taps + k) * bw + co % bw)] = v[static_cast<size_t>(co * taps + k)];
@@ -133,6 +139,7 @@ class Conv3x3Vec4Node : public Op {
     const int64_t B = x.shape[0], Ci = x.shape[1], H = x.shape[2], W = x.shape[3], Co = out.shape[1];
     const int64_t Ho = out.shape[2], Wo = out.shape[3];
     const int64_t bw = wt.shape[2];  // channels per block of the weights (blocked_weight)
+    const int64_t Cp = wt.shape[0] * bw;  // the channels computed: Co padded to eights
     const uint64_t x_per = static_cast<uint64_t>(Ci * H * W), y_per = static_cast<uint64_t>(Co * Ho * Wo);
     // a binding counts vec4 texels for x and the weights, elements for the output
     const uint64_t limit = d.max_binding_elements() - 64;
@@ -152,7 +159,7 @@ class Conv3x3Vec4Node : public Op {
     // thread would cost occupancy.
     const bool cpu = d.cpu_device();
     const uint32_t rows = cpu && ceil_div(Ho, 4) * (Wo / tn) * batch_chunk >= 8 ? 4 : 1;
-    const uint32_t co4 = cpu && rows == 1 && Co % 16 == 0 ? 4 : 2;
+    const uint32_t co4 = cpu && rows == 1 && Cp % 16 == 0 ? 4 : 2;
     const uint64_t tiles_per_image = static_cast<uint64_t>(ceil_div(Ho, rows)) * static_cast<uint64_t>(Wo / tn);
     for (int64_t b0 = 0; b0 < B; b0 += batch_chunk) {
       const int64_t nb = std::min(batch_chunk, B - b0);
@@ -192,7 +199,7 @@ class Conv3x3Vec4Node : public Op {
       } push{i32(Ci), i32(H), i32(W), i32(Co), i32(wx->shift / 4), i32(x_per / 4), i32(ww->shift / wper),
              i32(Ci * 9 * bw / wper), i32(wb.shift),
              i32(wr.shift), i32(wy.shift), i32(y_per), output_scale_, i32(nb), i32(Ho), i32(Wo)};
-      std::array<uint32_t, 3> groups{ceil_div(tiles, wg_x), ceil_div(Co / (4 * co4), wg_y), 1};
+      std::array<uint32_t, 3> groups{ceil_div(tiles, wg_x), ceil_div(Cp / (4 * co4), wg_y), 1};
       // CPU devices: input channels in slices of kCpuChannelSlice, each dispatch adding
       // to the partial sums, so the slice's weights and input rows stay in cache
       // (lavapipe: 22-28 -> 40-45 GFLOP/s at 640-1280 channels). The sums stay fp32:
@@ -252,11 +259,12 @@ Value conv2d(Value x, Value weight, Value bias, const Conv2dParams& p, Value res
       p.bottom() == 0 && p.right() == 0)
     return conv1x1_as_gemm(x, weight, bias, residual, output_scale);
   // the vec4 kernel: 3x3, stride 1 with padding 1, or stride 2 with padding 1 or the VAE's
-  // (0, 1, 0, 1); input and output rows of whole texels, channels in eights
+  // (0, 1, 0, 1); input and output rows of whole texels; output channels in eights,
+  // padded where they are not
   const int s = p.stride_h, pad = p.pad_h;
   const bool fast = weight.dim(2) == 3 && weight.dim(3) == 3 && p.stride_w == s && p.pad_w == pad &&
                     p.bottom() == 1 && p.right() == 1 && (s == 1 ? pad == 1 : s == 2 && (pad == 0 || pad == 1)) &&
-                    x.dim(3) % 4 == 0 && OW % 4 == 0 && weight.dim(0) % 8 == 0;
+                    x.dim(3) % 4 == 0 && OW % 4 == 0;
   if (fast && s == 1)
     if (std::optional<Value> y = winograd_conv3x3(x, weight, bias, residual, output_scale)) return *y;
   std::optional<Value> wt = fast ? blocked_weight(weight) : std::nullopt;
