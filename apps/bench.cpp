@@ -106,6 +106,38 @@ double blas_gemm_ms(int64_t M, int64_t N, int64_t K, int reps) {
 #endif
 }
 
+// The elements a case's operands and output hold, once its --shape has the op's
+// arity (checked here, so a bad --shape fails before any output).
+double case_elements(const Case& c) {
+  const auto& s = c.shape;
+  auto d = [&](size_t i) { return static_cast<double>(s[i]); };
+  if (c.op == "gemm") {
+    check(s.size() == 3, "gemm --shape is M,N,K");
+    return d(0) * d(2) + d(1) * d(2) + d(0) * d(1);
+  }
+  if (c.op == "geglu") {
+    check(s.size() == 3, "geglu --shape is M,N,K (x [M, K], projection to 2N, N outputs)");
+    return d(0) * d(2) + 2 * d(1) * d(2) + 2 * d(1) + 2 * d(0) * d(1);  // the unfused graph's
+  }
+  if (c.op == "matmul") {
+    check(s.size() == 4, "matmul --shape is B,M,N,K");
+    return d(0) * (d(1) * d(3) + d(3) * d(2) + d(1) * d(2));
+  }
+  if (c.op == "conv") {
+    check(s.size() == 6, "conv --shape is B,Ci,H,W,Co,k");
+    return d(0) * d(1) * d(2) * d(3) + d(4) * d(1) * d(5) * d(5) + d(0) * d(4) * d(2) * d(3);
+  }
+  if (c.op == "attention") {
+    check(s.size() == 5, "attention --shape is B,Nq,Nk,heads,D");
+    return d(0) * (2 * d(1) + 2 * d(2)) * d(3) * d(4) + d(0) * d(3) * d(1) * std::min(d(2), double{1 << 24});
+  }
+  if (c.op == "groupnorm") {
+    check(s.size() == 4, "groupnorm --shape is B,C,H,W");
+    return 2 * d(0) * d(1) * d(2) * d(3);
+  }
+  fail("--op must be gemm, geglu, matmul, conv, attention or groupnorm, not '", c.op, "'");
+}
+
 // One case's graph with random inputs (seeded, so two builds of a case see the same
 // values); `unfused`: geglu as linear + geglu. Sets the GEMM shape OpenBLAS is timed on
 // and the bytes a memory-bound op moves.
@@ -300,6 +332,15 @@ void run_bench(const BenchOptions& o) {
   ro.context.device = o.device;
   Runtime rt(ro);
   DType dt = o.precision == "fp16" ? DType::f16 : DType::f32;
+  // every case's shape before any output; a case that cannot fit fails with its size
+  // (the host holds fp32 copies of the inputs as well)
+  for (const Case& c : cases) {
+    const double bytes = case_elements(c) * static_cast<double>(dtype_size(dt));
+    const double budget = static_cast<double>(rt.allocator().budget());
+    check(bytes <= budget, "--op ", c.op, " --shape ", o.shape.empty() ? std::string("(default)") : o.shape, ": its tensors need ",
+          static_cast<int64_t>(bytes / (1 << 20)), " MiB, more than the device's ", static_cast<int64_t>(budget / (1 << 20)),
+          " MiB");
+  }
   if (!o.json)
     std::printf("device: %s (%s), %s, median of %d\n%-10s %-26s %10s %10s %12s %12s\n",
                 rt.context().info().name.c_str(), rt.context().info().driver.c_str(), o.precision.c_str(), o.reps, "op",

@@ -19,4 +19,8 @@ expect_error "matmul --shape is B,M,N,K" bench --op matmul --shape 1,2,3
 expect_error "not a comma-separated list" bench --op gemm --shape 1,x,3
 expect_error "gemm --shape is M,N,K" bench --op gemm --shape 1,2
 expect_error "--precision must be fp16 or fp32" bench --op gemm --precision fp64
+expect_error "geglu --shape is M,N,K" bench --op geglu --shape 4,4
+expect_error "its tensors need 19073493 MiB, more than the device's" bench --op geglu --shape 1000000,1000000,1000000
+# 1.6 GB of weights: more than lavapipe's 128 MiB binding (a GPU with 4 GiB bindings would run it)
+expect_error "operand (400000000 elements) exceeds the device's binding limit" bench --op gemm --shape 4,20000,20000
 exit $status

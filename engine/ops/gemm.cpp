@@ -61,6 +61,9 @@ void record_gemm(Dispatcher& d, const std::string& label, const GemmSpec& s, con
   auto batch_extent = [&](const Strides& st, int64_t rows, int64_t cols, int64_t nb) {
     return static_cast<uint64_t>((nb - 1) * st.b) + extent(st, rows, cols);
   };
+  const uint64_t b_one = extent(s.bm, s.K, b_cols);  // one batch of B, which is never split
+  check(b_one <= limit, label, ": its ", s.K, " x ", b_cols, " operand (", b_one,
+        " elements) exceeds the device's binding limit (", limit, " elements)");
   int64_t batch_chunk = s.batch, row_chunk = s.M;
   auto fits = [&](int64_t nb, int64_t rows) {
     return batch_extent(s.a, rows, s.K, nb) <= limit && batch_extent(s.c, rows, s.N, nb) <= limit &&
