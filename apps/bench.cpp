@@ -139,7 +139,7 @@ double case_elements(const Case& c) {
 }
 
 // One case's graph with random inputs (seeded, so two builds of a case see the same
-// values); `unfused`: geglu as linear + geglu. Sets the GEMM shape OpenBLAS is timed on
+// values), its --shape checked by case_elements; `unfused`: geglu as linear + geglu. Sets the GEMM shape OpenBLAS is timed on
 // and the bytes a memory-bound op moves.
 struct Built {
   std::unique_ptr<Graph> g;
@@ -167,36 +167,30 @@ Built build_case(Runtime& rt, const Case& c, DType dt, bool unfused) {
   const auto& s = c.shape;
   Value out;
   if (c.op == "gemm") {
-    check(s.size() == 3, "gemm --shape is M,N,K");
     out = ops::linear(input("x", {s[0], s[2]}), g.param("w", {s[1], s[2]}, rnd({s[1], s[2]}), dt));
     b.gm = s[0], b.gn = s[1], b.gk = s[2];
   } else if (c.op == "geglu") {
-    check(s.size() == 3, "geglu --shape is M,N,K (x [M, K], projection to 2N, N outputs)");
     Value x = input("x", {s[0], s[2]});
     Value w = g.param("w", {2 * s[1], s[2]}, rnd({2 * s[1], s[2]}), dt);
     Value bias = g.param("b", {2 * s[1]}, rnd({2 * s[1]}), dt);
     out = unfused ? ops::geglu(ops::linear(x, w, bias)) : ops::linear_geglu(x, w, bias);
     b.gm = s[0], b.gn = 2 * s[1], b.gk = s[2];
   } else if (c.op == "matmul") {
-    check(s.size() == 4, "matmul --shape is B,M,N,K");
     out = ops::matmul(input("a", {s[0], s[1], s[3]}), g.param("b", {s[0], s[3], s[2]}, rnd({s[0], s[3], s[2]}), dt));
   } else if (c.op == "conv") {
-    check(s.size() == 6, "conv --shape is B,Ci,H,W,Co,k");
     out = ops::conv2d(input("x", {s[0], s[1], s[2], s[3]}),
                       g.param("w", {s[4], s[1], s[5], s[5]}, rnd({s[4], s[1], s[5], s[5]}), dt),
                       g.param("b", {s[4]}, rnd({s[4]}), dt), ops::Conv2dParams::same(static_cast<int>(s[5])));
     b.gm = s[4], b.gn = s[0] * s[2] * s[3], b.gk = s[1] * s[5] * s[5];
   } else if (c.op == "attention") {
-    check(s.size() == 5, "attention --shape is B,Nq,Nk,heads,D");
     out = ops::attention(input("q", {s[0], s[1], s[3] * s[4]}), input("k", {s[0], s[2], s[3] * s[4]}),
                          input("v", {s[0], s[2], s[3] * s[4]}), static_cast<int>(s[3]));
   } else if (c.op == "groupnorm") {
-    check(s.size() == 4, "groupnorm --shape is B,C,H,W");
     out = ops::group_norm(input("x", {s[0], s[1], s[2], s[3]}), 32, g.param("g", {s[1]}, rnd({s[1]}), DType::f32),
                           g.param("b", {s[1]}, rnd({s[1]}), DType::f32), 1e-5f, true);
     b.bytes = 2.0 * static_cast<double>(numel({s[0], s[1], s[2], s[3]}) * dtype_size(dt));
   } else {
-    fail("--op must be gemm, geglu, matmul, conv, attention or groupnorm, not '", c.op, "'");
+    fail("bench: no graph for --op '", c.op, "' (internal error)");
   }
   g.mark_output(out, "out");
   return b;
