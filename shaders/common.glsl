@@ -88,3 +88,4 @@ float erf_approx(float x) {
 
 // GELU as torch.nn.functional.gelu(approximate="none").
 float gelu(float x) { return 0.5 * x * (1.0 + erf_approx(x * 0.70710678118654752)); }
+vec4 gelu4(vec4 x) { return vec4(gelu(x.x), gelu(x.y), gelu(x.z), gelu(x.w)); }

@@ -10,8 +10,6 @@ INPUT(0, X4);
 OUTPUT4(1, Y);
 layout(push_constant) uniform P { uint n4, d4, x_off4, y_off4; } p;  // in texels
 
-vec4 gelu4(vec4 x) { return vec4(gelu(x.x), gelu(x.y), gelu(x.z), gelu(x.w)); }
-
 void main() {
   GRID_LOOP_ROWS(i, rc, p.n4, p.d4) {
     const uint base = p.x_off4 + rc.row * 2u * p.d4 + rc.col;

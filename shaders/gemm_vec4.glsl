@@ -51,8 +51,6 @@ layout(push_constant) uniform P {
   float alpha, div;
 } p;
 
-vec4 gelu4(vec4 x) { return vec4(gelu(x.x), gelu(x.y), gelu(x.z), gelu(x.w)); }
-
 void main() {
   const int cols = GEGLU == 1 ? 4 : 8;  // columns of C an invocation writes
   const int n0 = int(gl_WorkGroupID.x * gl_WorkGroupSize.x + gl_LocalInvocationID.x) * cols;

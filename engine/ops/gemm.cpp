@@ -234,11 +234,15 @@ Value conv1x1_as_gemm(Value x, Value weight, Value bias, Value residual, float o
 }
 }  // namespace detail
 
-Value linear(Value x, Value weight, Value bias, Value residual) {
-  check(x.rank() >= 1, "linear: input has no dimensions");
+namespace {
+
+// x [..., K] by W [N, K] (or [2N, K] with GEGLU) -> [..., N], after its checks.
+Value linear_gemm(const char* name, Value x, Value weight, Value bias, Value residual, bool geglu) {
+  check(x.rank() >= 1, name, ": input has no dimensions");
   const int64_t K = x.dim(-1);
-  check_weight("linear", weight, bias, K);
-  const int64_t N = weight.dim(0), M = numel(x.shape()) / K;
+  check_weight(name, weight, bias, K);
+  check(!geglu || weight.dim(0) % 2 == 0, name, ": weight ", weight.shape(), " has an odd number of rows");
+  const int64_t N = geglu ? weight.dim(0) / 2 : weight.dim(0), M = numel(x.shape()) / K;
   GemmSpec s;
   s.M = M, s.N = N, s.K = K;
   s.a = {0, K, 1};
@@ -249,28 +253,19 @@ Value linear(Value x, Value weight, Value bias, Value residual) {
   s.c = {0, N, 1};
   s.bias = bias ? 1 : 0;
   s.residual = static_cast<bool>(residual);
+  s.geglu = geglu;
   Shape out = x.shape();
   out.back() = N;
-  return make_gemm("linear", s, x, weight, bias, residual, out);
+  return make_gemm(name, s, x, weight, bias, residual, out);
 }
 
-Value linear_geglu(Value x, Value weight, Value bias) {
-  check(x.rank() >= 1, "linear_geglu: input has no dimensions");
-  const int64_t K = x.dim(-1);
-  check_weight("linear_geglu", weight, bias, K);
-  check(weight.dim(0) % 2 == 0, "linear_geglu: weight ", weight.shape(), " has an odd number of rows");
-  const int64_t N = weight.dim(0) / 2, M = numel(x.shape()) / K;
-  GemmSpec s;
-  s.M = M, s.N = N, s.K = K;
-  s.a = {0, K, 1};
-  s.bm = {0, 1, K};  // as in linear(): W[n][k] read along K
-  s.c = {0, N, 1};
-  s.bias = bias ? 1 : 0;
-  s.geglu = true;
-  Shape out = x.shape();
-  out.back() = N;
-  return make_gemm("linear_geglu", s, x, weight, bias, {}, out);
+}  // namespace
+
+Value linear(Value x, Value weight, Value bias, Value residual) {
+  return linear_gemm("linear", x, weight, bias, residual, false);
 }
+
+Value linear_geglu(Value x, Value weight, Value bias) { return linear_gemm("linear_geglu", x, weight, bias, {}, true); }
 
 Value linear_from_channels(Value x, Value weight, Value bias) {
   check(x.rank() == 4, "linear_from_channels: input must be [B, C, H, W], got ", x.shape());
