@@ -377,10 +377,12 @@ TEST_P(OpTest, AttentionSelfAndCross) {
   };
   // Fused kernel: Nk not a multiple of 4 or under 32 (1001 keys run as a chain of
   // dispatches). GEMM path: 256, 1100, 300 keys, and chunks of samples (3 per chunk)
-  // or of queries (24 rows per chunk, the last one short).
+  // or of queries (24 rows per chunk, the last one short). A chunk's GEMMs batch the
+  // larger of its samples and heads: 3 samples over 2 heads and 4 over 1 batch samples.
   for (const C& c : {C{1, 1, 1, 1, 8}, C{2, 37, 37, 2, 64}, C{2, 100, 2, 5, 64}, C{1, 65, 77, 3, 40},
                      C{1, 19, 23, 1, 512}, C{1, 6, 1001, 2, 64}, C{1, 70, 256, 1, 128}, C{2, 9, 1100, 2, 64},
-                     C{1, 5, 300, 1, 512}, C{7, 20, 64, 2, 16, 3 * 20 * 2 * 64}, C{2, 100, 36, 3, 8, 24 * 3 * 36}}) {
+                     C{1, 5, 300, 1, 512}, C{7, 20, 64, 2, 16, 3 * 20 * 2 * 64}, C{2, 100, 36, 3, 8, 24 * 3 * 36},
+                     C{4, 40, 48, 1, 32}}) {
     reset();
     Value q = in("q", random_tensor({c.B, c.Nq, c.heads * c.D}, rng, -2, 2));
     Value k = in("k", random_tensor({c.B, c.Nk, c.heads * c.D}, rng, -2, 2));

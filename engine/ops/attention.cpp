@@ -82,15 +82,18 @@ class ScoresNode : public Op {
     const TensorRef &q = in[0], &k = in[1];
     const int64_t Nq = q.shape[1], Nk = k.shape[1], HD = q.shape[2], D = HD / heads_;
     const int64_t nb = out.shape[0], Qc = out.shape[2];
-    for (int64_t i = 0; i < nb; ++i) {
+    // one GEMM batch over the larger of (heads, samples), a dispatch for each of the other
+    const bool over_heads = heads_ >= nb;
+    for (int64_t i = 0; i < (over_heads ? nb : heads_); ++i) {
+      const int64_t b = over_heads ? i : 0, h = over_heads ? 0 : i;  // the first sample and head
       GemmSpec s;
-      s.batch = heads_, s.M = Qc, s.N = Nk, s.K = D;
-      s.a = {D, HD, 1};  // Q[b, q0 + m, h * D + k]
-      s.a_base = ((b0_ + i) * Nq + q0_) * HD;
-      s.bm = {D, 1, HD};  // K[b, n, h * D + k] read as (k, n)
-      s.b_base = (b0_ + i) * Nk * HD;
-      s.c = {Qc * Nk, Nk, 1};
-      s.c_base = i * heads_ * Qc * Nk;
+      s.batch = over_heads ? heads_ : nb, s.M = Qc, s.N = Nk, s.K = D;
+      s.a = {over_heads ? D : Nq * HD, HD, 1};  // Q[b, q0 + m, h * D + k]
+      s.a_base = ((b0_ + b) * Nq + q0_) * HD + h * D;
+      s.bm = {over_heads ? D : Nk * HD, 1, HD};  // K[b, n, h * D + k] read as (k, n)
+      s.b_base = (b0_ + b) * Nk * HD + h * D;
+      s.c = {over_heads ? Qc * Nk : heads_ * Qc * Nk, Nk, 1};  // scores [b, h, m, n]
+      s.c_base = (b * heads_ + h) * Qc * Nk;
       s.alpha = scale_;
       record_gemm(d, "attention_qk", s, q, k, nullptr, nullptr, out);
     }
@@ -126,15 +129,18 @@ class ProbsTimesValuesNode : public Op {
   void record(Dispatcher& d, std::span<const TensorRef> in, const TensorRef& out) const override {
     const TensorRef &probs = in[0], &v = in[1];
     const int64_t nb = probs.shape[0], Qc = probs.shape[2], Nk = probs.shape[3], HD = v.shape[2], D = HD / heads_;
-    for (int64_t i = 0; i < nb; ++i) {
+    // batched as the scores are (ScoresNode)
+    const bool over_heads = heads_ >= nb;
+    for (int64_t i = 0; i < (over_heads ? nb : heads_); ++i) {
+      const int64_t b = over_heads ? i : 0, h = over_heads ? 0 : i;
       GemmSpec s;
-      s.batch = heads_, s.M = Qc, s.N = D, s.K = Nk;
-      s.a = {Qc * Nk, Nk, 1};
-      s.a_base = i * heads_ * Qc * Nk;
-      s.bm = {D, HD, 1};  // V[b, k, h * D + n]
-      s.b_base = (b0_ + i) * Nk * HD;
-      s.c = {D, HD, 1};
-      s.c_base = i * Qc * HD;
+      s.batch = over_heads ? heads_ : nb, s.M = Qc, s.N = D, s.K = Nk;
+      s.a = {over_heads ? Qc * Nk : heads_ * Qc * Nk, Nk, 1};  // P[b, h, m, k]
+      s.a_base = (b * heads_ + h) * Qc * Nk;
+      s.bm = {over_heads ? D : Nk * HD, HD, 1};  // V[b, k, h * D + n]
+      s.b_base = (b0_ + b) * Nk * HD + h * D;
+      s.c = {over_heads ? D : Qc * HD, HD, 1};  // out[b, m, h * D + n]
+      s.c_base = b * Qc * HD + h * D;
       record_gemm(d, "attention_pv", s, probs, v, nullptr, nullptr, out);
     }
   }
