@@ -395,6 +395,28 @@ TEST_P(OpTest, AttentionSelfAndCross) {
   }
 }
 
+// A sample's attention has the same bits alone as in a batch (the memory plan splits
+// the ensemble into member batches), though 4 samples over 2 heads batch the GEMMs
+// over samples and 1 sample batches them over heads: D = 16 (packed fp16 GEMMs) and
+// D = 12 (vec4 ones).
+TEST_P(OpTest, AttentionBitsDoNotDependOnTheBatch) {
+  for (int64_t D : {16, 12}) {
+    const int64_t B = 4, N = 32, heads = 2;
+    HostTensor q = random_tensor({B, N, heads * D}, rng, -2, 2), k = random_tensor({B, N, heads * D}, rng, -2, 2),
+               v = random_tensor({B, N, heads * D}, rng);
+    auto one = [&](const HostTensor& t, int64_t b) {
+      HostTensor r({1, N, heads * D});
+      std::copy(t.data.begin() + b * N * heads * D, t.data.begin() + (b + 1) * N * heads * D, r.data.begin());
+      return r;
+    };
+    reset();
+    HostTensor all = run_one(ops::attention(in("q", q), in("k", k), in("v", v), static_cast<int>(heads)));
+    reset();
+    HostTensor alone = run_one(ops::attention(in("q", one(q, 2)), in("k", one(k, 2)), in("v", one(v, 2)), static_cast<int>(heads)));
+    EXPECT_TRUE(std::equal(alone.data.begin(), alone.data.end(), all.data.begin() + 2 * N * heads * D)) << "D " << D;
+  }
+}
+
 TEST_P(OpTest, ConcatAndUpsample) {
   reset();
   HostTensor got = run_one(ops::concat({in("a", random_tensor({2, 3, 5, 7}, rng)), in("b", random_tensor({2, 4, 5, 7}, rng)),

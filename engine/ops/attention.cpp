@@ -82,7 +82,10 @@ class ScoresNode : public Op {
     const TensorRef &q = in[0], &k = in[1];
     const int64_t Nq = q.shape[1], Nk = k.shape[1], HD = q.shape[2], D = HD / heads_;
     const int64_t nb = out.shape[0], Qc = out.shape[2];
-    // one GEMM batch over the larger of (heads, samples), a dispatch for each of the other
+    // one GEMM batch over the larger of (heads, samples), a dispatch for each of the other.
+    // Either way every output's sum runs in the same order, and the kernel is the same
+    // (packed fp16 needs K = D % 8 == 0, and then every offset and stride is a multiple
+    // of 8 in both): a member's bits do not depend on how many members share the call.
     const bool over_heads = heads_ >= nb;
     for (int64_t i = 0; i < (over_heads ? nb : heads_); ++i) {
       const int64_t b = over_heads ? i : 0, h = over_heads ? 0 : i;  // the first sample and head
