@@ -100,7 +100,7 @@ int64_t weight_block(int64_t Co) { return Co % 16 == 0 ? 16 : 8; }
 int64_t padded_channels(int64_t Co) { return (Co + 7) / 8 * 8; }
 
 // A 3x3 weight parameter [Co, Ci, 3, 3] as the vec4 kernel reads it, made once per
-// parameter: [Co / BW, Ci * 9, BW], BW = weight_block(Co). The weights of one
+// parameter: [Cp / BW, Ci * 9, BW], Cp = padded_channels(Co), BW = weight_block(Cp). The weights of one
 // invocation's output channels over a slice of input channels are then one
 // contiguous run, where [Ci * 9, Co] put each tap Co floats after the last, so the
 // CPU's prefetch follows one stream rather than a new page per tap. On lavapipe the SD-2.1 U-Net's convolutions at 4x4 to

@@ -150,9 +150,12 @@ class LayerNormNode : public Op {
     const uint64_t C = static_cast<uint64_t>(out.shape.back()), rows = static_cast<uint64_t>(out.numel()) / C;
     for_chunks(rows, d.slices_per_binding(C, name()), [&](uint64_t first, uint64_t n) {
       // whole-texel rows: the vec4 kernel (why: layer_norm_vec4.comp)
-      auto wx4 = d.window_vec4(in[0], first * C, n * C), wy4 = d.window_vec4(out, first * C, n * C);
-      auto wg4 = d.window_vec4(in[1], 0, C), wb4 = d.window_vec4(in[2], 0, C);
-      if (C % 4 == 0 && wx4 && wy4 && wg4 && wb4) {
+      std::optional<Window> wx4, wy4, wg4, wb4;
+      if (C % 4 == 0) {
+        wx4 = d.window_vec4(in[0], first * C, n * C), wy4 = d.window_vec4(out, first * C, n * C);
+        wg4 = d.window_vec4(in[1], 0, C), wb4 = d.window_vec4(in[2], 0, C);
+      }
+      if (wx4 && wy4 && wg4 && wb4) {
         struct {
           uint32_t rows, c4, x_off4, y_off4, g_off4, b_off4;
           float eps;
