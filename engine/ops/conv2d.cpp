@@ -3,7 +3,9 @@
 // 3x3 through the vec4 kernel below or, in graphs built for CPU devices, as
 // Winograd F(4x4, 3x3) (conv2d_winograd.cpp).
 #include <algorithm>
+#include <cstdlib>
 #include <optional>
+#include <string>
 
 #include "engine/ops/op_util.h"
 #include "engine/ops/ops.h"
@@ -161,6 +163,14 @@ class Conv3x3Vec4Node : public Op {
     const uint32_t rows = cpu && ceil_div(Ho, 4) * (Wo / tn) * batch_chunk >= 8 ? 4 : 1;
     const uint32_t co4 = cpu && rows == 1 && Cp % 16 == 0 ? 4 : 2;
     const uint64_t tiles_per_image = static_cast<uint64_t>(ceil_div(Ho, rows)) * static_cast<uint64_t>(Wo / tn);
+    // CPU devices, outputs 4 or 8 wide (the U-Net's two lowest levels): conv3x3_small,
+    // whose lanes share the pixels and split the output channels. Lavapipe, `bench --op
+    // conv`, DIFFCALIB_SMALLCONV=0 (this tiled kernel) against it, 2 interleaved rounds
+    // (ms): one 4x4 image of 1280 -> 1280 channels 37.3 -> 8.0, 2560 -> 1280 74.4 ->
+    // 16.2, one 8x8 1280 -> 1280 47 -> 27-32; 10 samples of the shipped model's 4x4 level
+    // (192 channels) 3.3-5.0 -> 1.7-3.2, its 8x8 (128) 4.8-5.1 -> 2.8-3.3. Tiles of 16 or
+    // 64 pixels instead of 32 were no faster; at 16x16 it was no faster than this kernel.
+    const int64_t small_rows = small_tile_rows(cpu, H, W, Ho, Wo);
     for (int64_t b0 = 0; b0 < B; b0 += batch_chunk) {
       const int64_t nb = std::min(batch_chunk, B - b0);
       // 32 invocations per workgroup, on channels rather than idle tiles for small images
@@ -190,6 +200,10 @@ class Conv3x3Vec4Node : public Op {
       std::optional<Window> wy4 = d.window_vec4(out, y_first, y_count);
       std::optional<Window> wp4 = acc ? d.window_vec4(*acc, y_first, y_count) : wy4;
       const bool o4 = wy4 && wp4;
+      if (small_rows > 0 && wy4) {
+        record_small(d, x, wt, bias, res, out, b0, nb, small_rows);
+        continue;
+      }
       struct {
         int32_t Ci, H, Wd, Co;
         int32_t x_off4, x_sb4, w_off4, w_blk4;
@@ -232,6 +246,55 @@ class Conv3x3Vec4Node : public Op {
   }
 
  private:
+  // Output rows per tile of conv3x3_small (lanes on output channels, the pixels
+  // shared) for an Ho x Wo output from a W wide input, or 0 where the tiled kernel is
+  // used instead: a tile is up to 32 pixels, whole rows.
+  int64_t small_tile_rows(bool cpu, int64_t H, int64_t W, int64_t Ho, int64_t Wo) const {
+    if (!cpu || (Wo != 4 && Wo != 8) || W != stride_ * Wo || H != stride_ * Ho) return 0;
+    static const bool enabled = [] {  // DIFFCALIB_SMALLCONV=0: the tiled kernel (for comparisons)
+      const char* env = std::getenv("DIFFCALIB_SMALLCONV");
+      return env == nullptr || std::string(env) != "0";
+    }();
+    if (!enabled) return 0;
+    int64_t tr = std::min<int64_t>(Ho, 32 / Wo);
+    while (Ho % tr != 0) --tr;
+    return tr;
+  }
+
+  // Samples [b0, b0 + nb) through conv3x3_small: one workgroup a tile of tr rows,
+  // 8 output channels a lane, every input channel in one dispatch.
+  void record_small(Dispatcher& d, const TensorRef& x, const TensorRef& wt, const TensorRef& bias,
+                    const TensorRef& res, const TensorRef& out, int64_t b0, int64_t nb, int64_t tr) const {
+    const int64_t Ci = x.shape[1], H = x.shape[2], W = x.shape[3], Co = out.shape[1];
+    const int64_t Ho = out.shape[2], Wo = out.shape[3];
+    const int64_t bw = wt.shape[2], Cp = wt.shape[0] * bw;
+    const uint64_t x_per = static_cast<uint64_t>(Ci * H * W), y_per = static_cast<uint64_t>(Co * Ho * Wo);
+    auto wx = d.window_vec4(x, static_cast<uint64_t>(b0) * x_per, static_cast<uint64_t>(nb) * x_per);
+    std::optional<Window> ww = d.window_packed8(wt, 0, static_cast<uint64_t>(wt.numel()));
+    const bool packed = ww.has_value();
+    const int64_t wper = packed ? 8 : 4;
+    if (!packed) ww = d.window_vec4(wt, 0, static_cast<uint64_t>(wt.numel()));
+    const uint64_t y_first = static_cast<uint64_t>(b0) * y_per, y_count = static_cast<uint64_t>(nb) * y_per;
+    std::optional<Window> wy = d.window_vec4(out, y_first, y_count);
+    check(wx && ww && wy, "conv2d_3x3: operands are not texel-aligned (internal error)");
+    Window wb = bias_ ? d.whole(bias) : d.window(bias, 0, 1);
+    Window wr = residual_ ? d.window(res, y_first, y_count) : d.window(res, 0, 1);
+    struct {
+      int32_t Ci, H, Co, Cp;
+      int32_t x_off4, x_sb4, w_off4, w_blk4;
+      int32_t bias_off, r_off, y_off, y_sb;
+      float div;
+    } push{i32(Ci), i32(H), i32(Co), i32(Cp), i32(wx->shift / 4), i32(x_per / 4), i32(ww->shift / wper),
+           i32(Ci * 9 * bw / wper), i32(wb.shift), i32(wr.shift), i32(wy->shift), i32(y_per), output_scale_};
+    constexpr uint32_t kLanes = 8;
+    d.dispatch(packed ? "conv3x3_small_h8" : "conv3x3_small",
+               {kLanes, bias_ ? 1u : 0u, residual_ ? 1u : 0u, static_cast<uint32_t>(Wo), static_cast<uint32_t>(tr),
+                static_cast<uint32_t>(bw), static_cast<uint32_t>(stride_), static_cast<uint32_t>(pad_)},
+               {*wx, *ww, wb, wr}, *wy, push,
+               {ceil_div(static_cast<uint64_t>(Cp / 8), kLanes), static_cast<uint32_t>(Ho / tr), static_cast<uint32_t>(nb)},
+               name());
+  }
+
   int stride_, pad_;
   bool bias_, residual_, workspace_;
   float output_scale_;

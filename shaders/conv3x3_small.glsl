@@ -1,0 +1,104 @@
+// The body of conv3x3_small.comp (fp32 weights as vec4 texels) and conv3x3_small_h8.comp
+// (fp16 weights packed 8 halves to an RGBA32UI texel): a 3x3 convolution, stride 1
+// (padding 1) or 2 (padding 1, or the VAE's 0 top/left and 1 bottom/right), for
+// images too small to give the 8 lanes of a lavapipe SIMD vector 8
+// pixel tiles that share the weights (conv3x3_vec4.glsl). Here the lanes share the
+// pixels instead: all invocations of a workgroup compute the same tile, TR whole rows
+// of the WO-wide image, each for its own 8 output channels. The tile's input rows are
+// then the same fetch in every lane (about one load), and a lane's only per-lane
+// fetches are its weights: per input channel 9 of them (fp16: one texel a tap, fp32:
+// two) feed 9 * TR * WO * 2 vec4 FMAs. The weights come blocked as
+// [Cp / BW, Ci * 9, BW] (conv2d.cpp: Cp is Co rounded up to eights, the extra channels
+// zero and never stored). The output rows are whole vec4 texels.
+#include "common.glsl"
+#ifndef H8
+#define H8 0
+#endif
+layout(local_size_x_id = 0) in;
+layout(constant_id = 1) const int HAS_BIAS = 1;
+layout(constant_id = 2) const int RESIDUAL = 0;
+layout(constant_id = 3) const int WO = 4;   // the output's width: 4 or 8
+layout(constant_id = 4) const int TR = 4;   // output rows per tile; Ho % TR == 0
+layout(constant_id = 5) const int BW = 16;  // output channels per block of the weights: 8 or 16
+layout(constant_id = 6) const int S = 1;    // stride, both axes: 1 or 2
+layout(constant_id = 7) const int PAD = 1;  // top and left padding: 1, or 0 (S = 2)
+INPUT(0, X4);
+#if H8
+layout(set = 0, binding = 1) uniform utextureBuffer W4;
+#define WPT 8  // weights per texel
+#else
+INPUT(1, W4);
+#define WPT 4
+#endif
+INPUT(2, BIASV);
+INPUT(3, R);
+OUTPUT4(4, Y);  // y_off, y_sb in elements, multiples of 4
+layout(push_constant) uniform P {
+  int Ci, H, Co, Cp;  // H: the input's
+  int x_off4, x_sb4, w_off4, w_blk4;  // in texels; w_blk4: one block of the weights
+  int bias_off, r_off, y_off, y_sb;
+  float div;
+} p;
+
+void main() {
+  const int co0 = int(gl_WorkGroupID.x * gl_WorkGroupSize.x + gl_LocalInvocationID.x) * 8;
+  const int oy0 = int(gl_WorkGroupID.y) * TR, b = int(gl_WorkGroupID.z);
+  if (co0 >= p.Cp) return;
+  const int row4 = S * WO / 4, plane4 = p.H * row4;  // the input is S * WO wide
+
+  vec4 acc[TR][WO][2];
+  [[unroll]] for (int r = 0; r < TR; ++r)
+    [[unroll]] for (int j = 0; j < WO; ++j) acc[r][j][0] = acc[r][j][1] = vec4(0.0);
+
+  int xbase = p.x_off4 + b * p.x_sb4;
+  int wi = p.w_off4 + co0 / BW * p.w_blk4 + co0 % BW / WPT;  // the lane's first tap, in texels
+  for (int ci = 0; ci < p.Ci; ++ci, xbase += plane4) {
+    // seg[r][PAD + x]: input row S * oy0 + r - PAD, column x; the columns past the
+    // input are the padding
+    float seg[S * (TR - 1) + 3][S * WO + 2];
+    [[unroll]] for (int r = 0; r < S * (TR - 1) + 3; ++r) {
+      const int iy = S * oy0 + r - PAD;
+      const bool ok = iy >= 0 && iy < p.H;
+      const int t = xbase + (ok ? iy : 0) * row4;
+      [[unroll]] for (int c = 0; c < S * WO + 2; ++c) seg[r][c] = 0.0;
+      if (ok) {
+        [[unroll]] for (int q = 0; q < row4; ++q) {
+          vec4 v = texelFetch(X4, t + q);
+          seg[r][PAD + 4 * q] = v.x, seg[r][PAD + 4 * q + 1] = v.y, seg[r][PAD + 4 * q + 2] = v.z,
+                      seg[r][PAD + 4 * q + 3] = v.w;
+        }
+      }
+    }
+    [[unroll]] for (int tap = 0; tap < 9; ++tap, wi += BW / WPT) {
+#if H8
+      const uvec4 h = texelFetch(W4, wi);
+      const vec4 w0 = vec4(unpackHalf2x16(h.x), unpackHalf2x16(h.y)), w1 = vec4(unpackHalf2x16(h.z), unpackHalf2x16(h.w));
+#else
+      const vec4 w0 = texelFetch(W4, wi), w1 = texelFetch(W4, wi + 1);
+#endif
+      const int ky = tap / 3, kx = tap % 3;
+      [[unroll]] for (int r = 0; r < TR; ++r)
+        [[unroll]] for (int j = 0; j < WO; ++j) {
+          const float xv = seg[S * r + ky][S * j + kx];
+          acc[r][j][0] = fma(vec4(xv), w0, acc[r][j][0]);
+          acc[r][j][1] = fma(vec4(xv), w1, acc[r][j][1]);
+        }
+    }
+  }
+
+  const int npix = p.H / S * WO;
+  [[unroll]] for (int c = 0; c < 8; ++c) {
+    const int co = co0 + c;
+    if (co >= p.Co) break;  // the padding channels
+    const float bias = HAS_BIAS == 1 ? LOAD(BIASV, p.bias_off + co) : 0.0;
+    [[unroll]] for (int r = 0; r < TR; ++r)
+      [[unroll]] for (int q = 0; q < WO / 4; ++q) {
+        const int o = b * p.y_sb + co * npix + (oy0 + r) * WO + 4 * q;
+        vec4 v = vec4(acc[r][4 * q][c >> 2][c & 3], acc[r][4 * q + 1][c >> 2][c & 3], acc[r][4 * q + 2][c >> 2][c & 3],
+                      acc[r][4 * q + 3][c >> 2][c & 3]) + bias;
+        if (RESIDUAL == 1)
+          v += vec4(LOAD(R, p.r_off + o), LOAD(R, p.r_off + o + 1), LOAD(R, p.r_off + o + 2), LOAD(R, p.r_off + o + 3));
+        STORE4(Y, (p.y_off + o) >> 2, v / p.div);
+      }
+  }
+}
