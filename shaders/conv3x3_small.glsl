@@ -17,7 +17,7 @@
 layout(local_size_x_id = 0) in;
 layout(constant_id = 1) const int HAS_BIAS = 1;
 layout(constant_id = 2) const int RESIDUAL = 0;
-layout(constant_id = 3) const int WO = 4;   // the output's width: 4 or 8
+layout(constant_id = 3) const int WO = 4;   // the output's width: 4, 8 or 12
 layout(constant_id = 4) const int TR = 4;   // output rows per tile; Ho % TR == 0
 layout(constant_id = 5) const int BW = 16;  // output channels per block of the weights: 8 or 16
 layout(constant_id = 6) const int S = 1;    // stride, both axes: 1 or 2

@@ -228,7 +228,7 @@ TEST_P(OpTest, Conv2dAnyKernelStridePadding) {
       {{2, 20, 4, 4}, 12, 3, {1, 1, 1, 1}, true, true},
       {{1, 140, 8, 16}, 20, 3, {1, 1, 1, 1}, true, true},
       {{1, 4, 16, 16}, 6, 3, {2, 2, 0, 0, 1, 1}, true, false},
-      // outputs 4 or 8 wide on CPU devices (conv3x3_small; the cases above of 4x4 and 8x8
+      // outputs 4, 8 or 12 wide on CPU devices (conv3x3_small; the cases above of 4x4 and 8x8
       // outputs take it there too): tiles of 4 rows of 8, 5 rows of 4, 2 of 4 (7 rows: 1
       // row a tile), 3 of 8 over 2 workgroups of lanes (72 channels), stride 2 with
       // either padding, 24 channels (3 lanes of 8)
@@ -238,6 +238,9 @@ TEST_P(OpTest, Conv2dAnyKernelStridePadding) {
       {{2, 70, 4, 8}, 72, 3, {1, 1, 1, 1}, true, true},
       {{1, 4, 8, 8}, 16, 3, {2, 2, 1, 1}, true, true},
       {{2, 20, 16, 16}, 24, 3, {2, 2, 0, 0, 1, 1}, false, true},
+      {{2, 5, 6, 12}, 8, 3, {1, 1, 1, 1}, true, true},       // 12 wide: tiles of 2 rows
+      {{1, 3, 3, 12}, 16, 3, {1, 1, 1, 1}, true, false},     // of 1 row (3 rows)
+      {{1, 4, 24, 24}, 8, 3, {2, 2, 1, 1}, true, true},      // stride 2 to 12 wide
   };
   for (const C& c : cases) {
     reset();

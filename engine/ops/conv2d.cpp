@@ -163,13 +163,17 @@ class Conv3x3Vec4Node : public Op {
     const uint32_t rows = cpu && ceil_div(Ho, 4) * (Wo / tn) * batch_chunk >= 8 ? 4 : 1;
     const uint32_t co4 = cpu && rows == 1 && Cp % 16 == 0 ? 4 : 2;
     const uint64_t tiles_per_image = static_cast<uint64_t>(ceil_div(Ho, rows)) * static_cast<uint64_t>(Wo / tn);
-    // CPU devices, outputs 4 or 8 wide (the U-Net's two lowest levels): conv3x3_small,
+    // CPU devices, outputs 4, 8 or 12 wide (the U-Net's lowest levels): conv3x3_small,
     // whose lanes share the pixels and split the output channels. Lavapipe, `bench --op
     // conv`, DIFFCALIB_SMALLCONV=0 (this tiled kernel) against it, 2 interleaved rounds
     // (ms): one 4x4 image of 1280 -> 1280 channels 37.3 -> 8.0, 2560 -> 1280 74.4 ->
     // 16.2, one 8x8 1280 -> 1280 47 -> 27-32; 10 samples of the shipped model's 4x4 level
     // (192 channels) 3.3-5.0 -> 1.7-3.2, its 8x8 (128) 4.8-5.1 -> 2.8-3.3. Tiles of 16 or
-    // 64 pixels instead of 32 were no faster; at 16x16 it was no faster than this kernel.
+    // 64 pixels instead of 32 were no faster. 12 wide (768x768's lowest level), fp16:
+    // one image of 1280 channels 142 -> 63, 10 samples 847-857 -> 644-676, of 2560 -> 1280
+    // 1735-1747 -> 1311-1405 (fp32 about the same). 16 and 24 wide gained nothing (one
+    // image of 640 channels at 16x16: 43 against 31-46; 10 samples at 16x16 and one
+    // at 24x24 within 5 %), so they keep this kernel.
     const int64_t small_rows = small_tile_rows(cpu, H, W, Ho, Wo);
     for (int64_t b0 = 0; b0 < B; b0 += batch_chunk) {
       const int64_t nb = std::min(batch_chunk, B - b0);
@@ -250,7 +254,7 @@ class Conv3x3Vec4Node : public Op {
   // shared) for an Ho x Wo output from a W wide input, or 0 where the tiled kernel is
   // used instead: a tile is up to 32 pixels, whole rows.
   int64_t small_tile_rows(bool cpu, int64_t H, int64_t W, int64_t Ho, int64_t Wo) const {
-    if (!cpu || (Wo != 4 && Wo != 8) || W != stride_ * Wo || H != stride_ * Ho) return 0;
+    if (!cpu || (Wo != 4 && Wo != 8 && Wo != 12) || W != stride_ * Wo || H != stride_ * Ho) return 0;
     static const bool enabled = [] {  // DIFFCALIB_SMALLCONV=0: the tiled kernel (for comparisons)
       const char* env = std::getenv("DIFFCALIB_SMALLCONV");
       return env == nullptr || std::string(env) != "0";
