@@ -54,6 +54,30 @@ TEST_P(ModelTest, UNetMatchesDiffusers) {
   }
 }
 
+// One context [1, T, C] for the whole batch (how the pipeline passes the empty-text
+// embedding): the same bits as that context repeated for each sample.
+TEST_P(ModelTest, UNetSharedContextMatchesRepeatedContext) {
+  HostTensor sample = golden("unet_8x8_sample"), t = golden("unet_8x8_t"), ctx = golden("unet_context");
+  const int64_t B = sample.shape[0], per = ctx.shape[1] * ctx.shape[2];
+  ASSERT_GT(B, 1);
+  HostTensor one({1, ctx.shape[1], ctx.shape[2]}), each({B, ctx.shape[1], ctx.shape[2]});
+  std::copy(ctx.data.begin(), ctx.data.begin() + per, one.data.begin());
+  for (int64_t b = 0; b < B; ++b) std::copy(one.data.begin(), one.data.end(), each.data.begin() + b * per);
+  auto cfg = models::UNetConfig::parse(io::Config::load(kGolden + "unet/config.json"));
+  auto run_with = [&](const HostTensor& c) {
+    models::Weights w(models::open_checkpoint(kGolden + "unet"), dt(), "unet");
+    Graph g(dt());
+    g.mark_output(models::build_unet(g, w, cfg, g.input("sample", sample.shape, dt()), g.input("t", t.shape),
+                                     g.input("ctx", c.shape, dt())),
+                  "out");
+    return run(runtime(), g, {{"sample", sample}, {"t", t}, {"ctx", c}}, {"out"}).at("out");
+  };
+  HostTensor shared = run_with(one), repeated = run_with(each);
+  EXPECT_TRUE(shared.data == repeated.data) << dtype_name(dt());
+  // and the context matters: the golden's second sample has its own
+  EXPECT_FALSE(run_with(ctx).data == shared.data);
+}
+
 TEST_P(ModelTest, VaeEncodeMeanAndDecodeMatchDiffusers) {
   auto cfg = models::VaeConfig::parse(io::Config::load(kGolden + "vae/config.json"));
   for (const char* name : {"32x32", "odd24x40"}) {

@@ -430,6 +430,39 @@ TEST_P(OpTest, AttentionBitsDoNotDependOnTheBatch) {
   }
 }
 
+// One k and v [1, Nk, H*D] for every sample (the U-Net's cross attention on the one
+// empty-text context): the same bits as k and v repeated for each sample, and the
+// reference's values. Fused kernel (77 keys, and a chain of 2 links), GEMMs batched
+// over samples (3 samples, 2 heads) and over heads (2 samples, 4 heads; D = 12: vec4
+// GEMMs), chunks of 2 samples.
+TEST_P(OpTest, AttentionSharedKeysAndValues) {
+  struct C {
+    int64_t B, Nq, Nk, heads, D, max_scores = 0;
+  };
+  for (const C& c : {C{3, 20, 77, 2, 8}, C{2, 5, 1001, 1, 64}, C{3, 24, 64, 2, 16}, C{2, 24, 64, 4, 12},
+                     C{5, 8, 32, 1, 16, 2 * 8 * 32}}) {
+    const int64_t HD = c.heads * c.D;
+    HostTensor q = random_tensor({c.B, c.Nq, HD}, rng, -2, 2), k = random_tensor({1, c.Nk, HD}, rng, -2, 2),
+               v = random_tensor({1, c.Nk, HD}, rng);
+    auto repeated = [&](const HostTensor& t) {
+      HostTensor r({c.B, c.Nk, HD});
+      for (int64_t b = 0; b < c.B; ++b) std::copy(t.data.begin(), t.data.end(), r.data.begin() + b * c.Nk * HD);
+      return r;
+    };
+    const std::string what = "shared k/v B=" + std::to_string(c.B) + " Nk=" + std::to_string(c.Nk);
+    reset();
+    HostTensor shared = run_one(ops::attention(in("q", q), in("k", k), in("v", v), static_cast<int>(c.heads),
+                                               std::nullopt, c.max_scores));
+    Tol t = tol({1e-5, 1e-6}, {2e-3, 1e-5});
+    expect_close(shared, ops::ref::attention(host("q"), host("k"), host("v"), static_cast<int>(c.heads)), t.rtol,
+                 t.atol, what);
+    reset();
+    HostTensor each = run_one(ops::attention(in("q", q), in("k", repeated(k)), in("v", repeated(v)),
+                                             static_cast<int>(c.heads), std::nullopt, c.max_scores));
+    EXPECT_TRUE(shared.data == each.data) << what;
+  }
+}
+
 TEST_P(OpTest, ConcatAndUpsample) {
   reset();
   HostTensor got = run_one(ops::concat({in("a", random_tensor({2, 3, 5, 7}, rng)), in("b", random_tensor({2, 4, 5, 7}, rng)),

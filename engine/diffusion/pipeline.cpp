@@ -207,7 +207,9 @@ Executor& Pipeline::unet(int64_t batch, int64_t h, int64_t w) {
     g.set_cpu_kernels(rt_.context().cpu_kernels());
     Value y = models::build_unet(g, wt, unet_cfg_, g.input("sample", {batch, unet_cfg_.in_channels, h, w}, DType::f32),
                                  g.input("t", {batch}),
-                                 g.input("context", {batch, empty_embed_.shape[1], empty_embed_.shape[2]}, DType::f32));
+                                 // the empty-text embedding, shared by every member: the cross
+                                 // attentions project it once a call, not once a member
+                                 g.input("context", {1, empty_embed_.shape[1], empty_embed_.shape[2]}, DType::f32));
     g.mark_output(y, "out");
     make_room({'u', batch, h, w}, graph_memory(g).total());
     b.exec = std::make_unique<Executor>(rt_, g, executor_options());
@@ -217,9 +219,7 @@ Executor& Pipeline::unet(int64_t batch, int64_t h, int64_t w) {
 
 std::vector<double> Pipeline::time_unet(int64_t batch, int64_t h, int64_t w, int calls) {
   Executor& net = unet(batch, h, w);
-  std::vector<float> context;
-  for (int64_t i = 0; i < batch; ++i) context.insert(context.end(), empty_embed_.data.begin(), empty_embed_.data.end());
-  net.set_input("context", context);
+  net.set_input("context", empty_embed_.data);
   std::vector<float> x(static_cast<size_t>(batch * unet_cfg_.in_channels * h * w));
   std::mt19937 rng(5);
   std::normal_distribution<float> normal;
@@ -402,9 +402,7 @@ RunResult Pipeline::run(const HostTensor& image, const RunOptions& o) {
   for (int64_t e0 = 0; e0 < E; e0 += batch) {
     const int64_t nb = std::min(batch, E - e0);
     Executor& net = unet(nb, h, w);
-    std::vector<float> context;
-    for (int64_t i = 0; i < nb; ++i) context.insert(context.end(), empty_embed_.data.begin(), empty_embed_.data.end());
-    net.set_input("context", context);
+    net.set_input("context", empty_embed_.data);
     std::vector<float> x(static_cast<size_t>(nb * 3 * plane));
     for (int t : timesteps) {
       for (int64_t i = 0; i < nb; ++i) {

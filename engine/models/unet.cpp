@@ -72,8 +72,11 @@ Value build_unet(Graph& g, Weights& w, const UNetConfig& c, Value sample, Value 
         c.in_channels, ", h, w]");
   check(timesteps.rank() == 1 && timesteps.dim(0) == sample.dim(0), "unet: timesteps ", timesteps.shape(),
         " must be [", sample.dim(0), "]");
-  check(context.rank() == 3 && context.dim(0) == sample.dim(0) && context.dim(2) == c.cross_attention_dim,
-        "unet: encoder_hidden_states ", context.shape(), " must be [", sample.dim(0), ", T, ", c.cross_attention_dim, "]");
+  // one context for every sample ([1, T, C]: each cross attention projects it once)
+  check(context.rank() == 3 && (context.dim(0) == sample.dim(0) || context.dim(0) == 1) &&
+            context.dim(2) == c.cross_attention_dim,
+        "unet: encoder_hidden_states ", context.shape(), " must be [", sample.dim(0), " or 1, T, ",
+        c.cross_attention_dim, "]");
   const size_t n = c.block_out_channels.size();
   Context k{g, w, c, {}, context};
   const int groups = c.norm_num_groups;

@@ -38,13 +38,15 @@ class AttentionNode : public Op {
     const TensorRef &q = in[0], &k = in[1], &v = in[2], &state = in[3];
     const int64_t B = q.shape[0], Nq = q.shape[1], Nk = k.shape[1], HD = q.shape[2], D = HD / heads_;
     const uint64_t q_per = static_cast<uint64_t>(Nq * HD), k_per = static_cast<uint64_t>(Nk * HD);
+    const bool shared_kv = k.shape[0] == 1 && B > 1;  // one k and v for every sample
     const uint64_t s_per = static_cast<uint64_t>(Nq * heads_ * (D + 2));
     const uint64_t o_per = last_ ? q_per : s_per;
     const bool uses_state = !first_ || !last_;  // reads or writes the running state
     uint64_t per = d.slices_per_binding(std::max({q_per, k_per, uses_state ? s_per : 0}), name());
     for_chunks(static_cast<uint64_t>(B), per, [&](uint64_t first, uint64_t n) {
-      Window wq = d.window(q, first * q_per, n * q_per), wk = d.window(k, first * k_per, n * k_per);
-      Window wv = d.window(v, first * k_per, n * k_per), wo = d.window(out, first * o_per, n * o_per);
+      const uint64_t kv_first = shared_kv ? 0 : first * k_per, kv_count = shared_kv ? k_per : n * k_per;
+      Window wq = d.window(q, first * q_per, n * q_per), wk = d.window(k, kv_first, kv_count);
+      Window wv = d.window(v, kv_first, kv_count), wo = d.window(out, first * o_per, n * o_per);
       // the first link has no state: it binds q in its place and never reads it
       Window ws = first_ ? wq : d.window(state, first * s_per, n * s_per);
       struct {
@@ -52,8 +54,8 @@ class AttentionNode : public Op {
         int32_t q_off, q_sb, q_sn, k_off, k_sb, k_sn, v_off, v_sb, v_sn, o_off, o_sb, o_sn;
         float scale;
         int32_t k_begin, k_end, first, last, s_off;
-      } push{i32(Nq), i32(Nk), heads_, i32(wq.shift), i32(q_per), i32(HD), i32(wk.shift), i32(k_per), i32(HD),
-             i32(wv.shift), i32(k_per), i32(HD), i32(wo.shift), i32(q_per), i32(HD), scale_,
+      } push{i32(Nq), i32(Nk), heads_, i32(wq.shift), i32(q_per), i32(HD), i32(wk.shift), i32(shared_kv ? 0 : k_per),
+             i32(HD), i32(wv.shift), i32(shared_kv ? 0 : k_per), i32(HD), i32(wo.shift), i32(q_per), i32(HD), scale_,
              i32(k_begin_), i32(k_end_), first_ ? 1 : 0, last_ ? 1 : 0, i32(ws.shift)};
       // keys per online-softmax block: 16, or all of them when fewer (cross attention on 2 tokens)
       const uint32_t kb = static_cast<uint32_t>(std::min<int64_t>(16, k_end_ - k_begin_));
@@ -82,6 +84,7 @@ class ScoresNode : public Op {
     const TensorRef &q = in[0], &k = in[1];
     const int64_t Nq = q.shape[1], Nk = k.shape[1], HD = q.shape[2], D = HD / heads_;
     const int64_t nb = out.shape[0], Qc = out.shape[2];
+    const int64_t kv_sb = k.shape[0] == 1 ? 0 : Nk * HD;  // k's sample stride: 0 when shared
     // one GEMM batch over the larger of (heads, samples), a dispatch for each of the other.
     // Either way every output's sum runs in the same order, and the kernel is the same
     // (packed fp16 needs K = D % 8 == 0, and then every offset and stride is a multiple
@@ -93,8 +96,8 @@ class ScoresNode : public Op {
       s.batch = over_heads ? heads_ : nb, s.M = Qc, s.N = Nk, s.K = D;
       s.a = {over_heads ? D : Nq * HD, HD, 1};  // Q[b, q0 + m, h * D + k]
       s.a_base = ((b0_ + b) * Nq + q0_) * HD + h * D;
-      s.bm = {over_heads ? D : Nk * HD, 1, HD};  // K[b, n, h * D + k] read as (k, n)
-      s.b_base = (b0_ + b) * Nk * HD + h * D;
+      s.bm = {over_heads ? D : kv_sb, 1, HD};  // K[b, n, h * D + k] read as (k, n)
+      s.b_base = (b0_ + b) * kv_sb + h * D;
       s.c = {over_heads ? Qc * Nk : heads_ * Qc * Nk, Nk, 1};  // scores [b, h, m, n]
       s.c_base = (b * heads_ + h) * Qc * Nk;
       s.alpha = scale_;
@@ -132,6 +135,7 @@ class ProbsTimesValuesNode : public Op {
   void record(Dispatcher& d, std::span<const TensorRef> in, const TensorRef& out) const override {
     const TensorRef &probs = in[0], &v = in[1];
     const int64_t nb = probs.shape[0], Qc = probs.shape[2], Nk = probs.shape[3], HD = v.shape[2], D = HD / heads_;
+    const int64_t kv_sb = v.shape[0] == 1 ? 0 : Nk * HD;  // v's sample stride: 0 when shared
     // batched as the scores are (ScoresNode)
     const bool over_heads = heads_ >= nb;
     for (int64_t i = 0; i < (over_heads ? nb : heads_); ++i) {
@@ -140,8 +144,8 @@ class ProbsTimesValuesNode : public Op {
       s.batch = over_heads ? heads_ : nb, s.M = Qc, s.N = D, s.K = Nk;
       s.a = {over_heads ? Qc * Nk : heads_ * Qc * Nk, Nk, 1};  // P[b, h, m, k]
       s.a_base = (b * heads_ + h) * Qc * Nk;
-      s.bm = {over_heads ? D : Nk * HD, HD, 1};  // V[b, k, h * D + n]
-      s.b_base = (b0_ + b) * Nk * HD + h * D;
+      s.bm = {over_heads ? D : kv_sb, HD, 1};  // V[b, k, h * D + n]
+      s.b_base = (b0_ + b) * kv_sb + h * D;
       s.c = {over_heads ? D : Qc * HD, HD, 1};  // out[b, m, h * D + n]
       s.c_base = b * Qc * HD + h * D;
       record_gemm(d, "attention_pv", s, probs, v, nullptr, nullptr, out);
@@ -196,8 +200,8 @@ Value attention(Value q, Value k, Value v, int heads, std::optional<float> scale
   check(q.rank() == 3 && k.rank() == 3 && v.rank() == 3, "attention: q ", q.shape(), ", k ", k.shape(), ", v ",
         v.shape(), " must be [B, N, heads*D]");
   check(k.shape() == v.shape(), "attention: k ", k.shape(), " and v ", v.shape(), " differ");
-  check(q.dim(0) == k.dim(0) && q.dim(2) == k.dim(2), "attention: q ", q.shape(), " and k ", k.shape(),
-        " disagree in batch or width");
+  check((k.dim(0) == q.dim(0) || k.dim(0) == 1) && q.dim(2) == k.dim(2), "attention: q ", q.shape(), " and k ",
+        k.shape(), " disagree in batch or width");
   check(heads >= 1 && q.dim(2) % heads == 0, "attention: width ", q.dim(2), " does not split into ", heads, " heads");
   const int64_t D = q.dim(2) / heads, Nk = k.dim(1);
   check(D <= 512, "attention: head dimension ", D, " exceeds 512");
@@ -226,17 +230,18 @@ HostTensor attention(const HostTensor& q, const HostTensor& k, const HostTensor&
   for (int64_t b = 0; b < B; ++b)
     for (int64_t h = 0; h < heads; ++h)
       for (int64_t i = 0; i < Nq; ++i) {
+        const int64_t kb = k.shape[0] == 1 ? 0 : b;  // k and v shared by every sample
         double mx = -1e300, sum = 0;
         for (int64_t j = 0; j < Nk; ++j) {
           double d = 0;
-          for (int64_t c = 0; c < D; ++c) d += double(q.data[(b * Nq + i) * HD + h * D + c]) * k.data[(b * Nk + j) * HD + h * D + c];
+          for (int64_t c = 0; c < D; ++c) d += double(q.data[(b * Nq + i) * HD + h * D + c]) * k.data[(kb * Nk + j) * HD + h * D + c];
           w[j] = d * s;
           mx = std::max(mx, w[j]);
         }
         for (int64_t j = 0; j < Nk; ++j) sum += (w[j] = std::exp(w[j] - mx));
         for (int64_t c = 0; c < D; ++c) {
           double acc = 0;
-          for (int64_t j = 0; j < Nk; ++j) acc += w[j] * v.data[(b * Nk + j) * HD + h * D + c];
+          for (int64_t j = 0; j < Nk; ++j) acc += w[j] * v.data[(kb * Nk + j) * HD + h * D + c];
           o.data[(b * Nq + i) * HD + h * D + c] = static_cast<float>(acc / sum);
         }
       }

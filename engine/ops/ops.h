@@ -65,7 +65,8 @@ Value group_norm(Value x, int groups, Value gamma, Value beta, float eps, bool t
 Value layer_norm(Value x, Value gamma, Value beta, float eps);
 
 // ---- attention.cpp -----------------------------------------------------------
-// softmax(q k^T * scale) v per head; q [B, Nq, H*D], k/v [B, Nk, H*D] -> [B, Nq, H*D].
+// softmax(q k^T * scale) v per head; q [B, Nq, H*D], k/v [B, Nk, H*D] -> [B, Nq, H*D];
+// k/v [1, Nk, H*D]: one k and v for every sample (cross attention on one context).
 // scale defaults to 1/sqrt(D). Self attention (whole-texel rows, 32+ keys) runs as
 // GEMMs over chunks of (samples, queries) whose fp32 scores stay within
 // max_score_elements (0: 2^24, 64 MiB); other shapes run as one fused kernel.
