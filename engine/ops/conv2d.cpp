@@ -122,6 +122,21 @@ std::optional<Value> blocked_weight(Value w) {
   });
 }
 
+// Output rows per tile of conv3x3_small (lanes on output channels, the pixels shared)
+// for a stride-`stride` 3x3 convolution from H x W to Ho x Wo on a CPU device, or 0
+// where the tiled kernel runs instead: a tile is up to 32 pixels, whole rows.
+int64_t small_conv_tile_rows(int stride, int64_t H, int64_t W, int64_t Ho, int64_t Wo) {
+  if ((Wo != 4 && Wo != 8 && Wo != 12) || W != stride * Wo || H != stride * Ho) return 0;
+  static const bool enabled = [] {  // DIFFCALIB_SMALLCONV=0: the tiled kernel (for comparisons)
+    const char* env = std::getenv("DIFFCALIB_SMALLCONV");
+    return env == nullptr || std::string(env) != "0";
+  }();
+  if (!enabled) return 0;
+  int64_t tr = std::min<int64_t>(Ho, 32 / Wo);
+  while (Ho % tr != 0) --tr;
+  return tr;
+}
+
 // 3x3, stride 1 or 2, over rows of whole vec4 texels (shaders/conv3x3_vec4.comp), with
 // the weights blocked once (blocked_weight). `pad` is the top and left padding.
 class Conv3x3Vec4Node : public Op {
@@ -174,7 +189,7 @@ class Conv3x3Vec4Node : public Op {
     // 1735-1747 -> 1311-1405 (fp32 about the same). 16 and 24 wide gained nothing (one
     // image of 640 channels at 16x16: 43 against 31-46; 10 samples at 16x16 and one
     // at 24x24 within 5 %), so they keep this kernel.
-    const int64_t small_rows = small_tile_rows(cpu, H, W, Ho, Wo);
+    const int64_t small_rows = cpu ? small_conv_tile_rows(stride_, H, W, Ho, Wo) : 0;
     for (int64_t b0 = 0; b0 < B; b0 += batch_chunk) {
       const int64_t nb = std::min(batch_chunk, B - b0);
       // 32 invocations per workgroup, on channels rather than idle tiles for small images
@@ -250,21 +265,6 @@ class Conv3x3Vec4Node : public Op {
   }
 
  private:
-  // Output rows per tile of conv3x3_small (lanes on output channels, the pixels
-  // shared) for an Ho x Wo output from a W wide input, or 0 where the tiled kernel is
-  // used instead: a tile is up to 32 pixels, whole rows.
-  int64_t small_tile_rows(bool cpu, int64_t H, int64_t W, int64_t Ho, int64_t Wo) const {
-    if (!cpu || (Wo != 4 && Wo != 8 && Wo != 12) || W != stride_ * Wo || H != stride_ * Ho) return 0;
-    static const bool enabled = [] {  // DIFFCALIB_SMALLCONV=0: the tiled kernel (for comparisons)
-      const char* env = std::getenv("DIFFCALIB_SMALLCONV");
-      return env == nullptr || std::string(env) != "0";
-    }();
-    if (!enabled) return 0;
-    int64_t tr = std::min<int64_t>(Ho, 32 / Wo);
-    while (Ho % tr != 0) --tr;
-    return tr;
-  }
-
   // Samples [b0, b0 + nb) through conv3x3_small: one workgroup a tile of tr rows,
   // 8 output channels a lane, every input channel in one dispatch.
   void record_small(Dispatcher& d, const TensorRef& x, const TensorRef& wt, const TensorRef& bias,
@@ -343,7 +343,10 @@ Value conv2d(Value x, Value weight, Value bias, const Conv2dParams& p, Value res
     // every channel at once and leave it unused; at 512 channels and more (the U-Net's
     // lower levels) it fits between other tensors (SD-2.1, 768x768 x 10 members: the
     // plans of `diffcalib info` do not move). Fewer channels gain little from slices.
-    const bool ws = g.activation_dtype() == DType::f16 && x.dim(1) >= 4 * kCpuChannelSlice;
+    // Not where CPU devices take conv3x3_small, which never slices (without a workspace
+    // the tiled kernel takes every channel at once, so a graph run elsewhere is right).
+    const bool ws = g.activation_dtype() == DType::f16 && x.dim(1) >= 4 * kCpuChannelSlice &&
+                    !(g.cpu_kernels() && small_conv_tile_rows(s, x.dim(2), x.dim(3), OH, OW) > 0);
     if (ws) inputs.push_back(workspace(g, out, DType::f32));
     return add_node<Conv3x3Vec4Node>(g, inputs, out, s, pad, static_cast<bool>(bias), static_cast<bool>(residual), ws,
                                      output_scale);
