@@ -1,6 +1,7 @@
 // 2-D convolution: implicit GEMM in shaders/conv2d.comp (kernel size as
 // specialization constants: the 3x3 loops unroll), 1x1 stride-1 through the GEMM,
-// 3x3 through the vec4 kernel below or, in graphs built for CPU devices, as
+// 3x3 through the vec4 kernel below (on CPU devices, outputs 4, 8 or 12 wide
+// through shaders/conv3x3_small.glsl) or, in graphs built for CPU devices, as
 // Winograd F(4x4, 3x3) (conv2d_winograd.cpp).
 #include <algorithm>
 #include <cstdlib>
