@@ -174,7 +174,8 @@ class Conv3x3Vec4Node : public Op {
     // against 37). Single rows there take 16 channels where Co allows: more FMAs per
     // gathered input fetch (one 4x4 image of 1280 channels: 13.8 -> 16.5 GFLOP/s;
     // 8x8: 37 -> 42-44). GPUs keep single rows of 8 channels: 64 accumulators a
-    // thread would cost occupancy.
+    // thread would cost occupancy. (CPU devices now run 4-, 8- and 12-wide outputs through
+    // conv3x3_small, below; these figures are from before it.)
     const bool cpu = d.cpu_device();
     const uint32_t rows = cpu && ceil_div(Ho, 4) * (Wo / tn) * batch_chunk >= 8 ? 4 : 1;
     const uint32_t co4 = cpu && rows == 1 && Cp % 16 == 0 ? 4 : 2;
