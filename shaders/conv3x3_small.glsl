@@ -60,13 +60,11 @@ void main() {
       const int iy = S * oy0 + r - PAD;
       const bool ok = iy >= 0 && iy < p.H;
       const int t = xbase + (ok ? iy : 0) * row4;
-      [[unroll]] for (int c = 0; c < S * WO + 2; ++c) seg[r][c] = 0.0;
-      if (ok) {
-        [[unroll]] for (int q = 0; q < row4; ++q) {
-          vec4 v = texelFetch(X4, t + q);
-          seg[r][PAD + 4 * q] = v.x, seg[r][PAD + 4 * q + 1] = v.y, seg[r][PAD + 4 * q + 2] = v.z,
-                      seg[r][PAD + 4 * q + 3] = v.w;
-        }
+      seg[r][0] = seg[r][S * WO] = seg[r][S * WO + 1] = 0.0;  // the input row's data overwrites its own
+      [[unroll]] for (int q = 0; q < row4; ++q) {
+        const vec4 v = ok ? texelFetch(X4, t + q) : vec4(0.0);
+        seg[r][PAD + 4 * q] = v.x, seg[r][PAD + 4 * q + 1] = v.y, seg[r][PAD + 4 * q + 2] = v.z,
+                    seg[r][PAD + 4 * q + 3] = v.w;
       }
     }
     [[unroll]] for (int tap = 0; tap < 9; ++tap, wi += BW / WPT) {

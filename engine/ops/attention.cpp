@@ -38,7 +38,7 @@ class AttentionNode : public Op {
     const TensorRef &q = in[0], &k = in[1], &v = in[2], &state = in[3];
     const int64_t B = q.shape[0], Nq = q.shape[1], Nk = k.shape[1], HD = q.shape[2], D = HD / heads_;
     const uint64_t q_per = static_cast<uint64_t>(Nq * HD), k_per = static_cast<uint64_t>(Nk * HD);
-    const bool shared_kv = k.shape[0] == 1 && B > 1;  // one k and v for every sample
+    const bool shared_kv = k.shape[0] == 1;  // one k and v for every sample
     const uint64_t s_per = static_cast<uint64_t>(Nq * heads_ * (D + 2));
     const uint64_t o_per = last_ ? q_per : s_per;
     const bool uses_state = !first_ || !last_;  // reads or writes the running state

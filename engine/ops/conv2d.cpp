@@ -222,7 +222,7 @@ class Conv3x3Vec4Node : public Op {
       std::optional<Window> wp4 = acc ? d.window_vec4(*acc, y_first, y_count) : wy4;
       const bool o4 = wy4 && wp4;
       if (small_rows > 0 && wy4) {
-        record_small(d, x, wt, bias, res, out, b0, nb, small_rows);
+        record_small(d, *wx, wt, bias, res, *wy4, b0, nb, small_rows, x.shape, out.shape);
         continue;
       }
       struct {
@@ -269,20 +269,19 @@ class Conv3x3Vec4Node : public Op {
  private:
   // Samples [b0, b0 + nb) through conv3x3_small: one workgroup a tile of tr rows,
   // 8 output channels a lane, every input channel in one dispatch.
-  void record_small(Dispatcher& d, const TensorRef& x, const TensorRef& wt, const TensorRef& bias,
-                    const TensorRef& res, const TensorRef& out, int64_t b0, int64_t nb, int64_t tr) const {
-    const int64_t Ci = x.shape[1], H = x.shape[2], W = x.shape[3], Co = out.shape[1];
-    const int64_t Ho = out.shape[2], Wo = out.shape[3];
+  // wx, wy: the samples' windows of x and Y as vec4 texels (record's).
+  void record_small(Dispatcher& d, const Window& wx, const TensorRef& wt, const TensorRef& bias,
+                    const TensorRef& res, const Window& wy, int64_t b0, int64_t nb, int64_t tr, const Shape& xs,
+                    const Shape& ys) const {
+    const int64_t Ci = xs[1], H = xs[2], W = xs[3], Co = ys[1], Ho = ys[2], Wo = ys[3];
     const int64_t bw = wt.shape[2], Cp = wt.shape[0] * bw;
     const uint64_t x_per = static_cast<uint64_t>(Ci * H * W), y_per = static_cast<uint64_t>(Co * Ho * Wo);
-    auto wx = d.window_vec4(x, static_cast<uint64_t>(b0) * x_per, static_cast<uint64_t>(nb) * x_per);
     std::optional<Window> ww = d.window_packed8(wt, 0, static_cast<uint64_t>(wt.numel()));
     const bool packed = ww.has_value();
     const int64_t wper = packed ? 8 : 4;
     if (!packed) ww = d.window_vec4(wt, 0, static_cast<uint64_t>(wt.numel()));
+    check(ww.has_value(), "conv2d_3x3: weights are not texel-aligned (internal error)");
     const uint64_t y_first = static_cast<uint64_t>(b0) * y_per, y_count = static_cast<uint64_t>(nb) * y_per;
-    std::optional<Window> wy = d.window_vec4(out, y_first, y_count);
-    check(wx && ww && wy, "conv2d_3x3: operands are not texel-aligned (internal error)");
     Window wb = bias_ ? d.whole(bias) : d.window(bias, 0, 1);
     Window wr = residual_ ? d.window(res, y_first, y_count) : d.window(res, 0, 1);
     struct {
@@ -290,13 +289,13 @@ class Conv3x3Vec4Node : public Op {
       int32_t x_off4, x_sb4, w_off4, w_blk4;
       int32_t bias_off, r_off, y_off, y_sb;
       float div;
-    } push{i32(Ci), i32(H), i32(Co), i32(Cp), i32(wx->shift / 4), i32(x_per / 4), i32(ww->shift / wper),
-           i32(Ci * 9 * bw / wper), i32(wb.shift), i32(wr.shift), i32(wy->shift), i32(y_per), output_scale_};
+    } push{i32(Ci), i32(H), i32(Co), i32(Cp), i32(wx.shift / 4), i32(x_per / 4), i32(ww->shift / wper),
+           i32(Ci * 9 * bw / wper), i32(wb.shift), i32(wr.shift), i32(wy.shift), i32(y_per), output_scale_};
     constexpr uint32_t kLanes = 8;
     d.dispatch(packed ? "conv3x3_small_h8" : "conv3x3_small",
                {kLanes, bias_ ? 1u : 0u, residual_ ? 1u : 0u, static_cast<uint32_t>(Wo), static_cast<uint32_t>(tr),
                 static_cast<uint32_t>(bw), static_cast<uint32_t>(stride_), static_cast<uint32_t>(pad_)},
-               {*wx, *ww, wb, wr}, *wy, push,
+               {wx, *ww, wb, wr}, wy, push,
                {ceil_div(static_cast<uint64_t>(Cp / 8), kLanes), static_cast<uint32_t>(Ho / tr), static_cast<uint32_t>(nb)},
                name());
   }
