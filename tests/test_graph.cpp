@@ -250,3 +250,46 @@ TEST(Executor, StagingTransfersGiveTheSameResults) {
   expect_close(ex.read("y"), ops::ref::linear(x2, w16, nullptr, nullptr), 1e-3, 1e-5, "staged replay");
   for (auto& m : staged.context().take_validation_messages()) ADD_FAILURE() << "validation: " << m;
 }
+
+// Model weights are lazy parameters: their values are made (read from the
+// checkpoint, transformed into a kernel's layout) only as the executor uploads
+// them, and dropped from the host once uploaded.
+TEST(Executor, LazyParametersAreMadeAtUploadAndReleasedAfter) {
+  std::mt19937 rng(11);
+  const HostTensor x = random_tensor({1, 16, 16, 16}, rng), w = random_tensor({24, 16, 3, 3}, rng, -0.2f, 0.2f);
+  const HostTensor b = random_tensor({24}, rng), want = ops::ref::conv2d(x, w, &b, ops::Conv2dParams::same(3));
+  int made = 0;
+  Graph g;
+  g.set_cpu_kernels(runtime().context().cpu_kernels());  // CPU devices read a transformed copy of w
+  Value wv = g.lazy_param("w", w.shape, [&] { return ++made, w.data; }, DType::f32);
+  g.mark_output(ops::conv2d(g.input("x", x.shape), wv, g.param("b", b, DType::f32), ops::Conv2dParams::same(3)),
+                "y");
+  EXPECT_EQ(made, 0) << "building the graph made the values";
+  EXPECT_EQ(g.parameter_host_bytes(), b.data.size() * sizeof(float));  // only the eager bias
+  Executor ex(runtime(), g);
+  EXPECT_EQ(made, 1) << "the values are made once, as they are uploaded";
+  EXPECT_EQ(g.release_parameter_values(), b.data.size() * sizeof(float));
+  EXPECT_EQ(g.parameter_host_bytes(), 0u);
+  ex.set_input("x", x.data);
+  ex.run();  // the weights are on the device: released host values do not matter
+  expect_close(ex.read("y"), want, 1e-4, 1e-5, "conv of a lazy weight");
+  try {
+    Executor again(runtime(), g);
+    FAIL() << "a second upload of released parameters";
+  } catch (const Error& e) {
+    EXPECT_NE(std::string(e.what()).find("released"), std::string::npos) << e.what();
+  }
+  EXPECT_EQ(made, 1);
+}
+
+TEST(Executor, LazyParameterOfTheWrongSizeIsAClearError) {
+  Graph g;
+  Value w = g.lazy_param("w", {4, 3}, [] { return std::vector<float>(11, 1.0f); }, DType::f32);
+  g.mark_output(ops::linear(g.input("x", {2, 3}), w), "y");
+  try {
+    Executor ex(runtime(), g);
+    FAIL() << "expected a size error";
+  } catch (const Error& e) {
+    EXPECT_NE(std::string(e.what()).find("parameter 'w': 11 values for shape"), std::string::npos) << e.what();
+  }
+}

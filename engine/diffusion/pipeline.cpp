@@ -178,6 +178,7 @@ Executor& Pipeline::encoder(int64_t H, int64_t W, DType dt) {
     b.graph->mark_output(mean, "mean");
     make_room(key, graph_memory(*b.graph).total());
     b.exec = std::make_unique<Executor>(rt_, *b.graph, executor_options());
+    b.graph->release_parameter_values();  // the weights live on the device now
   }
   return *b.exec;
 }
@@ -194,6 +195,7 @@ Executor& Pipeline::decoder(int64_t h, int64_t w, DType dt) {
     b.graph->mark_output(img, "image");
     make_room(key, graph_memory(*b.graph).total());
     b.exec = std::make_unique<Executor>(rt_, *b.graph, executor_options());
+    b.graph->release_parameter_values();  // the weights live on the device now
   }
   return *b.exec;
 }
@@ -213,6 +215,7 @@ Executor& Pipeline::unet(int64_t batch, int64_t h, int64_t w) {
     g.mark_output(y, "out");
     make_room({'u', batch, h, w}, graph_memory(g).total());
     b.exec = std::make_unique<Executor>(rt_, g, executor_options());
+    g.release_parameter_values();
   }
   return *b.exec;
 }

@@ -44,6 +44,8 @@ Executor::Executor(Runtime& rt, const Graph& g, const ExecutorOptions& options)
     const ValueInfo& v = values[i];
     bool own = v.kind == ValueKind::input || (v.kind == ValueKind::param && read[i]) || v.output;
     check(!(v.shape_only && read[i]), "parameter '", v.name, "' has no values (the graph was built to be measured)");
+    check(!(v.released && read[i]), "parameter '", v.name,
+          "': its values were released after an earlier upload (a graph uploads once)");
     if (!own) continue;
     own_[i] = vk::Buffer(rt.allocator(), value_bytes(v), v.name);
     if (v.kind == ValueKind::param) parameter_bytes_ += value_bytes(v);
@@ -92,7 +94,9 @@ void Executor::upload_parameters() {
     uint64_t at = 0;
     for (size_t i : pending) {
       uint64_t b = value_bytes(values[i]);
-      encode(values[i].data, values[i].dtype, staging.mapped() + at);
+      g_.with_param_values(static_cast<int>(i), [&](const std::vector<float>& data) {
+        encode(data, values[i].dtype, staging.mapped() + at);
+      });
       p.copy(staging.buffer(), staging.offset() + at, own_[i].buffer(), own_[i].offset(), b);
       at += (b + 255) / 256 * 256;
     }
@@ -104,7 +108,8 @@ void Executor::upload_parameters() {
   for (size_t i = 0; i < values.size(); ++i) {
     if (values[i].kind != ValueKind::param || !own_[i]) continue;
     if (own_[i].mapped()) {
-      encode(values[i].data, values[i].dtype, own_[i].mapped());
+      g_.with_param_values(static_cast<int>(i),
+                           [&](const std::vector<float>& data) { encode(data, values[i].dtype, own_[i].mapped()); });
       continue;
     }
     uint64_t b = (value_bytes(values[i]) + 255) / 256 * 256;

@@ -31,30 +31,74 @@ Value Graph::input(const std::string& name, const Shape& shape, DType dtype) {
   return {this, static_cast<int>(values_.size() - 1)};
 }
 
-Value Graph::param(const std::string& name, const Shape& shape, std::vector<float> data, DType dtype) {
+namespace {
+
+ValueInfo param_info(const std::string& name, const Shape& shape, DType dtype) {
   check_shape("parameter '" + name + "'", shape);
-  check(static_cast<int64_t>(data.size()) == numel(shape), "parameter '", name, "': ", data.size(),
-        " values for shape ", shape);
   ValueInfo v;
   v.name = name;
   v.shape = shape;
   v.dtype = dtype;
   v.kind = ValueKind::param;
+  return v;
+}
+
+}  // namespace
+
+Value Graph::param(const std::string& name, const Shape& shape, std::vector<float> data, DType dtype) {
+  ValueInfo v = param_info(name, shape, dtype);
+  check(static_cast<int64_t>(data.size()) == numel(shape), "parameter '", name, "': ", data.size(),
+        " values for shape ", shape);
   v.data = std::move(data);
   values_.push_back(std::move(v));
   return {this, static_cast<int>(values_.size() - 1)};
 }
 
 Value Graph::shape_only_param(const std::string& name, const Shape& shape, DType dtype) {
-  check_shape("parameter '" + name + "'", shape);
-  ValueInfo v;
-  v.name = name;
-  v.shape = shape;
-  v.dtype = dtype;
-  v.kind = ValueKind::param;
+  ValueInfo v = param_info(name, shape, dtype);
   v.shape_only = true;
   values_.push_back(std::move(v));
   return {this, static_cast<int>(values_.size() - 1)};
+}
+
+Value Graph::lazy_param(const std::string& name, const Shape& shape, std::function<std::vector<float>()> source,
+                        DType dtype) {
+  ValueInfo v = param_info(name, shape, dtype);
+  check(static_cast<bool>(source), "parameter '", name, "': no source of values");
+  v.source = std::move(source);
+  values_.push_back(std::move(v));
+  return {this, static_cast<int>(values_.size() - 1)};
+}
+
+void Graph::with_param_values(int id, const std::function<void(const std::vector<float>&)>& f) const {
+  const ValueInfo& v = value(id);
+  check(v.kind == ValueKind::param, "internal: '", v.name, "' is not a parameter");
+  check(!v.shape_only, "parameter '", v.name, "' has no values (the graph was built to be measured)");
+  check(!v.released, "parameter '", v.name, "': its values were released after upload (a graph uploads once)");
+  if (!v.source) return f(v.data);
+  const std::vector<float> made = v.source();
+  check(static_cast<int64_t>(made.size()) == numel(v.shape), "parameter '", v.name, "': ", made.size(),
+        " values for shape ", v.shape);
+  f(made);
+}
+
+uint64_t Graph::release_parameter_values() {
+  uint64_t freed = 0;
+  for (ValueInfo& v : values_) {
+    if (v.kind != ValueKind::param || v.shape_only) continue;
+    freed += v.data.size() * sizeof(float);
+    std::vector<float>().swap(v.data);
+    v.source = nullptr;
+    v.released = true;
+  }
+  return freed;
+}
+
+uint64_t Graph::parameter_host_bytes() const {
+  uint64_t bytes = 0;
+  for (const ValueInfo& v : values_)
+    if (v.kind == ValueKind::param) bytes += v.data.size() * sizeof(float);
+  return bytes;
 }
 
 Value Graph::reshape(Value v, const Shape& shape) {

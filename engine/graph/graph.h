@@ -2,6 +2,7 @@
 // written against this API (see engine/ops/ops.h for the op functions); the
 // planner and executor turn a finished graph into one recorded command buffer.
 #pragma once
+#include <functional>
 #include <memory>
 #include <span>
 #include <string>
@@ -40,7 +41,10 @@ struct ValueInfo {
   int alias_of = -1;        // for aliases (reshape): the value whose memory this is
   bool output = false;      // kept after execution, readable by the host
   bool shape_only = false;  // a parameter without values (see Graph::shape_only_param)
+  bool released = false;    // its values were dropped after upload (Graph::release_parameter_values)
   std::vector<float> data;  // parameters: host values, converted to dtype on upload
+  // lazy parameters: makes the values when the executor uploads them (data stays empty)
+  std::function<std::vector<float>()> source;
 };
 
 struct Node {
@@ -78,6 +82,20 @@ class Graph {
   // A parameter with a shape and no values: graphs built to be measured (parameter
   // counts, memory plans), never run. The executor refuses them.
   Value shape_only_param(const std::string& name, const Shape& shape, DType dtype);
+  // A parameter whose values `source` makes only when an executor uploads them, so a
+  // model's weights are read from its checkpoint (or transformed) one tensor at a time
+  // instead of all being held on the host. `source` must return numel(shape) values.
+  Value lazy_param(const std::string& name, const Shape& shape, std::function<std::vector<float>()> source,
+                   DType dtype);
+  // Calls f with parameter `id`'s values: its data, or what its source makes (checked
+  // against the shape). Throws for shape-only and released parameters.
+  void with_param_values(int id, const std::function<void(const std::vector<float>&)>& f) const;
+  // Drops every parameter's host values and sources once an executor has uploaded
+  // them: the graph keeps its structure (names, shapes), and a second executor on it
+  // is refused. Returns the bytes of host values freed.
+  uint64_t release_parameter_values();
+  // Bytes of parameter values the graph holds on the host (eager data only).
+  uint64_t parameter_host_bytes() const;
   // Shares the memory of `v` with another shape of the same element count (no copy).
   Value reshape(Value v, const Shape& shape);
   Value add(std::unique_ptr<Op> op, std::vector<Value> inputs, const Shape& shape, DType dtype);

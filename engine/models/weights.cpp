@@ -19,7 +19,7 @@ Weights Weights::random(DType dtype, std::string model_name, uint64_t seed) {
   return w;
 }
 
-std::vector<float> Weights::random_values(const std::string& key, const Shape& shape) const {
+std::vector<float> Weights::random_values(uint64_t seed, const std::string& key, const Shape& shape) {
   std::vector<float> v(static_cast<size_t>(numel(shape)));
   if (shape.size() == 1) {
     const bool scale = key.size() >= 6 && key.compare(key.size() - 6, 6, "weight") == 0;
@@ -27,11 +27,32 @@ std::vector<float> Weights::random_values(const std::string& key, const Shape& s
     return v;
   }
   const double fan_in = static_cast<double>(numel(shape) / shape[0]);
-  std::mt19937_64 rng(seed_ ^ std::hash<std::string>{}(key));
+  std::mt19937_64 rng(seed ^ std::hash<std::string>{}(key));
   std::uniform_real_distribution<float> u(static_cast<float>(-1 / std::sqrt(fan_in)),
                                           static_cast<float>(1 / std::sqrt(fan_in)));
   for (float& x : v) x = u(rng);
   return v;
+}
+
+Value Weights::lazy(Graph& g, const std::string& name, const std::string& key, const Shape& shape, int64_t rows) {
+  Shape part = shape;
+  if (rows >= 0) part[0] = rows;
+  const size_t count = static_cast<size_t>(numel(part));
+  std::function<std::vector<float>()> source;
+  if (random_) {
+    source = [seed = seed_, key, shape, count] {
+      std::vector<float> v = random_values(seed, key, shape);
+      v.resize(count);
+      return v;
+    };
+  } else {
+    source = [file = file_, t = &file_->at(key), key, count] {
+      std::vector<float> v = io::to_float(*t, key);
+      v.resize(count);
+      return v;
+    };
+  }
+  return g.lazy_param(name, part, std::move(source), dtype_);
 }
 
 const io::StoredTensor& Weights::find(const std::string& key, const Shape& shape) {
@@ -48,39 +69,32 @@ const io::StoredTensor& Weights::find(const std::string& key, const Shape& shape
 Value Weights::get(Graph& g, const std::string& key, const Shape& shape) {
   if (random_) {
     parameters_ += static_cast<uint64_t>(numel(shape));
-    return g.param(key, shape, random_values(key, shape), dtype_);
+    return lazy(g, key, key, shape, -1);
   }
   if (!file_) {
     parameters_ += static_cast<uint64_t>(numel(shape));
     return g.shape_only_param(key, shape, dtype_);
   }
-  const io::StoredTensor& t = find(key, shape);
+  find(key, shape);
   if (check_only_) return g.shape_only_param(key, shape, dtype_);
-  return g.param(key, shape, io::to_float(t, key), dtype_);
+  return lazy(g, key, key, shape, -1);
 }
 
 Value Weights::get_rows(Graph& g, const std::string& key, const Shape& shape, int64_t rows) {
+  Shape part = shape;
+  part[0] = rows;
+  const std::string name = key + "[:" + std::to_string(rows) + "]";
   if (random_) {
     parameters_ += static_cast<uint64_t>(numel(shape));
-    std::vector<float> all = random_values(key, shape);
-    Shape part = shape;
-    part[0] = rows;
-    all.resize(static_cast<size_t>(numel(part)));
-    return g.param(key + "[:" + std::to_string(rows) + "]", part, std::move(all), dtype_);
+    return lazy(g, name, key, shape, rows);
   }
   if (!file_) {
     parameters_ += static_cast<uint64_t>(numel(shape));
-    Shape part = shape;
-    part[0] = rows;
     return g.shape_only_param(key, part, dtype_);
   }
-  const io::StoredTensor& t = find(key, shape);
-  Shape part = shape;
-  part[0] = rows;
+  find(key, shape);
   if (check_only_) return g.shape_only_param(key, part, dtype_);
-  std::vector<float> all = io::to_float(t, key);
-  all.resize(static_cast<size_t>(numel(part)));
-  return g.param(key + "[:" + std::to_string(rows) + "]", part, std::move(all), dtype_);
+  return lazy(g, name, key, shape, rows);
 }
 
 void Weights::check_all_used() const {

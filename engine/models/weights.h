@@ -1,6 +1,9 @@
 // A checkpoint's tensors handed to a model builder as graph parameters. Every
 // tensor must be used exactly once and have the shape the config implies:
 // a missing, extra or mis-shaped tensor is an error naming the key and shapes.
+// Keys and shapes are checked as the graph is built; the values are lazy
+// parameters, read from the mapped file (or drawn) only when an executor uploads
+// them, one tensor at a time.
 #pragma once
 #include <memory>
 #include <set>
@@ -35,8 +38,10 @@ class Weights {
 
  private:
   const io::StoredTensor& find(const std::string& key, const Shape& shape);
-  std::vector<float> random_values(const std::string& key, const Shape& shape) const;
-  std::unique_ptr<io::TensorFile> file_;
+  static std::vector<float> random_values(uint64_t seed, const std::string& key, const Shape& shape);
+  // A lazy parameter: `rows` of dimension 0 of the stored or random tensor (all when -1).
+  Value lazy(Graph& g, const std::string& name, const std::string& key, const Shape& shape, int64_t rows);
+  std::shared_ptr<const io::TensorFile> file_;  // shared with the lazy parameters' sources
   DType dtype_;
   std::string model_;
   bool check_only_ = false;

@@ -114,7 +114,7 @@ std::optional<Value> blocked_weight(Value w) {
   Graph& g = *w.graph();
   if (g.value(g.storage_of(w.id())).kind != ValueKind::param) return std::nullopt;
   const int64_t Co = w.dim(0), taps = numel(w.shape()) / Co, Cp = padded_channels(Co), bw = weight_block(Cp);
-  return derived_param(w, "^blocked", {Cp / bw, taps, bw}, [&](const std::vector<float>& v) {
+  return derived_param(w, "^blocked", {Cp / bw, taps, bw}, [Co, taps, Cp, bw](const std::vector<float>& v) {
     std::vector<float> t(static_cast<size_t>(Cp * taps), 0.0f);  // channels Co .. Cp - 1: zeros
     for (int64_t co = 0; co < Co; ++co)
       for (int64_t k = 0; k < taps; ++k)

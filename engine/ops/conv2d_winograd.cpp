@@ -33,7 +33,7 @@ constexpr double kG[6][3] = {{1.0 / 4, 0, 0},
 // U[6i + j][ci][co] = (G w[co][ci] G^T)[i][j], made once per parameter.
 Value winograd_weight(Value w) {
   const int64_t Co = w.dim(0), Ci = w.dim(1);
-  return derived_param(w, "^winograd", {36, Ci, Co}, [&](const std::vector<float>& v) {
+  return derived_param(w, "^winograd", {36, Ci, Co}, [Co, Ci](const std::vector<float>& v) {
     std::vector<float> u(static_cast<size_t>(36 * Ci * Co));
     for (int64_t co = 0; co < Co; ++co)
       for (int64_t ci = 0; ci < Ci; ++ci) {

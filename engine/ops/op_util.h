@@ -47,17 +47,26 @@ inline Value workspace(Graph& g, const Shape& shape, DType dtype) {
 
 // A parameter made once from parameter `w` (a weight in the layout a kernel reads):
 // named after w's storage with `suffix`, found again on the next call, and
-// shape-only when w is. `make` maps w's values to the new ones.
+// shape-only when w is. `make` maps w's values to the new ones; it runs when the
+// executor uploads the parameter (a lazy parameter), so it must own what it
+// captures.
 inline Value derived_param(Value w, const std::string& suffix, const Shape& shape,
-                           const std::function<std::vector<float>(const std::vector<float>&)>& make) {
+                           std::function<std::vector<float>(const std::vector<float>&)> make) {
   Graph& g = *w.graph();
   const int storage = g.storage_of(w.id());
   const std::string name = g.value(storage).name + suffix;
   if (int id = g.find(name); id >= 0) return Value(&g, id);
   const DType dtype = g.value(storage).dtype;
   if (g.value(storage).shape_only) return g.shape_only_param(name, shape, dtype);
-  std::vector<float> data = make(g.value(storage).data);  // before g.param: it may move w's info
-  return g.param(name, shape, std::move(data), dtype);
+  const Graph* owner = &g;
+  return g.lazy_param(
+      name, shape,
+      [owner, storage, make = std::move(make)] {
+        std::vector<float> made;
+        owner->with_param_values(storage, [&](const std::vector<float>& v) { made = make(v); });
+        return made;
+      },
+      dtype);
 }
 
 // Runs `body(first, count)` over [0, total) in chunks of at most `per_chunk` items.
