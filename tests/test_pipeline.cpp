@@ -8,6 +8,7 @@
 #include <array>
 #include <cmath>
 #include <filesystem>
+#include <fstream>
 #include <random>
 
 #include "engine/diffusion/ddim.h"
@@ -16,6 +17,7 @@
 #include "engine/diffusion/pipeline.h"
 #include "engine/error.h"
 #include "engine/io/image.h"
+#include "engine/io/tensor_file.h"
 #include "engine/io/npy.h"
 #include "tests/testing.h"
 
@@ -167,6 +169,30 @@ TEST_F(PipelineTest, SameSeedGivesBitIdenticalRuns) {
   EXPECT_EQ(a.depth.data, b.depth.data);
   o.seed = 8;
   EXPECT_NE(p.run(pipeline_image(), o).incident.data, a.incident.data);
+}
+
+// Once a stage's executor has uploaded its weights, nothing of the checkpoint stays
+// on the host: no parameter values, and no map of the file (the lazy parameters'
+// sources, which hold it, are dropped). /proc/self/maps lists the process's maps.
+TEST_F(PipelineTest, WeightsAreNotKeptOnTheHostAfterUpload) {
+  auto mapped = [](const std::string& part) {
+    std::ifstream maps("/proc/self/maps");
+    const std::string file = std::filesystem::canonical(kGolden + part + "/diffusion_pytorch_model.safetensors");
+    for (std::string line; std::getline(maps, line);)
+      if (line.find(file) != std::string::npos) return true;
+    return false;
+  };
+  diffusion::Pipeline p(runtime(), kGolden, DType::f32);
+  diffusion::RunOptions o;
+  o.ensemble = 2;
+  o.steps = 2;
+  const diffusion::RunResult r = p.run(pipeline_image(), o);
+  EXPECT_FALSE(r.incident.data.empty());
+  EXPECT_FALSE(mapped("unet")) << "the U-Net's checkpoint is still mapped after its upload";
+  EXPECT_FALSE(mapped("vae")) << "the VAE's checkpoint is still mapped after its upload";
+  // and the check can see a map: a file the process holds open is listed
+  io::MappedFile held(kGolden + "unet/diffusion_pytorch_model.safetensors");
+  EXPECT_TRUE(mapped("unet"));
 }
 
 // Benchmarks without a checkpoint: a folder of configs only runs with random
