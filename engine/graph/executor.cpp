@@ -35,7 +35,8 @@ Executor::Executor(Runtime& rt, const Graph& g, const ExecutorOptions& options)
     : rt_(rt), g_(g), options_(options) {
   plan_ = plan_memory(g, rt.context().limits().max_allocation_size, vk::Allocator::kAlignment);
   const auto& values = g.values();
-  // Parameters no node reads (e.g. weights an op replaced by a transposed copy) stay on the host.
+  // Parameters no node reads (e.g. weights an op replaced by a transposed copy) are not uploaded
+  // (nor, when lazy, ever made).
   std::vector<bool> read(values.size(), false);
   for (const Node& n : g.nodes())
     for (int in : n.inputs) read[static_cast<size_t>(g.storage_of(in))] = true;
