@@ -2,6 +2,8 @@
 // on the device, timed with GPU timestamps, beside OpenBLAS sgemm on the same
 // GEMM shape (conv as its implicit GEMM) in the same run. Defaults are SD-2.1
 // shapes at 768x768 (96x96 latent).
+#include <sys/resource.h>
+
 #include <algorithm>
 #include <chrono>
 #include <cstdio>
@@ -246,6 +248,14 @@ void add_profile(nlohmann::json& j, const diffusion::Pipeline& pipe) {
   }
 }
 
+// The process's peak resident memory so far, in bytes (getrusage): host copies,
+// staging and, on CPU devices such as lavapipe, the device memory itself.
+uint64_t peak_host_bytes() {
+  rusage u{};
+  getrusage(RUSAGE_SELF, &u);
+  return static_cast<uint64_t>(u.ru_maxrss) * 1024;  // Linux reports KiB
+}
+
 // The real pipeline on a model folder (random weights are fine): one JSON object.
 // The device and driver a timing was taken on: timings compare only on one driver.
 nlohmann::json device_json(Runtime& rt) {
@@ -284,6 +294,7 @@ void run_model_bench(const BenchOptions& o) {
     j.update({{"precision", o.precision}, {"processing_res", std::to_string(W) + "x" + std::to_string(H)},
               {"ensemble", o.ensemble}, {"steps", o.steps}, {"setup_ms", setup_ms}, {"warmup_ms", warmup},
               {"unet_step_ms", step}, {"unet_steps_ms", steps}, {"peak_device_bytes", rt.allocator().stats().peak},
+              {"peak_host_bytes", peak_host_bytes()},
               {"unet_gflop", gflop}, {"unet_gflops_per_s", gflop / (step * 1e-3)}});
     if (o.profile) add_profile(j, pipe);
     std::printf("%s\n", o.json ? j.dump().c_str() : j.dump(2).c_str());
@@ -301,7 +312,7 @@ void run_model_bench(const BenchOptions& o) {
             {"unet_step_ms", step}, {"unet_steps_ms", r.step_ms}, {"vae_decode_ms", r.decode_ms},
             {"solve_ms", std::chrono::duration<double, std::milli>(t2 - t1).count()},
             {"total_ms", std::chrono::duration<double, std::milli>(t2 - t0).count()},
-            {"peak_device_bytes", rt.allocator().stats().peak},
+            {"peak_device_bytes", rt.allocator().stats().peak}, {"peak_host_bytes", peak_host_bytes()},
             {"reserved_device_bytes", rt.allocator().stats().reserved}, {"unet_gflop", gflop},
             {"unet_gflops_per_s", gflop / (step * 1e-3)}});
   if (o.profile) add_profile(j, pipe);

@@ -393,6 +393,10 @@ TEST(BenchCli, ModelBenchReportsTheContractKeysAndMedians) {
                         "peak_device_bytes", "unet_gflop", "unet_gflops_per_s"})
     EXPECT_TRUE(j.contains(k)) << k << " missing from " << r.out;
   ASSERT_EQ(j["unet_steps_ms"].size(), 4u);
+  // the process's peak resident memory beside the device's: more than the weights
+  // and activations it uploaded, less than this machine has
+  EXPECT_GT(j.value("peak_host_bytes", uint64_t{0}), uint64_t{1} << 20) << r.out;
+  EXPECT_LT(j.value("peak_host_bytes", uint64_t{0}), uint64_t{1} << 40) << r.out;
   // timings are only comparable on one driver: the JSON names it (lavapipe is Vulkan 1.3)
   EXPECT_NE(j.value("driver", std::string()).find("Mesa"), std::string::npos) << r.out;
   EXPECT_DOUBLE_EQ(j["unet_step_ms"].get<double>(), median(j["unet_steps_ms"].get<std::vector<double>>()));
