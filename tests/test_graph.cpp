@@ -239,15 +239,19 @@ TEST(Executor, StagingTransfersGiveTheSameResults) {
   std::mt19937 rng(5);
   Graph g;
   HostTensor w = random_tensor({24, 16}, rng), x = random_tensor({3, 16}, rng), x2 = random_tensor({3, 16}, rng);
-  g.mark_output(ops::linear(g.input("x", {3, 16}), g.param("w", w, DType::f16)), "y");
+  HostTensor b = random_tensor({24}, rng);
+  // an eager weight and a lazy bias: both kinds of parameter go through the staging copies
+  g.mark_output(ops::linear(g.input("x", {3, 16}), g.param("w", w, DType::f16),
+                            g.lazy_param("b", b.shape, [&] { return b.data; }, DType::f16)),
+                "y");
   Executor ex(staged, g);
   ex.set_input("x", x.data);
   ex.run();
-  HostTensor w16 = rounded_to_half(w);
-  expect_close(ex.read("y"), ops::ref::linear(x, w16, nullptr, nullptr), 1e-3, 1e-5, "staged run");
+  HostTensor w16 = rounded_to_half(w), b16 = rounded_to_half(b);
+  expect_close(ex.read("y"), ops::ref::linear(x, w16, &b16, nullptr), 1e-3, 1e-5, "staged run");
   ex.set_input("x", x2.data);
   ex.run();
-  expect_close(ex.read("y"), ops::ref::linear(x2, w16, nullptr, nullptr), 1e-3, 1e-5, "staged replay");
+  expect_close(ex.read("y"), ops::ref::linear(x2, w16, &b16, nullptr), 1e-3, 1e-5, "staged replay");
   for (auto& m : staged.context().take_validation_messages()) ADD_FAILURE() << "validation: " << m;
 }
 
