@@ -34,9 +34,37 @@ std::vector<float> Weights::random_values(uint64_t seed, const std::string& key,
   return v;
 }
 
-Value Weights::lazy(Graph& g, const std::string& name, const std::string& key, const Shape& shape, int64_t rows) {
+const io::StoredTensor& Weights::find(const std::string& key, const Shape& shape) {
+  check(file_ != nullptr, "internal: Weights::find without a file");
+  check(file_->contains(key), model_, ": checkpoint ", file_->path(), " has no tensor '", key, "' (expected shape ",
+        shape, ")");
+  const io::StoredTensor& t = file_->at(key);
+  check(t.shape == shape, model_, ": tensor '", key, "' has shape ", t.shape, " but the config implies ", shape);
+  check(used_.insert(key).second, model_, ": tensor '", key, "' used twice");
+  parameters_ += static_cast<uint64_t>(numel(shape));
+  return t;
+}
+
+Value Weights::get(Graph& g, const std::string& key, const Shape& shape) { return take(g, key, shape, -1); }
+
+Value Weights::get_rows(Graph& g, const std::string& key, const Shape& shape, int64_t rows) {
+  return take(g, key, shape, rows);
+}
+
+Value Weights::take(Graph& g, const std::string& key, const Shape& shape, int64_t rows) {
   Shape part = shape;
   if (rows >= 0) part[0] = rows;
+  if (!random_) {
+    if (!file_) {
+      parameters_ += static_cast<uint64_t>(numel(shape));
+      return g.shape_only_param(key, part, dtype_);
+    }
+    find(key, shape);
+    if (check_only_) return g.shape_only_param(key, part, dtype_);
+  } else {
+    parameters_ += static_cast<uint64_t>(numel(shape));
+  }
+  // a lazy parameter: the values are read (or drawn) as the executor uploads them
   const size_t count = static_cast<size_t>(numel(part));
   std::function<std::vector<float>()> source;
   if (random_) {
@@ -52,49 +80,8 @@ Value Weights::lazy(Graph& g, const std::string& name, const std::string& key, c
       return v;
     };
   }
+  const std::string name = rows >= 0 ? key + "[:" + std::to_string(rows) + "]" : key;
   return g.lazy_param(name, part, std::move(source), dtype_);
-}
-
-const io::StoredTensor& Weights::find(const std::string& key, const Shape& shape) {
-  check(file_ != nullptr, "internal: Weights::find without a file");
-  check(file_->contains(key), model_, ": checkpoint ", file_->path(), " has no tensor '", key, "' (expected shape ",
-        shape, ")");
-  const io::StoredTensor& t = file_->at(key);
-  check(t.shape == shape, model_, ": tensor '", key, "' has shape ", t.shape, " but the config implies ", shape);
-  check(used_.insert(key).second, model_, ": tensor '", key, "' used twice");
-  parameters_ += static_cast<uint64_t>(numel(shape));
-  return t;
-}
-
-Value Weights::get(Graph& g, const std::string& key, const Shape& shape) {
-  if (random_) {
-    parameters_ += static_cast<uint64_t>(numel(shape));
-    return lazy(g, key, key, shape, -1);
-  }
-  if (!file_) {
-    parameters_ += static_cast<uint64_t>(numel(shape));
-    return g.shape_only_param(key, shape, dtype_);
-  }
-  find(key, shape);
-  if (check_only_) return g.shape_only_param(key, shape, dtype_);
-  return lazy(g, key, key, shape, -1);
-}
-
-Value Weights::get_rows(Graph& g, const std::string& key, const Shape& shape, int64_t rows) {
-  Shape part = shape;
-  part[0] = rows;
-  const std::string name = key + "[:" + std::to_string(rows) + "]";
-  if (random_) {
-    parameters_ += static_cast<uint64_t>(numel(shape));
-    return lazy(g, name, key, shape, rows);
-  }
-  if (!file_) {
-    parameters_ += static_cast<uint64_t>(numel(shape));
-    return g.shape_only_param(key, part, dtype_);
-  }
-  find(key, shape);
-  if (check_only_) return g.shape_only_param(key, part, dtype_);
-  return lazy(g, name, key, shape, rows);
 }
 
 void Weights::check_all_used() const {

@@ -39,8 +39,9 @@ class Weights {
  private:
   const io::StoredTensor& find(const std::string& key, const Shape& shape);
   static std::vector<float> random_values(uint64_t seed, const std::string& key, const Shape& shape);
-  // A lazy parameter: `rows` of dimension 0 of the stored or random tensor (all when -1).
-  Value lazy(Graph& g, const std::string& name, const std::string& key, const Shape& shape, int64_t rows);
+  // get and get_rows: the first `rows` of dimension 0 (all when -1), shape-only
+  // without a file or when only checking, else a lazy parameter.
+  Value take(Graph& g, const std::string& key, const Shape& shape, int64_t rows);
   std::shared_ptr<const io::TensorFile> file_;  // shared with the lazy parameters' sources
   DType dtype_;
   std::string model_;
