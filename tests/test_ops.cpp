@@ -392,20 +392,28 @@ TEST_P(OpTest, AttentionSelfAndCross) {
   // dispatches). GEMM path: 256, 1100, 300 keys, and chunks of samples (3 per chunk)
   // or of queries (24 rows per chunk, the last one short). A chunk's GEMMs batch the
   // larger of its samples and heads: 3 samples over 2 heads and 4 over 1 batch samples.
-  for (const C& c : {C{1, 1, 1, 1, 8}, C{2, 37, 37, 2, 64}, C{2, 100, 2, 5, 64}, C{1, 65, 77, 3, 40},
-                     C{1, 19, 23, 1, 512}, C{1, 6, 1001, 2, 64}, C{1, 70, 256, 1, 128}, C{2, 9, 1100, 2, 64},
-                     C{1, 5, 300, 1, 512}, C{7, 20, 64, 2, 16, 3 * 20 * 2 * 64}, C{2, 100, 36, 3, 8, 24 * 3 * 36},
-                     C{4, 40, 48, 1, 32}}) {
-    reset();
-    Value q = in("q", random_tensor({c.B, c.Nq, c.heads * c.D}, rng, -2, 2));
-    Value k = in("k", random_tensor({c.B, c.Nk, c.heads * c.D}, rng, -2, 2));
-    Value v = in("v", random_tensor({c.B, c.Nk, c.heads * c.D}, rng));
-    HostTensor got = run_one(ops::attention(q, k, v, static_cast<int>(c.heads), std::nullopt, c.max_scores));
-    HostTensor want = ops::ref::attention(host("q"), host("k"), host("v"), static_cast<int>(c.heads));
-    Tol t = tol({1e-5, 1e-6}, {2e-3, 1e-5});
-    expect_close(got, want, t.rtol, t.atol,
-                 "attention Nq=" + std::to_string(c.Nq) + " Nk=" + std::to_string(c.Nk) + " D=" + std::to_string(c.D));
-  }
+  // Graphs for CPU devices take the fused rows kernel wherever D is whole texels up
+  // to 64 (every case but D = 128 and 512): 1 to 100 queries, with partial blocks
+  // of 4 queries and of 4 keys (1, 2, 37, 77 and 1001 keys).
+  for (const bool cpu : {false, true})
+    for (const C& c : {C{1, 1, 1, 1, 8}, C{2, 37, 37, 2, 64}, C{2, 100, 2, 5, 64}, C{1, 65, 77, 3, 40},
+                       C{1, 19, 23, 1, 512}, C{1, 6, 1001, 2, 64}, C{1, 70, 256, 1, 128}, C{2, 9, 1100, 2, 64},
+                       C{1, 5, 300, 1, 512}, C{7, 20, 64, 2, 16, 3 * 20 * 2 * 64}, C{2, 100, 36, 3, 8, 24 * 3 * 36},
+                       C{4, 40, 48, 1, 32}}) {
+      reset();
+      g_->set_cpu_kernels(cpu);
+      Value q = in("q", random_tensor({c.B, c.Nq, c.heads * c.D}, rng, -2, 2));
+      Value k = in("k", random_tensor({c.B, c.Nk, c.heads * c.D}, rng, -2, 2));
+      Value v = in("v", random_tensor({c.B, c.Nk, c.heads * c.D}, rng));
+      Value a = ops::attention(q, k, v, static_cast<int>(c.heads), std::nullopt, c.max_scores);
+      const std::string what = "attention Nq=" + std::to_string(c.Nq) + " Nk=" + std::to_string(c.Nk) +
+                               " D=" + std::to_string(c.D) + (cpu ? " (CPU graph)" : "");
+      EXPECT_EQ(g_->nodes().back().op->name() == "attention_rows", cpu && c.D <= 64) << what;
+      HostTensor got = run_one(a);
+      HostTensor want = ops::ref::attention(host("q"), host("k"), host("v"), static_cast<int>(c.heads));
+      Tol t = tol({1e-5, 1e-6}, {2e-3, 1e-5});
+      expect_close(got, want, t.rtol, t.atol, what);
+    }
 }
 
 // A sample's attention has the same bits alone as in a batch (the memory plan splits
@@ -413,6 +421,7 @@ TEST_P(OpTest, AttentionSelfAndCross) {
 // over samples and 1 sample batches them over heads: D = 16 (packed fp16 GEMMs) and
 // D = 12 (vec4 ones).
 TEST_P(OpTest, AttentionBitsDoNotDependOnTheBatch) {
+  for (const bool cpu : {false, true})
   for (int64_t D : {16, 12}) {
     const int64_t B = 4, N = 32, heads = 2;
     HostTensor q = random_tensor({B, N, heads * D}, rng, -2, 2), k = random_tensor({B, N, heads * D}, rng, -2, 2),
@@ -423,10 +432,13 @@ TEST_P(OpTest, AttentionBitsDoNotDependOnTheBatch) {
       return r;
     };
     reset();
+    g_->set_cpu_kernels(cpu);
     HostTensor all = run_one(ops::attention(in("q", q), in("k", k), in("v", v), static_cast<int>(heads)));
     reset();
+    g_->set_cpu_kernels(cpu);
     HostTensor alone = run_one(ops::attention(in("q", one(q, 2)), in("k", one(k, 2)), in("v", one(v, 2)), static_cast<int>(heads)));
-    EXPECT_TRUE(std::equal(alone.data.begin(), alone.data.end(), all.data.begin() + 2 * N * heads * D)) << "D " << D;
+    EXPECT_TRUE(std::equal(alone.data.begin(), alone.data.end(), all.data.begin() + 2 * N * heads * D))
+        << "D " << D << (cpu ? " (CPU graph)" : "");
   }
 }
 
@@ -439,6 +451,7 @@ TEST_P(OpTest, AttentionSharedKeysAndValues) {
   struct C {
     int64_t B, Nq, Nk, heads, D, max_scores = 0;
   };
+  for (const bool cpu : {false, true})
   for (const C& c : {C{3, 20, 77, 2, 8}, C{2, 5, 1001, 1, 64}, C{3, 24, 64, 2, 16}, C{2, 24, 64, 4, 12},
                      C{5, 8, 32, 1, 16, 2 * 8 * 32}}) {
     const int64_t HD = c.heads * c.D;
@@ -449,14 +462,16 @@ TEST_P(OpTest, AttentionSharedKeysAndValues) {
       for (int64_t b = 0; b < c.B; ++b) std::copy(t.data.begin(), t.data.end(), r.data.begin() + b * c.Nk * HD);
       return r;
     };
-    const std::string what = "shared k/v B=" + std::to_string(c.B) + " Nk=" + std::to_string(c.Nk);
+    const std::string what = "shared k/v B=" + std::to_string(c.B) + " Nk=" + std::to_string(c.Nk) + (cpu ? " (CPU graph)" : "");
     reset();
+    g_->set_cpu_kernels(cpu);
     HostTensor shared = run_one(ops::attention(in("q", q), in("k", k), in("v", v), static_cast<int>(c.heads),
                                                std::nullopt, c.max_scores));
     Tol t = tol({1e-5, 1e-6}, {2e-3, 1e-5});
     expect_close(shared, ops::ref::attention(host("q"), host("k"), host("v"), static_cast<int>(c.heads)), t.rtol,
                  t.atol, what);
     reset();
+    g_->set_cpu_kernels(cpu);
     HostTensor each = run_one(ops::attention(in("q", q), in("k", repeated(k)), in("v", repeated(v)),
                                              static_cast<int>(c.heads), std::nullopt, c.max_scores));
     EXPECT_TRUE(shared.data == each.data) << what;

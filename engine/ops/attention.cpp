@@ -1,4 +1,8 @@
-// Multi-head attention. Two paths:
+// Multi-head attention. Three paths:
+// - on graphs for CPU devices, head dimensions of whole texels up to 64: fused, lanes
+//   over queries (shaders/attention_rows.comp), no scores written; on lavapipe
+//   1.4-2x faster than the GEMMs at SD-2.1's 32x32 and 16x16 levels
+//   (`DIFFCALIB_ATTENTION_ROWS=0` turns it off);
 // - through GEMMs (self attention and other long key ranges): per chunk of queries,
 //   the scores S = scale Q K^T [B, heads, Nq, Nk] in fp32 (the vec4 GEMM with B
 //   transposed on CPU devices), a row softmax in place (shaders/softmax_rows.comp),
@@ -8,6 +12,8 @@
 //   odd sizes): QK^T, online softmax and the product with V in one kernel.
 #include <algorithm>
 #include <cmath>
+#include <cstdlib>
+#include <string>
 
 #include "engine/ops/op_util.h"
 #include "engine/ops/ops.h"
@@ -69,6 +75,51 @@ class AttentionNode : public Op {
   float scale_;
   int64_t k_begin_, k_end_;
   bool first_, last_;
+};
+
+// Fused attention for CPU devices (shaders/attention_rows.comp): lanes over queries,
+// kRowsQueries of them an invocation, keys in blocks of kRowsKeyBlock with an online
+// softmax. Both 4: on lavapipe (`bench --op attention --shape 1,1024,1024,5,64` and
+// `1,256,256,10,64`, 2026-12-16) 2 or 8 queries and 2 or 8 keys ran 5-50 % slower.
+constexpr int64_t kRowsQueries = 4, kRowsKeyBlock = 4;
+
+class AttentionRowsNode : public Op {
+ public:
+  AttentionRowsNode(int heads, float scale) : heads_(heads), scale_(scale) {}
+  std::string name() const override { return "attention_rows"; }
+  double flops(std::span<const TensorRef> in, const TensorRef&) const override {
+    // Q K^T and P V: 2 * Nq * Nk * (H * D) multiply-adds per sample
+    return 4.0 * static_cast<double>(in[0].numel()) * static_cast<double>(in[1].shape[1]);
+  }
+  void record(Dispatcher& d, std::span<const TensorRef> in, const TensorRef& out) const override {
+    const TensorRef &q = in[0], &k = in[1], &v = in[2];
+    const int64_t B = q.shape[0], Nq = q.shape[1], Nk = k.shape[1], HD = q.shape[2], D = HD / heads_;
+    const uint64_t q_per = static_cast<uint64_t>(Nq * HD), k_per = static_cast<uint64_t>(Nk * HD);
+    const bool shared_kv = k.shape[0] == 1;  // one k and v for every sample
+    for_chunks(static_cast<uint64_t>(B), d.slices_per_binding(std::max(q_per, k_per), name()),
+               [&](uint64_t first, uint64_t n) {
+      const uint64_t kv_first = shared_kv ? 0 : first * k_per, kv_count = shared_kv ? k_per : n * k_per;
+      std::optional<Window> wq = d.window_vec4(q, first * q_per, n * q_per), wk = d.window_vec4(k, kv_first, kv_count),
+                            wv = d.window_vec4(v, kv_first, kv_count), wo = d.window_vec4(out, first * q_per, n * q_per);
+      check(wq && wk && wv && wo, name(), ": q, k, v and the output must start on whole texels");
+      const int32_t row4 = i32(HD / 4), q4 = i32(q_per / 4), k4 = shared_kv ? 0 : i32(k_per / 4);
+      struct {
+        int32_t Nq, Nk;
+        int32_t q_off, q_sb, q_sn, k_off, k_sb, k_sn, v_off, v_sb, v_sn, o_off, o_sb, o_sn;
+        float scale;
+      } push{i32(Nq), i32(Nk), i32(wq->shift / 4), q4, row4, i32(wk->shift / 4), k4, row4,
+             i32(wv->shift / 4), k4, row4, i32(wo->shift / 4), q4, row4, scale_};
+      const uint32_t invocations = ceil_div(Nq, kRowsQueries);
+      d.dispatch("attention_rows", {static_cast<uint32_t>(D / 4), static_cast<uint32_t>(kRowsQueries),
+                                    static_cast<uint32_t>(kRowsKeyBlock)},
+                 {*wq, *wk, *wv}, *wo, push,
+                 {ceil_div(invocations, 64), static_cast<uint32_t>(heads_), static_cast<uint32_t>(n)}, name());
+    });
+  }
+
+ private:
+  int heads_;
+  float scale_;
 };
 
 // Scores of queries [q0, q0 + Qc) of samples [b0, b0 + nb) against every key,
@@ -163,6 +214,18 @@ bool attention_via_gemm(int64_t head_dim, int64_t keys) {
   return head_dim % 4 == 0 && keys % 4 == 0 && keys >= 32 && 3 * (keys / 4) <= 60000;
 }
 
+// The fused rows kernel serves CPU devices where its unrolled loops stay small (head
+// dimensions of whole texels up to 64: at 128, 4 queries an invocation ran no faster
+// than the GEMMs and 2 slower) and its one counted loop, over key blocks, stays under
+// lavapipe's loop limit.
+bool attention_by_rows(const Graph& g, int64_t head_dim, int64_t keys) {
+  static const bool enabled = [] {
+    const char* env = std::getenv("DIFFCALIB_ATTENTION_ROWS");
+    return env == nullptr || std::string(env) != "0";
+  }();
+  return enabled && g.cpu_kernels() && head_dim % 4 == 0 && head_dim <= 64 && keys / kRowsKeyBlock < 60000;
+}
+
 Value attention_gemm(Graph& g, Value q, Value k, Value v, int heads, float scale, int64_t max_scores) {
   const int64_t B = q.dim(0), Nq = q.dim(1), Nk = k.dim(1), HD = q.dim(2);
   const int64_t per_query = heads * Nk;  // score elements of one query of one sample
@@ -206,6 +269,7 @@ Value attention(Value q, Value k, Value v, int heads, std::optional<float> scale
   const int64_t D = q.dim(2) / heads, Nk = k.dim(1);
   check(D <= 512, "attention: head dimension ", D, " exceeds 512");
   float s = scale ? *scale : static_cast<float>(1.0 / std::sqrt(static_cast<double>(D)));
+  if (attention_by_rows(g, D, Nk)) return add_node<AttentionRowsNode>(g, {q, k, v}, q.shape(), heads, s);
   if (attention_via_gemm(D, Nk))
     return attention_gemm(g, q, k, v, heads, s, max_score_elements > 0 ? max_score_elements : kScoreElementsPerChunk);
   const int64_t per = attention_keys_per_dispatch(D);
