@@ -99,18 +99,24 @@ class AttentionRowsNode : public Op {
     for_chunks(static_cast<uint64_t>(B), d.slices_per_binding(std::max(q_per, k_per), name()),
                [&](uint64_t first, uint64_t n) {
       const uint64_t kv_first = shared_kv ? 0 : first * k_per, kv_count = shared_kv ? k_per : n * k_per;
-      std::optional<Window> wq = d.window_vec4(q, first * q_per, n * q_per), wk = d.window_vec4(k, kv_first, kv_count),
-                            wv = d.window_vec4(v, kv_first, kv_count), wo = d.window_vec4(out, first * q_per, n * q_per);
+      std::optional<Window> wq = d.window_vec4(q, first * q_per, n * q_per), wo = d.window_vec4(out, first * q_per, n * q_per);
+      // fp16 k and v 8 halves a fetch where their rows and heads are whole packed texels
+      std::optional<Window> wk, wv;
+      if (D % 8 == 0) wk = d.window_packed8(k, kv_first, kv_count), wv = d.window_packed8(v, kv_first, kv_count);
+      const bool packed = wk && wv;
+      if (!packed) wk = d.window_vec4(k, kv_first, kv_count), wv = d.window_vec4(v, kv_first, kv_count);
       check(wq && wk && wv && wo, name(), ": q, k, v and the output must start on whole texels");
-      const int32_t row4 = i32(HD / 4), q4 = i32(q_per / 4), k4 = shared_kv ? 0 : i32(k_per / 4);
+      const int64_t kt = packed ? 8 : 4;  // k and v elements a texel
+      const int32_t row4 = i32(HD / 4), q4 = i32(q_per / 4), kv_row = i32(HD / kt);
+      const int32_t kv_sb = shared_kv ? 0 : i32(k_per / kt);
       struct {
         int32_t Nq, Nk;
         int32_t q_off, q_sb, q_sn, k_off, k_sb, k_sn, v_off, v_sb, v_sn, o_off, o_sb, o_sn;
         float scale;
-      } push{i32(Nq), i32(Nk), i32(wq->shift / 4), q4, row4, i32(wk->shift / 4), k4, row4,
-             i32(wv->shift / 4), k4, row4, i32(wo->shift / 4), q4, row4, scale_};
+      } push{i32(Nq), i32(Nk), i32(wq->shift / 4), q4, row4, i32(wk->shift / kt), kv_sb, kv_row,
+             i32(wv->shift / kt), kv_sb, kv_row, i32(wo->shift / 4), q4, row4, scale_};
       const uint32_t invocations = ceil_div(Nq, kRowsQueries);
-      d.dispatch("attention_rows", {static_cast<uint32_t>(D / 4), static_cast<uint32_t>(kRowsQueries),
+      d.dispatch(packed ? "attention_rows_h8" : "attention_rows", {static_cast<uint32_t>(D / 4), static_cast<uint32_t>(kRowsQueries),
                                     static_cast<uint32_t>(kRowsKeyBlock)},
                  {*wq, *wk, *wv}, *wo, push,
                  {ceil_div(invocations, 64), static_cast<uint32_t>(heads_), static_cast<uint32_t>(n)}, name());
