@@ -270,6 +270,44 @@ TEST_F(PipelineTest, SmallMemoryBudgetTilesTheDecodeCloseToTheWhole) {
   EXPECT_THROW(none.plan(h * 8, w * 8, 4), Error);
 }
 
+// The decoder is tiled where one of its activations would exceed the device's
+// per-binding limit, budget or not: SD's VAE at 768x768 holds 256 x 768 x 768
+// elements, past lavapipe's 2^27, and its convolutions need a whole sample in one
+// binding. The shipped model's decoder holds 32 x 128 x 128 (524,288) at its top, its
+// encoder at most 16 x 128 x 128, so a limit of 400,000 elements tiles only the decode.
+TEST_F(PipelineTest, DecodeIsTiledWhereAnActivationWouldExceedABinding) {
+  const std::string model = std::string(DIFFCALIB_SOURCE_DIR) + "/models/diffcalib-default";
+  const uint64_t limit = 400000;
+  diffusion::Pipeline whole(runtime(), model, DType::f32);
+  diffusion::Pipeline small(small_binding_runtime(limit), model, DType::f32);
+  const diffusion::RunPlan unlimited = whole.plan(128, 128, 2), plan = small.plan(128, 128, 2);
+  ASSERT_FALSE(unlimited.decode_tiled(16, 16));
+  ASSERT_GT(unlimited.decoder.largest_activation, limit);
+  ASSERT_TRUE(plan.decode_tiled(16, 16)) << plan.describe(2, 16, 16);
+  EXPECT_LE(plan.decoder.largest_activation, limit);
+  // strips, the cheapest tiling: 2 of 16 x 9 latent pixels, either way round (1.125x
+  // the whole decode; squares would take 4 of 9 x 9, 1.27x)
+  const int64_t across = plan.tile_w == 16 ? plan.tile_h : plan.tile_w;
+  EXPECT_EQ(std::max(plan.tile_h, plan.tile_w), 16) << plan.describe(2, 16, 16);
+  EXPECT_EQ(across, 9) << plan.describe(2, 16, 16);
+  EXPECT_EQ(diffusion::tile_count(16, across, plan.overlap), 2) << plan.describe(2, 16, 16);
+
+  diffusion::RunOptions o;
+  o.ensemble = 2;
+  o.steps = 2;
+  const HostTensor image = pipeline_image();
+  const diffusion::RunResult a = whole.run(image, o), b = small.run(image, o);
+  EXPECT_TRUE(b.plan.decode_tiled(16, 16));
+  ASSERT_EQ(a.incident.data.size(), b.incident.data.size());
+  double sum = 0;
+  for (size_t i = 0; i < a.incident.data.size(); ++i) {
+    ASSERT_TRUE(std::isfinite(b.incident.data[i]));
+    sum += std::abs(a.incident.data[i] - b.incident.data[i]);
+  }
+  // a trained VAE's incident map tiles smoothly (unit vectors: |components| <= 1)
+  EXPECT_LT(sum / static_cast<double>(a.incident.data.size()), 0.02);
+}
+
 // A latent far outside fp16's range overflows the fp16 decoder; the pipeline
 // redoes it in fp32 (once noted on stderr) and gives the fp32 decoder's bits.
 TEST_F(PipelineTest, Fp16VaeOverflowFallsBackToFp32) {

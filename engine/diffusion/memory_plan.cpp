@@ -2,6 +2,8 @@
 
 #include <algorithm>
 #include <cstdio>
+#include <limits>
+#include <vector>
 
 #include "engine/error.h"
 #include "engine/models/weights.h"
@@ -17,6 +19,12 @@ std::string mib(uint64_t bytes) {
 }
 
 }  // namespace
+
+int64_t tile_count(int64_t size, int64_t tile, int64_t overlap) {
+  int64_t n = 1;
+  for (int64_t p = 0; p + tile < size; p += tile - overlap) ++n;
+  return n;
+}
 
 StageMemory unet_memory(const models::UNetConfig& c, DType dt, int64_t batch, int64_t h, int64_t w, int64_t tokens,
                         bool cpu) {
@@ -89,20 +97,51 @@ RunPlan plan_run(const models::UNetConfig& unet, const models::VaeConfig& vae, D
   }
   p.unet_batch = hi;
 
-  // the decoder: whole, else the largest square tile that fits
+  // the decoder: whole, else the tile that fits the budget, and whose activations each
+  // fit one binding, with the least decoding to do (tiles x their area): full-width
+  // or full-height strips where they fit (at 768x768 on lavapipe, two strips of 55 x
+  // 96 latent pixels: 1.15x the whole decode, against 2.25x for nine 48 x 48 squares),
+  // else squares
+  const auto decoder_fits = [&](const GraphMemory& m) {
+    return fits(m) && (r.max_activation_elements == 0 || m.largest_activation <= r.max_activation_elements);
+  };
   p.tile_h = h, p.tile_w = w;
   p.decoder = decoder_memory(vae, dt, h, w, r.cpu_kernels).memory;
-  if (!fits(p.decoder)) {
-    bool found = false;
-    for (int64_t t = std::max(h, w) / 2; t >= 4 && !found; t = t * 3 / 4) {
-      const int64_t th = std::min(h, t), tw = std::min(w, t);
-      GraphMemory m = decoder_memory(vae, dt, th, tw, r.cpu_kernels).memory;
-      if (!fits(m)) continue;
-      p.tile_h = th, p.tile_w = tw, p.decoder = m, found = true;
-      p.overlap = std::max<int64_t>(1, std::min(th, tw) / 4);
+  if (!decoder_fits(p.decoder)) {
+    struct Tile {
+      int64_t th, tw, overlap, work;
+    };
+    std::vector<Tile> tiles;
+    auto add = [&](int64_t th, int64_t tw) {
+      if (th < 4 || tw < 4 || (th == h && tw == w)) return;
+      const int64_t ov = std::max<int64_t>(1, std::min(th, tw) / 4);
+      const int64_t work = tile_count(h, th, ov) * tile_count(w, tw, ov) * th * tw;
+      tiles.push_back({th, tw, ov, work});
+    };
+    for (int64_t t = 4; t <= std::max(h, w); ++t) {
+      if (t < h) add(t, w);
+      if (t < w) add(h, t);
+      add(std::min(h, t), std::min(w, t));
     }
-    check(found, "the VAE decoder does not fit the device-memory budget of ", mib(r.budget),
+    // least work first; of equal work, the larger tile (fewer seams)
+    std::sort(tiles.begin(), tiles.end(),
+              [](const Tile& a, const Tile& b) { return a.work != b.work ? a.work < b.work : a.th * a.tw > b.th * b.tw; });
+    bool found = false;
+    int64_t smallest_failed = std::numeric_limits<int64_t>::max();  // a tile at least this large does not fit
+    for (const Tile& t : tiles) {
+      if (t.th * t.tw >= smallest_failed) continue;
+      GraphMemory m = decoder_memory(vae, dt, t.th, t.tw, r.cpu_kernels).memory;
+      if (!decoder_fits(m)) {
+        smallest_failed = t.th * t.tw;
+        continue;
+      }
+      p.tile_h = t.th, p.tile_w = t.tw, p.overlap = t.overlap, p.decoder = m, found = true;
+      break;
+    }
+    check(found || r.budget == 0, "the VAE decoder does not fit the device-memory budget of ", mib(r.budget),
           " even in 4x4 latent tiles (raise --max-device-memory)");
+    check(found, "the VAE decoder's activations exceed the device's per-binding limit of ",
+          r.max_activation_elements, " elements even in 4x4 latent tiles");
   }
   return p;
 }

@@ -4,8 +4,10 @@
 // A stage that does not fit alone is shrunk: the U-Net runs the ensemble in
 // smaller batches (same result), the VAE decodes in overlapping tiles blended
 // together (close to, not bit-equal with, the untiled result: the decoder's group
-// norms and attention see one tile). Only when the smallest plan does not fit is
-// it an error.
+// norms and attention see one tile). The decoder is tiled too where one of its
+// activations would exceed the device's per-binding limit (lavapipe: 2^27 elements;
+// SD's VAE at 768x768 holds 256 x 768 x 768). Only when the smallest plan does not
+// fit is it an error.
 #pragma once
 #include <cstdint>
 #include <string>
@@ -36,6 +38,9 @@ struct PlanRequest {
   int64_t max_batch = 0;           // 0: as many members per U-Net call as fit
   int64_t context_tokens = 2;      // empty-text embedding length
   uint64_t budget = 0;             // device bytes (0: unlimited)
+  // the most elements one of the decoder's activations may hold (0: unlimited): the
+  // device's per-binding limit, which its convolutions need a whole sample within
+  uint64_t max_activation_elements = 0;
   bool cpu_kernels = false;        // graphs for a CPU device (Graph::set_cpu_kernels)
 };
 
@@ -49,6 +54,10 @@ StageMemory unet_memory(const models::UNetConfig& c, DType dt, int64_t batch, in
                         bool cpu_kernels);
 StageMemory encoder_memory(const models::VaeConfig& c, DType dt, int64_t H, int64_t W, bool cpu_kernels);
 StageMemory decoder_memory(const models::VaeConfig& c, DType dt, int64_t h, int64_t w, bool cpu_kernels);
+
+// Tiles of `tile` with `overlap` that cover `size` the way the tiled decode places
+// them (Pipeline::decode): at steps of tile - overlap, the last flush with the end.
+int64_t tile_count(int64_t size, int64_t tile, int64_t overlap);
 
 // Sizes every stage with shape-only graphs (no weights needed).
 RunPlan plan_run(const models::UNetConfig& unet, const models::VaeConfig& vae, DType precision, const PlanRequest& r);

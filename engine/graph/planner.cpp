@@ -94,6 +94,8 @@ GraphMemory graph_memory(const Graph& g) {
     const uint64_t bytes = static_cast<uint64_t>(numel(v.shape)) * dtype_size(v.dtype);
     if (v.kind == ValueKind::param && read[i]) m.parameter_bytes += bytes;
     if (v.kind == ValueKind::input || v.output) m.io_bytes += bytes;
+    if (v.kind == ValueKind::input || v.kind == ValueKind::intermediate)
+      m.largest_activation = std::max(m.largest_activation, static_cast<uint64_t>(numel(v.shape)));
   }
   return m;
 }

@@ -30,6 +30,9 @@ MemoryPlan plan_memory(const Graph& g, uint64_t arena_capacity, uint64_t alignme
 // with shape-only parameters, so memory can be planned before weights load.
 struct GraphMemory {
   uint64_t parameter_bytes = 0, activation_bytes = 0, io_bytes = 0;
+  // elements of the largest input or intermediate value: what one binding must span
+  // where an op cannot split it (a sample of a convolution, for one)
+  uint64_t largest_activation = 0;
   uint64_t total() const { return parameter_bytes + activation_bytes + io_bytes; }
 };
 GraphMemory graph_memory(const Graph& g);
