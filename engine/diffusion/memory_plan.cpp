@@ -121,7 +121,7 @@ RunPlan plan_run(const models::UNetConfig& unet, const models::VaeConfig& vae, D
     for (int64_t t = 4; t <= std::max(h, w); ++t) {
       if (t < h) add(t, w);
       if (t < w) add(h, t);
-      add(std::min(h, t), std::min(w, t));
+      if (t < h && t < w) add(t, t);
     }
     // least work first; of equal work, the larger tile (fewer seams)
     std::sort(tiles.begin(), tiles.end(),

@@ -1,6 +1,6 @@
 // Multi-head attention. Three paths:
 // - on graphs for CPU devices, head dimensions of whole texels up to 64: fused, lanes
-//   over queries (shaders/attention_rows.comp), no scores written; on lavapipe
+//   over queries (shaders/attention_rows.glsl), no scores written; on lavapipe
 //   1.4-2x faster than the GEMMs at SD-2.1's 32x32 and 16x16 levels
 //   (`DIFFCALIB_ATTENTION_ROWS=0` turns it off);
 // - through GEMMs (self attention and other long key ranges): per chunk of queries,
@@ -77,7 +77,7 @@ class AttentionNode : public Op {
   bool first_, last_;
 };
 
-// Fused attention for CPU devices (shaders/attention_rows.comp): lanes over queries,
+// Fused attention for CPU devices (shaders/attention_rows.glsl): lanes over queries,
 // kRowsQueries of them an invocation, keys in blocks of kRowsKeyBlock with an online
 // softmax. Both 4: on lavapipe (`bench --op attention --shape 1,1024,1024,5,64` and
 // `1,256,256,10,64`, 2026-12-16) 2 or 8 queries and 2 or 8 keys ran 5-50 % slower.
@@ -116,8 +116,8 @@ class AttentionRowsNode : public Op {
       } push{i32(Nq), i32(Nk), i32(wq->shift / 4), q4, row4, i32(wk->shift / kt), kv_sb, kv_row,
              i32(wv->shift / kt), kv_sb, kv_row, i32(wo->shift / 4), q4, row4, scale_};
       const uint32_t invocations = ceil_div(Nq, kRowsQueries);
-      d.dispatch(packed ? "attention_rows_h8" : "attention_rows", {static_cast<uint32_t>(D / 4), static_cast<uint32_t>(kRowsQueries),
-                                    static_cast<uint32_t>(kRowsKeyBlock)},
+      d.dispatch(packed ? "attention_rows_h8" : "attention_rows",
+                 {static_cast<uint32_t>(D / 4), static_cast<uint32_t>(kRowsQueries), static_cast<uint32_t>(kRowsKeyBlock)},
                  {*wq, *wk, *wv}, *wo, push,
                  {ceil_div(invocations, 64), static_cast<uint32_t>(heads_), static_cast<uint32_t>(n)}, name());
     });
