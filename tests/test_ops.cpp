@@ -419,27 +419,28 @@ TEST_P(OpTest, AttentionSelfAndCross) {
 // A sample's attention has the same bits alone as in a batch (the memory plan splits
 // the ensemble into member batches), though 4 samples over 2 heads batch the GEMMs
 // over samples and 1 sample batches them over heads: D = 16 (packed fp16 GEMMs) and
-// D = 12 (vec4 ones).
+// D = 12 (vec4 ones). On CPU-device graphs both take the fused rows kernel (D = 16:
+// packed fp16 k and v).
 TEST_P(OpTest, AttentionBitsDoNotDependOnTheBatch) {
   for (const bool cpu : {false, true})
-  for (int64_t D : {16, 12}) {
-    const int64_t B = 4, N = 32, heads = 2;
-    HostTensor q = random_tensor({B, N, heads * D}, rng, -2, 2), k = random_tensor({B, N, heads * D}, rng, -2, 2),
-               v = random_tensor({B, N, heads * D}, rng);
-    auto one = [&](const HostTensor& t, int64_t b) {
-      HostTensor r({1, N, heads * D});
-      std::copy(t.data.begin() + b * N * heads * D, t.data.begin() + (b + 1) * N * heads * D, r.data.begin());
-      return r;
-    };
-    reset();
-    g_->set_cpu_kernels(cpu);
-    HostTensor all = run_one(ops::attention(in("q", q), in("k", k), in("v", v), static_cast<int>(heads)));
-    reset();
-    g_->set_cpu_kernels(cpu);
-    HostTensor alone = run_one(ops::attention(in("q", one(q, 2)), in("k", one(k, 2)), in("v", one(v, 2)), static_cast<int>(heads)));
-    EXPECT_TRUE(std::equal(alone.data.begin(), alone.data.end(), all.data.begin() + 2 * N * heads * D))
-        << "D " << D << (cpu ? " (CPU graph)" : "");
-  }
+    for (int64_t D : {16, 12}) {
+      const int64_t B = 4, N = 32, heads = 2;
+      HostTensor q = random_tensor({B, N, heads * D}, rng, -2, 2), k = random_tensor({B, N, heads * D}, rng, -2, 2),
+                 v = random_tensor({B, N, heads * D}, rng);
+      auto one = [&](const HostTensor& t, int64_t b) {
+        HostTensor r({1, N, heads * D});
+        std::copy(t.data.begin() + b * N * heads * D, t.data.begin() + (b + 1) * N * heads * D, r.data.begin());
+        return r;
+      };
+      reset();
+      g_->set_cpu_kernels(cpu);
+      HostTensor all = run_one(ops::attention(in("q", q), in("k", k), in("v", v), static_cast<int>(heads)));
+      reset();
+      g_->set_cpu_kernels(cpu);
+      HostTensor alone = run_one(ops::attention(in("q", one(q, 2)), in("k", one(k, 2)), in("v", one(v, 2)), static_cast<int>(heads)));
+      EXPECT_TRUE(std::equal(alone.data.begin(), alone.data.end(), all.data.begin() + 2 * N * heads * D))
+          << "D " << D << (cpu ? " (CPU graph)" : "");
+    }
 }
 
 // One k and v [1, Nk, H*D] for every sample (the U-Net's cross attention on the one
@@ -452,30 +453,30 @@ TEST_P(OpTest, AttentionSharedKeysAndValues) {
     int64_t B, Nq, Nk, heads, D, max_scores = 0;
   };
   for (const bool cpu : {false, true})
-  for (const C& c : {C{3, 20, 77, 2, 8}, C{2, 5, 1001, 1, 64}, C{3, 24, 64, 2, 16}, C{2, 24, 64, 4, 12},
-                     C{5, 8, 32, 1, 16, 2 * 8 * 32}}) {
-    const int64_t HD = c.heads * c.D;
-    HostTensor q = random_tensor({c.B, c.Nq, HD}, rng, -2, 2), k = random_tensor({1, c.Nk, HD}, rng, -2, 2),
-               v = random_tensor({1, c.Nk, HD}, rng);
-    auto repeated = [&](const HostTensor& t) {
-      HostTensor r({c.B, c.Nk, HD});
-      for (int64_t b = 0; b < c.B; ++b) std::copy(t.data.begin(), t.data.end(), r.data.begin() + b * c.Nk * HD);
-      return r;
-    };
-    const std::string what = "shared k/v B=" + std::to_string(c.B) + " Nk=" + std::to_string(c.Nk) + (cpu ? " (CPU graph)" : "");
-    reset();
-    g_->set_cpu_kernels(cpu);
-    HostTensor shared = run_one(ops::attention(in("q", q), in("k", k), in("v", v), static_cast<int>(c.heads),
-                                               std::nullopt, c.max_scores));
-    Tol t = tol({1e-5, 1e-6}, {2e-3, 1e-5});
-    expect_close(shared, ops::ref::attention(host("q"), host("k"), host("v"), static_cast<int>(c.heads)), t.rtol,
-                 t.atol, what);
-    reset();
-    g_->set_cpu_kernels(cpu);
-    HostTensor each = run_one(ops::attention(in("q", q), in("k", repeated(k)), in("v", repeated(v)),
-                                             static_cast<int>(c.heads), std::nullopt, c.max_scores));
-    EXPECT_TRUE(shared.data == each.data) << what;
-  }
+    for (const C& c : {C{3, 20, 77, 2, 8}, C{2, 5, 1001, 1, 64}, C{3, 24, 64, 2, 16}, C{2, 24, 64, 4, 12},
+                       C{5, 8, 32, 1, 16, 2 * 8 * 32}}) {
+      const int64_t HD = c.heads * c.D;
+      HostTensor q = random_tensor({c.B, c.Nq, HD}, rng, -2, 2), k = random_tensor({1, c.Nk, HD}, rng, -2, 2),
+                 v = random_tensor({1, c.Nk, HD}, rng);
+      auto repeated = [&](const HostTensor& t) {
+        HostTensor r({c.B, c.Nk, HD});
+        for (int64_t b = 0; b < c.B; ++b) std::copy(t.data.begin(), t.data.end(), r.data.begin() + b * c.Nk * HD);
+        return r;
+      };
+      const std::string what = "shared k/v B=" + std::to_string(c.B) + " Nk=" + std::to_string(c.Nk) + (cpu ? " (CPU graph)" : "");
+      reset();
+      g_->set_cpu_kernels(cpu);
+      HostTensor shared = run_one(ops::attention(in("q", q), in("k", k), in("v", v), static_cast<int>(c.heads),
+                                                 std::nullopt, c.max_scores));
+      Tol t = tol({1e-5, 1e-6}, {2e-3, 1e-5});
+      expect_close(shared, ops::ref::attention(host("q"), host("k"), host("v"), static_cast<int>(c.heads)), t.rtol,
+                   t.atol, what);
+      reset();
+      g_->set_cpu_kernels(cpu);
+      HostTensor each = run_one(ops::attention(in("q", q), in("k", repeated(k)), in("v", repeated(v)),
+                                               static_cast<int>(c.heads), std::nullopt, c.max_scores));
+      EXPECT_TRUE(shared.data == each.data) << what;
+    }
 }
 
 TEST_P(OpTest, ConcatAndUpsample) {
