@@ -12,8 +12,6 @@
 //   odd sizes): QK^T, online softmax and the product with V in one kernel.
 #include <algorithm>
 #include <cmath>
-#include <cstdlib>
-#include <string>
 
 #include "engine/ops/op_util.h"
 #include "engine/ops/ops.h"
@@ -225,10 +223,7 @@ bool attention_via_gemm(int64_t head_dim, int64_t keys) {
 // than the GEMMs and 2 slower) and its one counted loop, over key blocks, stays under
 // lavapipe's loop limit.
 bool attention_by_rows(const Graph& g, int64_t head_dim, int64_t keys) {
-  static const bool enabled = [] {
-    const char* env = std::getenv("DIFFCALIB_ATTENTION_ROWS");
-    return env == nullptr || std::string(env) != "0";
-  }();
+  static const bool enabled = kernel_switch_on("DIFFCALIB_ATTENTION_ROWS");
   return enabled && g.cpu_kernels() && head_dim % 4 == 0 && head_dim <= 64 && keys / kRowsKeyBlock < 60000;
 }
 

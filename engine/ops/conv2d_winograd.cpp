@@ -7,7 +7,6 @@
 // transforms M back and adds bias and residual. U = G g G^T is computed once per
 // parameter on the host, [36, Ci, Co]: 4x the weights of the direct kernel.
 #include <algorithm>
-#include <cstdlib>
 #include <string>
 
 #include "engine/ops/op_util.h"
@@ -130,10 +129,7 @@ class WinogradConvNode : public Op {
 
 std::optional<Value> winograd_conv3x3(Value x, Value weight, Value bias, Value residual, float output_scale) {
   Graph& g = *x.graph();
-  static const bool enabled = [] {
-    const char* env = std::getenv("DIFFCALIB_WINOGRAD");
-    return env == nullptr || std::string(env) != "0";
-  }();
+  static const bool enabled = kernel_switch_on("DIFFCALIB_WINOGRAD");
   const int64_t B = x.dim(0), Ci = x.dim(1), H = x.dim(2), W = x.dim(3), Co = weight.dim(0);
   const ValueInfo& w = g.value(g.storage_of(weight.id()));
   const int64_t tiles = (H / 4) * (W / 4);

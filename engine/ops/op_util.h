@@ -1,5 +1,6 @@
 // Helpers shared by the op files (not part of the public op API).
 #pragma once
+#include <cstdlib>
 #include <functional>
 #include <memory>
 #include <optional>
@@ -12,6 +13,13 @@
 #include "engine/graph/graph.h"
 
 namespace diffcalib::ops::detail {
+
+// A CPU-device kernel switch: on unless the environment sets `name` to "0" (for
+// comparisons: DIFFCALIB_WINOGRAD, DIFFCALIB_SMALLCONV, DIFFCALIB_ATTENTION_ROWS).
+inline bool kernel_switch_on(const char* name) {
+  const char* env = std::getenv(name);
+  return env == nullptr || std::string(env) != "0";
+}
 
 inline Graph& graph_of(const char* op, std::initializer_list<Value> vs) {
   Graph* g = nullptr;
