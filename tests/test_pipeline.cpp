@@ -290,7 +290,7 @@ TEST_F(PipelineTest, DecodeIsTiledWhereAnActivationWouldExceedABinding) {
   const int64_t across = plan.tile_w == 16 ? plan.tile_h : plan.tile_w;
   EXPECT_EQ(std::max(plan.tile_h, plan.tile_w), 16) << plan.describe(2, 16, 16);
   EXPECT_EQ(across, 9) << plan.describe(2, 16, 16);
-  EXPECT_EQ(diffusion::tile_count(16, across, plan.overlap), 2) << plan.describe(2, 16, 16);
+  EXPECT_EQ(diffusion::tile_starts(16, across, plan.overlap).size(), 2u) << plan.describe(2, 16, 16);
 
   diffusion::RunOptions o;
   o.ensemble = 2;

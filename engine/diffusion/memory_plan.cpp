@@ -20,10 +20,11 @@ std::string mib(uint64_t bytes) {
 
 }  // namespace
 
-int64_t tile_count(int64_t size, int64_t tile, int64_t overlap) {
-  int64_t n = 1;
-  for (int64_t p = 0; p + tile < size; p += tile - overlap) ++n;
-  return n;
+std::vector<int64_t> tile_starts(int64_t size, int64_t tile, int64_t overlap) {
+  std::vector<int64_t> s;
+  for (int64_t p = 0; p + tile < size; p += tile - overlap) s.push_back(p);
+  s.push_back(size - tile);
+  return s;
 }
 
 StageMemory unet_memory(const models::UNetConfig& c, DType dt, int64_t batch, int64_t h, int64_t w, int64_t tokens,
@@ -115,7 +116,7 @@ RunPlan plan_run(const models::UNetConfig& unet, const models::VaeConfig& vae, D
     auto add = [&](int64_t th, int64_t tw) {
       if (th < 4 || tw < 4 || (th == h && tw == w)) return;
       const int64_t ov = std::max<int64_t>(1, std::min(th, tw) / 4);
-      const int64_t work = tile_count(h, th, ov) * tile_count(w, tw, ov) * th * tw;
+      const int64_t work = static_cast<int64_t>(tile_starts(h, th, ov).size() * tile_starts(w, tw, ov).size()) * th * tw;
       tiles.push_back({th, tw, ov, work});
     };
     for (int64_t t = 4; t <= std::max(h, w); ++t) {

@@ -11,6 +11,7 @@
 #pragma once
 #include <cstdint>
 #include <string>
+#include <vector>
 
 #include "engine/graph/planner.h"
 #include "engine/graph/tensor.h"
@@ -55,9 +56,10 @@ StageMemory unet_memory(const models::UNetConfig& c, DType dt, int64_t batch, in
 StageMemory encoder_memory(const models::VaeConfig& c, DType dt, int64_t H, int64_t W, bool cpu_kernels);
 StageMemory decoder_memory(const models::VaeConfig& c, DType dt, int64_t h, int64_t w, bool cpu_kernels);
 
-// Tiles of `tile` with `overlap` that cover `size` the way the tiled decode places
-// them (Pipeline::decode): at steps of tile - overlap, the last flush with the end.
-int64_t tile_count(int64_t size, int64_t tile, int64_t overlap);
+// Where tiles of `tile` with `overlap` start to cover `size`, as the tiled decode
+// places them (Pipeline::decode) and the plan counts them: at steps of tile -
+// overlap, the last flush with the end.
+std::vector<int64_t> tile_starts(int64_t size, int64_t tile, int64_t overlap);
 
 // Sizes every stage with shape-only graphs (no weights needed).
 RunPlan plan_run(const models::UNetConfig& unet, const models::VaeConfig& vae, DType precision, const PlanRequest& r);

@@ -297,17 +297,6 @@ std::vector<float> Pipeline::decode(const std::vector<float>& z, int64_t h, int6
   // Overlapping tiles, each weighted by a ramp across the part it shares with a
   // neighbour, normalised by the summed weights.
   const int64_t th = plan.tile_h, tw = plan.tile_w, ov = plan.overlap, H = h * f, W = w * f;
-  auto starts = [ov](int64_t size, int64_t tile) {
-    std::vector<int64_t> s;
-    for (int64_t p = 0;; p += tile - ov) {
-      if (p + tile >= size) {
-        s.push_back(size - tile);
-        break;
-      }
-      s.push_back(p);
-    }
-    return s;
-  };
   std::vector<double> sum(static_cast<size_t>(C * H * W), 0.0), weight(static_cast<size_t>(H * W), 0.0);
   std::vector<float> tile(static_cast<size_t>(L * th * tw));
   auto ramp = [&](int64_t local, int64_t extent, bool before, bool after) {
@@ -317,8 +306,8 @@ std::vector<float> Pipeline::decode(const std::vector<float>& z, int64_t h, int6
     if (after) v = std::min(v, (extent - local - 0.5) / r);
     return v;
   };
-  for (int64_t y0 : starts(h, th))
-    for (int64_t x0 : starts(w, tw)) {
+  for (int64_t y0 : tile_starts(h, th, ov))
+    for (int64_t x0 : tile_starts(w, tw, ov)) {
       for (int64_t c = 0; c < L; ++c)
         for (int64_t y = 0; y < th; ++y)
           std::copy_n(z.begin() + (c * h + y0 + y) * w + x0, tw, tile.begin() + (c * th + y) * tw);
