@@ -6,7 +6,8 @@
 // and writes V[xi][t][c] = (B^T d B)[xi], xi = 6 * row + column, for those channels
 // as vec4 texels (the 4 channels). The patch's rows are read as vec4 texels: one to
 // the left of the tile's 4 pixels (its last element), the tile's own, one to the
-// right (its first); outside the image is zero. W % 4 == 0, so a tile is one texel.
+// right (its first); outside the image (the borders, rows past a last tile row
+// that H does not fill) is zero. W % 4 == 0, so a tile is one texel.
 #include "common.glsl"
 layout(local_size_x = 8, local_size_y = 8) in;  // x: channel quads, y: tiles
 INPUT(0, X4);

@@ -5,7 +5,8 @@
 // M[xi][t][c] for the 36 xi of one tile and 4 channels (vec4 texels, the 4
 // channels), computes the 4x4 outputs A^T M A, adds the bias, the residual and
 // divides as the direct kernel does ((conv + bias + residual) / div), and writes
-// each channel's 4 rows as vec4 texels along W.
+// each channel's 4 rows as vec4 texels along W; rows past the image (a last tile
+// row that H does not fill) are not written.
 #include "common.glsl"
 layout(local_size_x = 8, local_size_y = 8) in;  // x: channel quads, y: tiles
 layout(constant_id = 0) const int HAS_BIAS = 1;
@@ -51,6 +52,7 @@ void main() {
     const int co = 4 * q + c;
     const float bias = HAS_BIAS == 1 ? LOAD(BIASV, p.bias_off + co) : 0.0;
     [[unroll]] for (int i = 0; i < 4; ++i) {
+      if (4 * ty + i >= p.H) break;
       const int y = b * p.y_sb4 + co * plane4 + (4 * ty + i) * row4 + tx;
       vec4 v = vec4(o[i][0][c], o[i][1][c], o[i][2][c], o[i][3][c]) + bias;
       if (RESIDUAL == 1) v = texelFetch(R4, p.r_off4 + y) + v;

@@ -258,32 +258,47 @@ TEST_P(OpTest, Conv2dAnyKernelStridePadding) {
   }
 }
 
-// Graphs built for CPU devices run 3x3 stride-1 convolutions over 64+ tiles of 4x4 a
-// sample with 128+ channels as Winograd F(4x4, 3x3) (on any device: the GPU kernel
-// variants run its GEMM too). Tiles at every border, batches, no bias, residuals.
+// Graphs built for CPU devices run 3x3 stride-1 convolutions with 128+ channels as
+// Winograd F(4x4, 3x3) over 64+ tiles of 4x4 a sample, else as F(2x2, 3x3) over 64+
+// tiles of 2x2 (on any device: the GPU kernel variants run its GEMM too). Tiles at
+// every border, batches, no bias, residuals, chunks that end inside a sample.
 TEST_P(OpTest, Conv2dWinograd) {
   const ops::Conv2dParams same{1, 1, 1, 1};
   if (f16()) {  // fp32 graphs only (conv2d_winograd.cpp)
-    reset();
-    g_->set_cpu_kernels(true);
-    ops::conv2d(in("x", random_tensor({1, 128, 32, 32}, rng)), param("w", random_tensor({128, 128, 3, 3}, rng)), Value{},
-                same);
-    EXPECT_EQ(g_->nodes().back().op->name(), "conv2d_3x3");
+    for (const Shape& shape : {Shape{1, 128, 32, 32}, Shape{1, 128, 16, 16}}) {
+      reset();
+      g_->set_cpu_kernels(true);
+      ops::conv2d(in("x", random_tensor(shape, rng)), param("w", random_tensor({128, 128, 3, 3}, rng)), Value{}, same);
+      EXPECT_EQ(g_->nodes().back().op->name(), "conv2d_3x3");
+    }
     return;
   }
+  const std::string f4 = "conv2d_3x3_winograd", f2 = "conv2d_3x3_winograd2";
   struct C {
     Shape x;
     int64_t co;
     bool bias, residual;
+    std::string kernel;
     uint64_t binding_elements = 0;  // a device limit: chunks smaller than the workspaces (0: none)
   };
-  for (const C& c : std::vector<C>{{{1, 128, 32, 32}, 128, true, false},
-                                   {{2, 132, 32, 32}, 136, true, true},
-                                   {{1, 128, 36, 32}, 128, false, true},
+  for (const C& c : std::vector<C>{{{1, 128, 32, 32}, 128, true, false, f4},
+                                   {{2, 132, 32, 32}, 136, true, true, f4},
+                                   {{1, 128, 36, 32}, 128, false, true, f4},
                                    // chunks of 64 tiles, one sample a window
-                                   {{2, 128, 32, 32}, 128, true, true, 64 * 36 * 128 + 64},
+                                   {{2, 128, 32, 32}, 128, true, true, f4, 64 * 36 * 128 + 64},
                                    // chunks of 40 tiles, ending inside the samples of 72
-                                   {{2, 128, 32, 36}, 128, true, true, 40 * 36 * 128 + 64}}) {
+                                   {{2, 128, 32, 36}, 128, true, true, f4, 40 * 36 * 128 + 64},
+                                   // 16 tiles of 4x4, 64 of 2x2
+                                   {{1, 128, 16, 16}, 128, true, false, f2},
+                                   {{2, 132, 16, 16}, 136, true, true, f2},
+                                   // more rows than columns; 12 rows are not whole 4x4 tiles
+                                   {{1, 128, 22, 12}, 128, false, true, f2},
+                                   {{1, 128, 12, 24}, 128, true, false, f2},
+                                   // last tile rows that H does not fill: 2 of 4 rows, 1 of 2
+                                   {{1, 128, 30, 32}, 128, true, true, f4},
+                                   {{2, 128, 17, 16}, 128, true, true, f2},
+                                   // chunks of 26 tiles (13 pairs), ending inside the samples of 64
+                                   {{2, 128, 16, 16}, 128, true, true, f2, 26 * 16 * 128 + 64}}) {
     reset();
     g_->set_cpu_kernels(true);
     HostTensor w = random_tensor({c.co, c.x[1], 3, 3}, rng), b = random_tensor({c.co}, rng);
@@ -291,7 +306,7 @@ TEST_P(OpTest, Conv2dWinograd) {
     Value bias = c.bias ? param("b", b) : Value{};
     Value r = c.residual ? in("r", random_tensor({c.x[0], c.co, c.x[2], c.x[3]}, rng)) : Value{};
     Value y = ops::conv2d(x, param("w", w), bias, same, r, c.residual ? 2.0f : 1.0f);
-    ASSERT_EQ(g_->nodes().back().op->name(), "conv2d_3x3_winograd") << to_string(c.x);
+    ASSERT_EQ(g_->nodes().back().op->name(), c.kernel) << to_string(c.x);
     g_->mark_output(y, "out");
     std::map<std::string, HostTensor> feed{{"x", host("x")}};
     if (c.residual) feed["r"] = host("r");
@@ -300,13 +315,15 @@ TEST_P(OpTest, Conv2dWinograd) {
     HostTensor want = ops::ref::conv2d(host("x"), host("w"), c.bias ? &host("b") : nullptr, same,
                                        c.residual ? &host("r") : nullptr, c.residual ? 2.0f : 1.0f);
     // F(4x4, 3x3)'s transforms (coefficients up to 8, U's 1/24) cost precision: about
-    // 1e-5 of the output's range here, 5-10x the direct kernel's
-    expect_close(got, want, 3e-5, 1e-6, "winograd conv2d " + to_string(c.x));
+    // 1e-5 of the output's range here, 5-10x the direct kernel's. F(2x2)'s (0.5 and 1)
+    // cost little.
+    expect_close(got, want, c.kernel == f4 ? 3e-5 : 6e-6, 1e-6, c.kernel + " " + to_string(c.x));
   }
-  // a sample's bits do not depend on the samples beside it (chunks of 40 tiles, so the
-  // GEMMs' rows split differently in the two runs)
-  {
-    HostTensor xs = random_tensor({3, 128, 32, 36}, rng), w = random_tensor({128, 128, 3, 3}, rng);
+  // a sample's bits do not depend on the samples beside it (chunks smaller than a
+  // sample, so the GEMMs' rows split differently in the two runs)
+  for (auto [shape, small, large] : {std::tuple{Shape{3, 128, 32, 36}, 40 * 36 * 128 + 64, 64 * 36 * 128 + 64},
+                                     std::tuple{Shape{3, 128, 16, 20}, 26 * 16 * 128 + 64, 40 * 16 * 128 + 64}}) {
+    HostTensor xs = random_tensor(shape, rng), w = random_tensor({128, 128, 3, 3}, rng);
     auto run_batch = [&](const HostTensor& x, uint64_t binding_elements) {
       Graph g(DType::f32);
       g.set_cpu_kernels(true);
@@ -314,20 +331,32 @@ TEST_P(OpTest, Conv2dWinograd) {
       g.mark_output(y, "out");
       return run(small_binding_runtime(binding_elements), g, {{"x", x}}, {"out"}).at("out");
     };
-    HostTensor one({1, 128, 32, 36});
+    HostTensor one({1, shape[1], shape[2], shape[3]});
     const size_t per = one.data.size();
     std::copy(xs.data.begin() + per, xs.data.begin() + 2 * per, one.data.begin());
-    HostTensor all = run_batch(xs, 40 * 36 * 128 + 64), alone = run_batch(one, 64 * 36 * 128 + 64);
-    EXPECT_TRUE(std::equal(alone.data.begin(), alone.data.end(), all.data.begin() + per));
+    HostTensor all = run_batch(xs, static_cast<uint64_t>(small)), alone = run_batch(one, static_cast<uint64_t>(large));
+    EXPECT_TRUE(std::equal(alone.data.begin(), alone.data.end(), all.data.begin() + per)) << to_string(shape);
   }
-  // not for graphs built for GPUs, nor below 128 channels or 64 tiles a sample, however
-  // many samples (a member's result must not depend on its batch)
-  for (auto [cpu, shape] : {std::pair{false, Shape{1, 128, 32, 32}}, {true, Shape{1, 64, 32, 32}},
-                            {true, Shape{3, 128, 16, 16}}, {true, Shape{8, 128, 16, 16}}}) {
+  // not for graphs built for GPUs, nor below 128 channels or 64 tiles of 2x2 a sample,
+  // however many samples (a member's result must not depend on its batch), nor above
+  // 640 output channels; F(4x4) not below 64 of its tiles
+  struct NotTaken {
+    bool cpu;
+    Shape x;
+    int64_t co;
+    std::string kernel;
+  };
+  for (const NotTaken& c : std::vector<NotTaken>{{false, {1, 128, 32, 32}, 128, "conv2d_3x3"},
+                                                 {true, {1, 64, 32, 32}, 128, "conv2d_3x3"},
+                                                 {true, {3, 128, 12, 12}, 128, "conv2d_3x3"},
+                                                 {true, {8, 128, 8, 8}, 128, "conv2d_3x3"},
+                                                 {true, {1, 128, 13, 16}, 128, "conv2d_3x3"},
+                                                 {true, {1, 128, 32, 32}, 644, "conv2d_3x3"},
+                                                 {true, {8, 128, 16, 16}, 128, f2}}) {
     reset();
-    g_->set_cpu_kernels(cpu);
-    ops::conv2d(in("x", random_tensor(shape, rng)), param("w", random_tensor({128, shape[1], 3, 3}, rng)), Value{}, same);
-    EXPECT_NE(g_->nodes().back().op->name(), "conv2d_3x3_winograd") << cpu << " " << to_string(shape);
+    g_->set_cpu_kernels(c.cpu);
+    ops::conv2d(in("x", random_tensor(c.x, rng)), param("w", random_tensor({c.co, c.x[1], 3, 3}, rng)), Value{}, same);
+    EXPECT_EQ(g_->nodes().back().op->name(), c.kernel) << c.cpu << " " << to_string(c.x) << " -> " << c.co;
   }
 }
 

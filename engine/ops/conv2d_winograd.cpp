@@ -1,11 +1,13 @@
-// 3x3 stride-1 convolutions as Winograd F(4x4, 3x3) (Lavin and Gray, 2016) for
-// graphs built for CPU devices: each 4x4 output tile costs 36 products per
-// channel pair instead of 144. Three stages per chunk of tiles, each a dispatch
-// (or the GEMM's): shaders/winograd_in.comp transforms the input tiles into
-// V [36, tiles, Ci]; 36 GEMMs V[xi] U[xi] give M [36, tiles, Co]
-// (detail::record_gemm, the vec4 kernel reading U along Co); shaders/winograd_out.comp
-// transforms M back and adds bias and residual. U = G g G^T is computed once per
-// parameter on the host, [36, Ci, Co]: 4x the weights of the direct kernel.
+// 3x3 stride-1 convolutions as Winograd convolutions (Lavin and Gray, 2016) for
+// graphs built for CPU devices: F(4x4, 3x3), each 4x4 output tile costing 36
+// products per channel pair instead of 144, and for images with too few such tiles
+// F(2x2, 3x3), 16 products a 2x2 tile instead of 36. Three stages per chunk of
+// tiles, each a dispatch (or the GEMM's): shaders/winograd_in.comp (winograd2_in)
+// transforms the input tiles into V [n, tiles, Ci] (n = 36 or 16); n GEMMs
+// V[xi] U[xi] give M [n, tiles, Co] (detail::record_gemm, the vec4 kernel reading U
+// along Co); shaders/winograd_out.comp (winograd2_out) transforms M back and adds
+// bias and residual. U = G g G^T is computed once per parameter on the host,
+// [n, Ci, Co]: 4x (F(4x4)) or 16/9 (F(2x2)) the weights of the direct kernel.
 #include <algorithm>
 #include <string>
 
@@ -20,30 +22,43 @@ namespace {
 // tiles, which may end inside a sample.
 constexpr int64_t kChunkElements = int64_t{1} << 24;
 
-// G of F(4x4, 3x3)
-constexpr double kG[6][3] = {{1.0 / 4, 0, 0},
-                             {-1.0 / 6, -1.0 / 6, -1.0 / 6},
-                             {-1.0 / 6, 1.0 / 6, -1.0 / 6},
-                             {1.0 / 24, 1.0 / 12, 1.0 / 6},
-                             {1.0 / 24, -1.0 / 12, 1.0 / 6},
-                             {0, 0, 1}};
+// G of F(4x4, 3x3) and of F(2x2, 3x3), rows past the tile's alpha unused
+constexpr double kG4[6][3] = {{1.0 / 4, 0, 0},
+                              {-1.0 / 6, -1.0 / 6, -1.0 / 6},
+                              {-1.0 / 6, 1.0 / 6, -1.0 / 6},
+                              {1.0 / 24, 1.0 / 12, 1.0 / 6},
+                              {1.0 / 24, -1.0 / 12, 1.0 / 6},
+                              {0, 0, 1}};
+constexpr double kG2[6][3] = {{1, 0, 0}, {0.5, 0.5, 0.5}, {0.5, -0.5, 0.5}, {0, 0, 1}};
 
-// The transformed weights of a parameter w [Co, Ci, 3, 3]: U [36, Ci, Co] with
-// U[6i + j][ci][co] = (G w[co][ci] G^T)[i][j], made once per parameter.
-Value winograd_weight(Value w) {
+// F(m x m, 3x3): output tiles of m x m from input patches of alpha x alpha, n =
+// alpha^2 products a tile and channel pair
+struct WinogradTile {
+  int m;
+  int alpha() const { return m + 2; }
+  int n() const { return alpha() * alpha(); }
+  const double (&g() const)[6][3] { return m == 4 ? kG4 : kG2; }
+};
+
+// The transformed weights of a parameter w [Co, Ci, 3, 3]: U [n, Ci, Co] with
+// U[alpha i + j][ci][co] = (G w[co][ci] G^T)[i][j], made once per parameter.
+Value winograd_weight(Value w, WinogradTile f) {
   const int64_t Co = w.dim(0), Ci = w.dim(1);
-  return derived_param(w, "^winograd", {36, Ci, Co}, [Co, Ci](const std::vector<float>& v) {
-    std::vector<float> u(static_cast<size_t>(36 * Ci * Co));
+  const int a = f.alpha();
+  return derived_param(w, f.m == 4 ? "^winograd" : "^winograd2", {f.n(), Ci, Co},
+                       [Co, Ci, a, f](const std::vector<float>& v) {
+    const auto& G = f.g();
+    std::vector<float> u(static_cast<size_t>(a * a * Ci * Co));
     for (int64_t co = 0; co < Co; ++co)
       for (int64_t ci = 0; ci < Ci; ++ci) {
         const float* k = &v[static_cast<size_t>((co * Ci + ci) * 9)];
         double gk[6][3];  // G k
-        for (int i = 0; i < 6; ++i)
-          for (int c = 0; c < 3; ++c) gk[i][c] = kG[i][0] * k[c] + kG[i][1] * k[3 + c] + kG[i][2] * k[6 + c];
-        for (int i = 0; i < 6; ++i)
-          for (int j = 0; j < 6; ++j)
-            u[static_cast<size_t>(((i * 6 + j) * Ci + ci) * Co + co)] =
-                static_cast<float>(gk[i][0] * kG[j][0] + gk[i][1] * kG[j][1] + gk[i][2] * kG[j][2]);
+        for (int i = 0; i < a; ++i)
+          for (int c = 0; c < 3; ++c) gk[i][c] = G[i][0] * k[c] + G[i][1] * k[3 + c] + G[i][2] * k[6 + c];
+        for (int i = 0; i < a; ++i)
+          for (int j = 0; j < a; ++j)
+            u[static_cast<size_t>(((i * a + j) * Ci + ci) * Co + co)] =
+                static_cast<float>(gk[i][0] * G[j][0] + gk[i][1] * G[j][1] + gk[i][2] * G[j][2]);
       }
     return u;
   });
@@ -51,9 +66,9 @@ Value winograd_weight(Value w) {
 
 class WinogradConvNode : public Op {
  public:
-  WinogradConvNode(bool bias, bool residual, float output_scale)
-      : bias_(bias), residual_(residual), output_scale_(output_scale) {}
-  std::string name() const override { return "conv2d_3x3_winograd"; }
+  WinogradConvNode(WinogradTile f, bool bias, bool residual, float output_scale)
+      : f_(f), bias_(bias), residual_(residual), output_scale_(output_scale) {}
+  std::string name() const override { return f_.m == 4 ? "conv2d_3x3_winograd" : "conv2d_3x3_winograd2"; }
   // the direct convolution's count, so GFLOP/s compare with it
   double flops(std::span<const TensorRef> in, const TensorRef& out) const override {
     return 2.0 * static_cast<double>(out.numel()) * static_cast<double>(in[1].shape[1]) * 9.0;
@@ -62,17 +77,20 @@ class WinogradConvNode : public Op {
     const TensorRef &x = in[0], &u = in[1];
     const TensorRef& bias = bias_ ? in[2] : in[0];
     const TensorRef& res = residual_ ? in[bias_ ? 3 : 2] : in[0];
-    const TensorRef &v = in[in.size() - 2], &m = in[in.size() - 1];  // workspaces [36, chunk tiles, C]
+    const TensorRef &v = in[in.size() - 2], &m = in[in.size() - 1];  // workspaces [n, chunk tiles, C]
     const int64_t B = x.shape[0], Ci = x.shape[1], H = x.shape[2], W = x.shape[3], Co = out.shape[1];
-    const int64_t tiles_x = W / 4, tiles = (H / 4) * tiles_x;
+    const int64_t tiles = ceil_div(H, f_.m) * (W / f_.m);
     const uint64_t x_per = static_cast<uint64_t>(Ci * H * W), y_per = static_cast<uint64_t>(Co * H * W);
     // Tiles per chunk: as many as the workspaces hold and the device's bindings take (V
     // and M are bound as vec4 texels by the transforms and as scalars by the GEMM); a
-    // chunk may end inside a sample. Samples per window of x and y: those of a chunk,
-    // at least one, as many as a binding takes.
+    // chunk may end inside a sample. F(2x2) takes its tiles in pairs side by side (one
+    // texel of output columns), so its chunks are even; a sample's tiles are (W / 2 is
+    // even). Samples per window of x and y: those of a chunk, at least one, as many as
+    // a binding takes.
     const uint64_t limit = d.max_binding_elements() - 64;
     const auto fit = [limit](uint64_t per_item) { return static_cast<int64_t>(limit / per_item); };
-    const int64_t chunk = std::min<int64_t>(v.shape[1], fit(static_cast<uint64_t>(36 * std::max(Ci, Co))));
+    int64_t chunk = std::min<int64_t>(v.shape[1], fit(static_cast<uint64_t>(f_.n() * std::max(Ci, Co))));
+    if (f_.m == 2) chunk -= chunk % 2;
     const int64_t per_window = std::min<int64_t>(std::max<int64_t>(1, chunk / tiles), fit(std::max(x_per, y_per)));
     check(chunk >= 1 && per_window >= 1, name(), ": one sample of ", x.shape, " -> ", out.shape,
           " exceeds the device's binding limit");
@@ -94,18 +112,22 @@ class WinogradConvNode : public Op {
   void record_chunk(Dispatcher& d, const TensorRef& u, const TensorRef& bias, const TensorRef& v, const TensorRef& m,
                     const Window& wx, const Window& wy, const Window& wr, int64_t Ci, int64_t H, int64_t W, int64_t Co,
                     int64_t t0, int64_t nt) const {
-    const int64_t tiles_x = W / 4, tiles = (H / 4) * tiles_x;
-    auto wv = d.window_vec4(v, 0, static_cast<uint64_t>(36 * nt * Ci));
-    auto wm = d.window_vec4(m, 0, static_cast<uint64_t>(36 * nt * Co));
+    const int64_t tiles_x = W / f_.m, tiles = ceil_div(H, f_.m) * tiles_x, n = f_.n();
+    auto wv = d.window_vec4(v, 0, static_cast<uint64_t>(n * nt * Ci));
+    auto wm = d.window_vec4(m, 0, static_cast<uint64_t>(n * nt * Co));
     check(wv && wm, name(), ": workspaces are not texel-aligned (internal error)");
+    // an invocation of the transforms takes one tile (F(4x4)) or a pair of them (F(2x2))
+    const uint32_t groups_y = ceil_div(nt, 8 * (4 / f_.m));
+    const std::string in_kernel = f_.m == 4 ? "winograd_in" : "winograd2_in";
+    const std::string out_kernel = f_.m == 4 ? "winograd_out" : "winograd2_out";
     struct {
       int32_t Ci, H, Wd, tiles_x, tiles, t0, nt, x_off4, x_sb4, v_off4;
     } pin{i32(Ci), i32(H), i32(W), i32(tiles_x), i32(tiles), i32(t0), i32(nt), i32(wx.shift / 4), i32(Ci * H * W / 4),
           i32(wv->shift / 4)};
-    d.dispatch("winograd_in", {}, {wx}, *wv, pin, {ceil_div(Ci / 4, 8), ceil_div(nt, 8), 1}, name() + "_in");
+    d.dispatch(in_kernel, {}, {wx}, *wv, pin, {ceil_div(Ci / 4, 8), groups_y, 1}, name() + "_in");
 
     GemmSpec s;
-    s.batch = 36, s.M = nt, s.N = Co, s.K = Ci;
+    s.batch = n, s.M = nt, s.N = Co, s.K = Ci;
     s.a = {nt * Ci, Ci, 1};
     s.bm = {Ci * Co, Co, 1};
     s.c = {nt * Co, Co, 1};
@@ -117,10 +139,11 @@ class WinogradConvNode : public Op {
       float div;
     } pout{i32(Co), i32(H), i32(W), i32(tiles_x), i32(tiles), i32(t0), i32(nt), i32(wm->shift / 4),
            i32(wy.shift / 4), i32(Co * H * W / 4), i32(wr.shift / 4), i32(wb.shift), output_scale_};
-    d.dispatch("winograd_out", {bias_ ? 1u : 0u, residual_ ? 1u : 0u}, {*wm, wb, wr}, wy, pout,
-               {ceil_div(Co / 4, 8), ceil_div(nt, 8), 1}, name() + "_out");
+    d.dispatch(out_kernel, {bias_ ? 1u : 0u, residual_ ? 1u : 0u}, {*wm, wb, wr}, wy, pout,
+               {ceil_div(Co / 4, 8), groups_y, 1}, name() + "_out");
   }
 
+  WinogradTile f_;
   bool bias_, residual_;
   float output_scale_;
 };
@@ -130,29 +153,42 @@ class WinogradConvNode : public Op {
 std::optional<Value> winograd_conv3x3(Value x, Value weight, Value bias, Value residual, float output_scale) {
   Graph& g = *x.graph();
   static const bool enabled = kernel_switch_on("DIFFCALIB_WINOGRAD");
+  static const bool enabled2 = kernel_switch_on("DIFFCALIB_WINOGRAD2");  // F(2x2) alone
   const int64_t B = x.dim(0), Ci = x.dim(1), H = x.dim(2), W = x.dim(3), Co = weight.dim(0);
   const ValueInfo& w = g.value(g.storage_of(weight.id()));
-  const int64_t tiles = (H / 4) * (W / 4);
   // Where it pays on lavapipe (`bench --op conv`, README's Performance section): 64
-  // tiles a sample or more (the GEMMs' rows: fewer, and the 4x weights stream from
-  // memory with too little reuse; SD-2.1's 16x16 level of one sample gains 0-10 %),
-  // 128 channels or more (64 gain nothing), at most 640 output channels (the weights
-  // grow 4x). Not counted over the batch: a member's bits must not depend on how many
-  // members share its U-Net call (the memory plan's member batches). fp32 graphs only:
-  // U rounded to fp16 is off by 4e-3 of the output's range, and fp16 graphs are there
-  // to halve memory, which 4x the weights would undo.
-  const bool applies = enabled && g.cpu_kernels() && g.activation_dtype() == DType::f32 && w.dtype == DType::f32 &&
-                       w.kind == ValueKind::param && H % 4 == 0 && W % 4 == 0 && tiles >= 64 && Ci % 4 == 0 &&
-                       Co % 4 == 0 && std::min(Ci, Co) >= 128 && Co <= 640;
-  if (!applies) return std::nullopt;
-  // the workspaces: as many tiles as kChunkElements holds (242 at 1920 input channels, the most of SD-2.1 here)
-  const int64_t chunk = std::min(B * tiles, kChunkElements / (36 * std::max(Ci, Co)));
-  std::vector<Value> inputs{x, winograd_weight(weight)};
+  // tiles a sample or more (the GEMMs' rows: fewer, and the larger weights stream from
+  // memory with too little reuse), 128 channels or more (64 gain nothing), at most 640
+  // output channels. F(4x4) where a sample has 64 of its tiles, else F(2x2) where it
+  // has 64 of those (SD-2.1's 16x16 level at 256x256). F(2x2) would gain at 1280
+  // channels too (SD-2.1's 24x24 level at 768x768), but its weights (16/9 of the
+  // direct kernel's) would take the U-Net's fp32 weights there to 4.5 GiB. Not
+  // counted over the batch: a member's bits must not depend on how many members share
+  // its U-Net call (the memory plan's member batches). fp32 graphs only: U rounded to
+  // fp16 is off by 4e-3 of the output's range, and fp16 graphs are there to halve
+  // memory, which larger weights would undo.
+  const bool possible = enabled && g.cpu_kernels() && g.activation_dtype() == DType::f32 && w.dtype == DType::f32 &&
+                        w.kind == ValueKind::param && W % 4 == 0 && Ci % 4 == 0 && Co % 4 == 0 &&
+                        std::min(Ci, Co) >= 128 && Co <= 640;
+  if (!possible) return std::nullopt;
+  // A last tile row that H does not fill reads zeros below the image and writes only
+  // its rows within it (the SD VAE's decode tiles of 55 latent rows).
+  const auto tiles_of = [H, W](int m) { return ceil_div(H, m) * (W / m); };
+  std::optional<WinogradTile> f;
+  if (tiles_of(4) >= 64 && Co <= 640) f = WinogradTile{4};
+  else if (enabled2 && tiles_of(2) >= 64) f = WinogradTile{2};
+  if (!f) return std::nullopt;
+  const int64_t tiles = tiles_of(f->m);
+  // the workspaces: as many tiles as kChunkElements holds (242 at 1920 input channels
+  // for F(4x4), the most of SD-2.1 here), F(2x2)'s an even number
+  int64_t chunk = std::min(B * tiles, kChunkElements / (f->n() * std::max(Ci, Co)));
+  if (f->m == 2) chunk -= chunk % 2;
+  std::vector<Value> inputs{x, winograd_weight(weight, *f)};
   if (bias) inputs.push_back(bias);
   if (residual) inputs.push_back(residual);
-  inputs.push_back(workspace(g, {36, chunk, Ci}, DType::f32));
-  inputs.push_back(workspace(g, {36, chunk, Co}, DType::f32));
-  return add_node<WinogradConvNode>(g, inputs, {B, Co, H, W}, static_cast<bool>(bias), static_cast<bool>(residual),
+  inputs.push_back(workspace(g, {f->n(), chunk, Ci}, DType::f32));
+  inputs.push_back(workspace(g, {f->n(), chunk, Co}, DType::f32));
+  return add_node<WinogradConvNode>(g, inputs, {B, Co, H, W}, *f, static_cast<bool>(bias), static_cast<bool>(residual),
                                     output_scale);
 }
 
