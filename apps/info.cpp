@@ -3,6 +3,7 @@
 // memory a run needs at a processing size and ensemble batch.
 #include <cstdio>
 #include <filesystem>
+#include <optional>
 
 #include "apps/commands.h"
 #include "apps/device_check.h"
@@ -37,7 +38,7 @@ struct InfoOptions {
   int batch = 10;
   std::string precision = "fp16";
   double max_device_memory_gib = 0;
-  std::string kernels = "gpu";
+  std::string kernels;  // "gpu" (the default without --device) or "cpu"
   bool check = false;
 };
 
@@ -94,8 +95,18 @@ void print_model(const InfoOptions& o) {
   check(fs::is_directory(dir), o.dir, ": not a directory");
   check(o.precision == "fp16" || o.precision == "fp32", "--precision must be fp16 or fp32");
   check(o.batch >= 1, "--batch must be at least 1");
-  check(o.kernels == "gpu" || o.kernels == "cpu", "--kernels must be gpu or cpu, not '", o.kernels, "'");
-  const bool cpu = o.kernels == "cpu";
+  check(o.kernels.empty() || o.kernels == "gpu" || o.kernels == "cpu", "--kernels must be gpu or cpu, not '", o.kernels,
+        "'");
+  // With --device, the plan is that device's: its kernels and its per-binding limit,
+  // which decides where the decode must be tiled. Without, no device is opened.
+  std::optional<vk::Context> device;
+  if (!o.device.empty()) {
+    check(o.kernels.empty(), "--kernels and --device: the device decides the kernels; give one of them");
+    vk::ContextOptions co;
+    co.device = o.device;
+    device.emplace(co);
+  }
+  const bool cpu = device ? device->cpu_kernels() : o.kernels == "cpu";
   const DType dt = o.precision == "fp16" ? DType::f16 : DType::f32;
   auto ucfg = models::UNetConfig::parse(io::Config::load((dir / "unet" / "config.json").string()));
   auto vcfg = models::VaeConfig::parse(io::Config::load((dir / "vae" / "config.json").string()));
@@ -162,7 +173,7 @@ void print_model(const InfoOptions& o) {
               with_commas(enc.parameters + dec.parameters).c_str(), with_commas(enc.parameters).c_str(),
               with_commas(dec.parameters).c_str(), checkpoint("vae").c_str());
   std::printf("device memory, %s, %s kernels, %lldx%lld (latent %lldx%lld), ensemble batch %lld:\n", o.precision.c_str(),
-              o.kernels.c_str(),
+              cpu ? "cpu" : "gpu",
               static_cast<long long>(W), static_cast<long long>(H), static_cast<long long>(w), static_cast<long long>(h),
               static_cast<long long>(E));
   auto row = [](const char* what, const GraphMemory& m) {
@@ -180,8 +191,17 @@ void print_model(const InfoOptions& o) {
     diffusion::PlanRequest req;
     req.height = H, req.width = W, req.ensemble = E, req.budget = static_cast<uint64_t>(o.max_device_memory_gib * (1ull << 30));
     req.cpu_kernels = cpu;
+    if (device) {
+      const vk::DeviceLimits& lim = device->limits();
+      req.max_activation_elements = diffusion::activation_limit(lim.max_texel_buffer_elements, lim.min_texel_offset_alignment);
+    }
     const diffusion::RunPlan plan = diffusion::plan_run(ucfg, vcfg, dt, req);
     std::printf("  plan within %.3g GiB: %s\n", o.max_device_memory_gib, plan.describe(E, h, w).c_str());
+    if (device)
+      std::printf("  for %s: %llu elements a binding at most\n", device->info().name.c_str(),
+                  static_cast<unsigned long long>(device->limits().max_texel_buffer_elements));
+    else
+      std::printf("  (no device's per-binding limit applied: --device D plans for D, which may tile the decode)\n");
   }
 }
 
@@ -191,12 +211,15 @@ void add_info_command(CLI::App& app) {
   auto o = std::make_shared<InfoOptions>();
   CLI::App* cmd = app.add_subcommand("info", "Vulkan devices; with DIR, a model folder's architecture and memory needs");
   cmd->add_option("DIR", o->dir, "a DiffCalib model folder (unet/, vae/, ...)");
-  cmd->add_option("--device", o->device, "device index or name substring (default: DIFFCALIB_DEVICE, then best)");
+  cmd->add_option("--device", o->device,
+                  "device index or name substring (default: DIFFCALIB_DEVICE, then best); with DIR, plan for that "
+                  "device (its kernels and per-binding limit)");
   cmd->add_option("--processing-res", o->processing_res, "N or WxH (default: the folder's diffcalib.json, else 768)");
   cmd->add_option("--batch", o->batch, "ensemble members per U-Net batch (default 10)");
   cmd->add_option("--precision", o->precision, "fp16 | fp32 (default fp16)");
   cmd->add_option("--kernels", o->kernels,
-                  "gpu | cpu: memory of the GPU kernels (default) or of CPU devices' (fp32 Winograd weights, 4x)");
+                  "gpu | cpu: memory of the GPU kernels (default) or of CPU devices' (fp32 Winograd weights, 4x); "
+                  "not with --device");
   cmd->add_option("--max-device-memory", o->max_device_memory_gib,
                   "GiB: show how a run fits this budget (members per U-Net call, VAE decode tiles)");
   cmd->add_flag("--check", o->check,

@@ -61,6 +61,12 @@ StageMemory decoder_memory(const models::VaeConfig& c, DType dt, int64_t h, int6
 // overlap, the last flush with the end.
 std::vector<int64_t> tile_starts(int64_t size, int64_t tile, int64_t overlap);
 
+// PlanRequest::max_activation_elements for a device: what the ops' own checks allow
+// one binding, less the worst-case window shift.
+inline uint64_t activation_limit(uint64_t max_texel_buffer_elements, uint64_t min_texel_offset_alignment) {
+  return max_texel_buffer_elements - 64 - min_texel_offset_alignment;
+}
+
 // Sizes every stage with shape-only graphs (no weights needed).
 RunPlan plan_run(const models::UNetConfig& unet, const models::VaeConfig& vae, DType precision, const PlanRequest& r);
 

@@ -264,9 +264,8 @@ RunPlan Pipeline::plan(int64_t H, int64_t W, int64_t ensemble, int64_t max_batch
   r.context_tokens = empty_embed_.shape[1];
   r.budget = rt_.allocator().budget();
   r.cpu_kernels = rt_.context().cpu_kernels();
-  // what the ops' own checks allow one binding (less the worst-case window shift)
   const vk::DeviceLimits& lim = rt_.context().limits();
-  r.max_activation_elements = lim.max_texel_buffer_elements - 64 - lim.min_texel_offset_alignment;
+  r.max_activation_elements = activation_limit(lim.max_texel_buffer_elements, lim.min_texel_offset_alignment);
   return plans_[key] = plan_run(unet_cfg_, vae_cfg_, precision_, r);
 }
 
