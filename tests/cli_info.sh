@@ -17,14 +17,19 @@ expect_line "20 heads x 64" info "$src/tests/data/sd21-config"
 expect_line "U-Net 1,090,152" info "$src/tests/golden" --processing-res 64
 expect_line "latent 8x8), ensemble batch 3" info "$src/tests/golden" --processing-res 64 --batch 3
 # CPU devices' graphs hold the Winograd weights of the 32x32 level's 3x3 convolutions
-# (F(4x4): 4x) and of the 16x16 level's 640-channel ones (F(2x2): 16/9)
+# (F(4x4): 4x) and of the 16x16 level's (F(2x2): 16/9)
 expect_line "U-Net step (whole batch)     weights  3303 MiB" info "$src/tests/data/sd21-config" --processing-res 256 --batch 1 --precision fp32
-expect_line "U-Net step (whole batch)     weights  3635 MiB" info "$src/tests/data/sd21-config" --processing-res 256 --batch 1 --precision fp32 --kernels cpu
+expect_line "U-Net step (whole batch)     weights  3679 MiB" info "$src/tests/data/sd21-config" --processing-res 256 --batch 1 --precision fp32 --kernels cpu
 # with --device the plan is that device's: lavapipe's 2^27 elements a binding tile the
 # shipped model's decode at 4096x4096 (16 x 4096 x 4096 at its top), which the
 # 64 GiB budget alone would not
 expect_line "latent tiles overlapping" info "$src/models/diffcalib-default" --processing-res 4096 --batch 1 --max-device-memory 64 --device 0
 expect_line "decode whole" info "$src/models/diffcalib-default" --processing-res 4096 --batch 1 --max-device-memory 64
+# where the Winograd weights do not fit a budget the plan takes the direct convolutions
+# (SD-2.1 at 768x768 in fp32 on CPU kernels: 4,654 MiB of U-Net weights with them,
+# 3,303 without)
+expect_line "5 of 10 members per call" info "$src/tests/data/sd21-config" --processing-res 768 --precision fp32 --kernels cpu --max-device-memory 4
+expect_line "direct convolutions (Winograd weights would not fit)" info "$src/tests/data/sd21-config" --processing-res 768 --precision fp32 --kernels cpu --max-device-memory 4
 expect_line "no device's per-binding limit applied" info "$src/models/diffcalib-default" --processing-res 4096 --batch 1 --max-device-memory 64
 expect_line "fp16, cpu kernels" info "$src/tests/data/sd21-config" --kernels cpu
 # the folder's diffcalib.json as the pipeline reads it

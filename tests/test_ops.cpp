@@ -294,6 +294,8 @@ TEST_P(OpTest, Conv2dWinograd) {
                                    // more rows than columns; 12 rows are not whole 4x4 tiles
                                    {{1, 128, 22, 12}, 128, false, true, f2},
                                    {{1, 128, 12, 24}, 128, true, false, f2},
+                                   // 660 output channels (F(4x4) takes at most 640)
+                                   {{1, 128, 32, 32}, 660, true, true, f2},
                                    // last tile rows that H does not fill: 2 of 4 rows, 1 of 2
                                    {{1, 128, 30, 32}, 128, true, true, f4},
                                    {{2, 128, 17, 16}, 128, true, true, f2},
@@ -339,7 +341,7 @@ TEST_P(OpTest, Conv2dWinograd) {
   }
   // not for graphs built for GPUs, nor below 128 channels or 64 tiles of 2x2 a sample,
   // however many samples (a member's result must not depend on its batch), nor above
-  // 640 output channels; F(4x4) not below 64 of its tiles
+  // 1280 output channels; F(4x4) not below 64 of its tiles
   struct NotTaken {
     bool cpu;
     Shape x;
@@ -351,7 +353,7 @@ TEST_P(OpTest, Conv2dWinograd) {
                                                  {true, {3, 128, 12, 12}, 128, "conv2d_3x3"},
                                                  {true, {8, 128, 8, 8}, 128, "conv2d_3x3"},
                                                  {true, {1, 128, 13, 16}, 128, "conv2d_3x3"},
-                                                 {true, {1, 128, 32, 32}, 644, "conv2d_3x3"},
+                                                 {true, {1, 128, 16, 16}, 1284, "conv2d_3x3"},
                                                  {true, {8, 128, 16, 16}, 128, f2}}) {
     reset();
     g_->set_cpu_kernels(c.cpu);

@@ -13,9 +13,11 @@
 
 #include "engine/diffusion/ddim.h"
 #include "engine/diffusion/framing.h"
+#include "engine/diffusion/memory_plan.h"
 #include "engine/diffusion/noise.h"
 #include "engine/diffusion/pipeline.h"
 #include "engine/error.h"
+#include "engine/io/config.h"
 #include "engine/io/image.h"
 #include "engine/io/tensor_file.h"
 #include "engine/io/npy.h"
@@ -268,6 +270,72 @@ TEST_F(PipelineTest, SmallMemoryBudgetTilesTheDecodeCloseToTheWhole) {
   auto tiny = budget_runtime(64 << 10);
   diffusion::Pipeline none(*tiny, kGolden, DType::f32);
   EXPECT_THROW(none.plan(h * 8, w * 8, 4), Error);
+}
+
+// CPU devices' fp32 graphs take Winograd convolutions, whose weights are larger. Under
+// a budget they do not fit and the direct convolutions do, the plan turns them off
+// for every stage instead of failing: SD-2.1 at 256x256 (shape-only graphs), where
+// they add 332 MiB to the U-Net's weights.
+TEST(MemoryPlan, WinogradYieldsToABudgetOnlyItsWeightsExceed) {
+  const std::string dir = std::string(DIFFCALIB_SOURCE_DIR) + "/tests/data/sd21-config/";
+  const auto unet = models::UNetConfig::parse(io::Config::load(dir + "unet/config.json"));
+  const auto vae = models::VaeConfig::parse(io::Config::load(dir + "vae/config.json"));
+  auto one_call = [&](bool winograd) {
+    return diffusion::with_headroom(diffusion::unet_memory(unet, DType::f32, 1, 32, 32, 2, true, winograd).memory.total());
+  };
+  ASSERT_GT(one_call(true), one_call(false));
+  diffusion::PlanRequest r;
+  r.height = r.width = 256, r.ensemble = 2, r.cpu_kernels = true;
+  r.budget = one_call(false);  // the direct U-Net, one member a call
+  diffusion::RunPlan p = diffusion::plan_run(unet, vae, DType::f32, r);
+  EXPECT_FALSE(p.winograd);
+  EXPECT_EQ(p.unet_batch, 1);
+  EXPECT_NE(p.describe(2, 32, 32).find("direct convolutions"), std::string::npos) << p.describe(2, 32, 32);
+  r.budget = one_call(true);
+  EXPECT_TRUE(diffusion::plan_run(unet, vae, DType::f32, r).winograd);
+  // GPU kernels and fp16 graphs have no Winograd to drop; a budget neither fits is
+  // the direct plan's error, with its smaller need
+  r.budget = one_call(false) - (1 << 20);
+  try {
+    diffusion::plan_run(unet, vae, DType::f32, r);
+    ADD_FAILURE() << "a budget below the direct U-Net's need was accepted";
+  } catch (const Error& e) {
+    EXPECT_NE(std::string(e.what()).find("one U-Net call"), std::string::npos) << e.what();
+  }
+  r.cpu_kernels = false;
+  r.budget = diffusion::with_headroom(diffusion::unet_memory(unet, DType::f32, 1, 32, 32, 2, false).memory.total());
+  EXPECT_TRUE(diffusion::plan_run(unet, vae, DType::f32, r).winograd);
+}
+
+// The pipeline builds its graphs as its plan says: the shipped model's U-Net has one
+// Winograd convolution (its 16x16 upsampler, 128 channels); under a budget for the
+// direct U-Net alone a whole run works, within 1e-3 of the Winograd run and not equal
+// to it (a pipeline that built Winograd graphs anyway would give the same bits).
+TEST_F(PipelineTest, RunsWithoutWinogradWhereItsWeightsDoNotFit) {
+  if (!runtime().context().cpu_kernels()) GTEST_SKIP() << "Winograd convolutions are CPU devices' kernels";
+  const std::string model = std::string(DIFFCALIB_SOURCE_DIR) + "/models/diffcalib-default";
+  diffusion::Pipeline whole(runtime(), model, DType::f32);
+  auto one_call = [&](bool winograd) {
+    return diffusion::with_headroom(
+        diffusion::unet_memory(whole.unet_config(), DType::f32, 1, 16, 16, 2, true, winograd).memory.total());
+  };
+  ASSERT_GT(one_call(true), one_call(false));
+  auto small = budget_runtime(one_call(false));
+  diffusion::Pipeline direct(*small, model, DType::f32);
+  diffusion::RunOptions o;
+  o.ensemble = 1;
+  o.steps = 2;
+  HostTensor image({3, 128, 128});  // the model's size: the upsampler's 16x16 output has 64 tiles of 2x2
+  for (size_t i = 0; i < image.data.size(); ++i) image.data[i] = std::sin(0.05f * static_cast<float>(i % 997));
+  const diffusion::RunResult a = whole.run(image, o), b = direct.run(image, o);
+  EXPECT_TRUE(a.plan.winograd);
+  EXPECT_FALSE(b.plan.winograd) << b.plan.describe(1, 16, 16);
+  ASSERT_EQ(a.incident.data.size(), b.incident.data.size());
+  double max_abs = 0;
+  for (size_t i = 0; i < a.incident.data.size(); ++i)
+    max_abs = std::max(max_abs, static_cast<double>(std::abs(a.incident.data[i] - b.incident.data[i])));
+  EXPECT_LT(max_abs, 1e-3);
+  EXPECT_NE(a.incident.data, b.incident.data);  // the other convolutions ran
 }
 
 // The decoder is tiled where one of its activations would exceed the device's

@@ -28,28 +28,31 @@ std::vector<int64_t> tile_starts(int64_t size, int64_t tile, int64_t overlap) {
 }
 
 StageMemory unet_memory(const models::UNetConfig& c, DType dt, int64_t batch, int64_t h, int64_t w, int64_t tokens,
-                        bool cpu) {
+                        bool cpu, bool winograd) {
   models::Weights weights(nullptr, dt, "unet");
   Graph g(dt);
   g.set_cpu_kernels(cpu);
+  g.set_winograd(winograd);
   g.mark_output(models::build_unet(g, weights, c, g.input("sample", {batch, c.in_channels, h, w}, DType::f32),
                                    g.input("t", {batch}), g.input("context", {1, tokens, c.cross_attention_dim}, DType::f32)),
                 "out");
   return {graph_memory(g), weights.parameter_count()};
 }
 
-StageMemory encoder_memory(const models::VaeConfig& c, DType dt, int64_t H, int64_t W, bool cpu) {
+StageMemory encoder_memory(const models::VaeConfig& c, DType dt, int64_t H, int64_t W, bool cpu, bool winograd) {
   models::Weights weights(nullptr, dt, "vae");
   Graph g(dt);
   g.set_cpu_kernels(cpu);
+  g.set_winograd(winograd);
   g.mark_output(models::build_vae_encoder(g, weights, c, g.input("image", {1, c.in_channels, H, W}, DType::f32)), "mean");
   return {graph_memory(g), weights.parameter_count()};
 }
 
-StageMemory decoder_memory(const models::VaeConfig& c, DType dt, int64_t h, int64_t w, bool cpu) {
+StageMemory decoder_memory(const models::VaeConfig& c, DType dt, int64_t h, int64_t w, bool cpu, bool winograd) {
   models::Weights weights(nullptr, dt, "vae");
   Graph g(dt);
   g.set_cpu_kernels(cpu);
+  g.set_winograd(winograd);
   g.mark_output(models::build_vae_decoder(g, weights, c, g.input("latent", {1, c.latent_channels, h, w}, DType::f32)), "image");
   return {graph_memory(g), weights.parameter_count()};
 }
@@ -64,32 +67,39 @@ std::string RunPlan::describe(int64_t ensemble, int64_t h, int64_t w) const {
          std::to_string(overlap) + " (" + mib(decoder.total()) + ")";
   else
     s += "whole (" + mib(decoder.total()) + ")";
+  if (!winograd) s += ", direct convolutions (Winograd weights would not fit)";
   s += budget ? ", budget " + mib(budget) : ", no budget";
   return s;
 }
 
-RunPlan plan_run(const models::UNetConfig& unet, const models::VaeConfig& vae, DType dt, const PlanRequest& r) {
+namespace {
+
+// The plan with Winograd convolutions on or off in every stage's graph.
+RunPlan plan_with(const models::UNetConfig& unet, const models::VaeConfig& vae, DType dt, const PlanRequest& r,
+                  bool winograd) {
   const int64_t f = vae.downscale(), h = r.height / f, w = r.width / f;
   check(h > 0 && w > 0 && r.ensemble >= 1, "plan: bad processing size or ensemble");
   auto fits = [&](const GraphMemory& m) { return r.budget == 0 || with_headroom(m.total()) <= r.budget; };
+  const bool cpu = r.cpu_kernels;
   RunPlan p;
   p.budget = r.budget;
+  p.winograd = winograd;
 
-  p.encoder = encoder_memory(vae, dt, r.height, r.width, r.cpu_kernels).memory;
+  p.encoder = encoder_memory(vae, dt, r.height, r.width, cpu, winograd).memory;
   check(fits(p.encoder), "the VAE encoder at ", r.width, "x", r.height, " needs ", mib(with_headroom(p.encoder.total())),
         ", more than the device-memory budget of ", mib(r.budget), " (use a smaller --processing-res or raise --max-device-memory)");
 
   // the largest member batch that fits (binary search; memory grows with the batch)
   int64_t hi = r.max_batch > 0 ? std::min(r.max_batch, r.ensemble) : r.ensemble, lo = 1;
-  p.unet = unet_memory(unet, dt, hi, h, w, r.context_tokens, r.cpu_kernels).memory;
+  p.unet = unet_memory(unet, dt, hi, h, w, r.context_tokens, cpu, winograd).memory;
   if (!fits(p.unet)) {
-    GraphMemory one = unet_memory(unet, dt, 1, h, w, r.context_tokens, r.cpu_kernels).memory;
+    GraphMemory one = unet_memory(unet, dt, 1, h, w, r.context_tokens, cpu, winograd).memory;
     check(fits(one), "one U-Net call at latent ", w, "x", h, " needs ", mib(with_headroom(one.total())),
           ", more than the device-memory budget of ", mib(r.budget), " (use a smaller --processing-res, fp16, or raise --max-device-memory)");
     GraphMemory best = one;
     while (hi - lo > 1) {
       const int64_t mid = (lo + hi) / 2;
-      GraphMemory m = unet_memory(unet, dt, mid, h, w, r.context_tokens, r.cpu_kernels).memory;
+      GraphMemory m = unet_memory(unet, dt, mid, h, w, r.context_tokens, cpu, winograd).memory;
       if (fits(m)) lo = mid, best = m;
       else hi = mid;
     }
@@ -107,7 +117,7 @@ RunPlan plan_run(const models::UNetConfig& unet, const models::VaeConfig& vae, D
     return fits(m) && (r.max_activation_elements == 0 || m.largest_activation <= r.max_activation_elements);
   };
   p.tile_h = h, p.tile_w = w;
-  p.decoder = decoder_memory(vae, dt, h, w, r.cpu_kernels).memory;
+  p.decoder = decoder_memory(vae, dt, h, w, cpu, winograd).memory;
   if (!decoder_fits(p.decoder)) {
     struct Tile {
       int64_t th, tw, overlap, work;
@@ -131,7 +141,7 @@ RunPlan plan_run(const models::UNetConfig& unet, const models::VaeConfig& vae, D
     int64_t smallest_failed = std::numeric_limits<int64_t>::max();  // a tile at least this large does not fit
     for (const Tile& t : tiles) {
       if (t.th * t.tw >= smallest_failed) continue;
-      GraphMemory m = decoder_memory(vae, dt, t.th, t.tw, r.cpu_kernels).memory;
+      GraphMemory m = decoder_memory(vae, dt, t.th, t.tw, cpu, winograd).memory;
       if (!decoder_fits(m)) {
         smallest_failed = t.th * t.tw;
         continue;
@@ -145,6 +155,22 @@ RunPlan plan_run(const models::UNetConfig& unet, const models::VaeConfig& vae, D
           r.max_activation_elements, " elements even in 4x4 latent tiles");
   }
   return p;
+}
+
+}  // namespace
+
+RunPlan plan_run(const models::UNetConfig& unet, const models::VaeConfig& vae, DType dt, const PlanRequest& r) {
+  // Winograd graphs where the budget takes them: their weights are larger, so a
+  // budget they do not fit may still fit the direct convolutions (which then report
+  // their own error if they do not)
+  if (r.cpu_kernels && r.budget > 0 && dt == DType::f32) {
+    try {
+      return plan_with(unet, vae, dt, r, true);
+    } catch (const Error&) {
+    }
+    return plan_with(unet, vae, dt, r, false);
+  }
+  return plan_with(unet, vae, dt, r, true);
 }
 
 }  // namespace diffcalib::diffusion

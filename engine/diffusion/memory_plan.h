@@ -7,7 +7,10 @@
 // norms and attention see one tile). The decoder is tiled too where one of its
 // activations would exceed the device's per-binding limit (lavapipe: 2^27 elements;
 // SD's VAE at 768x768 holds 256 x 768 x 768). Only when the smallest plan does not
-// fit is it an error.
+// fit is it an error. On CPU devices, fp32 graphs take Winograd convolutions, whose
+// weights are larger (up to 4x); where a stage does not fit with them, the plan
+// turns them off for every stage and tries again.
+
 #pragma once
 #include <cstdint>
 #include <string>
@@ -26,6 +29,7 @@ struct RunPlan {
   int64_t overlap = 0;               // latent pixels neighbouring tiles share
   GraphMemory unet, encoder, decoder;  // one executor of each at the planned sizes
   uint64_t budget = 0;               // 0: unlimited
+  bool winograd = true;              // Graph::set_winograd for every stage's graph
   bool decode_tiled(int64_t h, int64_t w) const { return tile_h < h || tile_w < w; }
   // The most any stage needs, and all three side by side.
   uint64_t largest_stage() const;
@@ -52,9 +56,11 @@ struct StageMemory {
   uint64_t parameters = 0;
 };
 StageMemory unet_memory(const models::UNetConfig& c, DType dt, int64_t batch, int64_t h, int64_t w, int64_t tokens,
-                        bool cpu_kernels);
-StageMemory encoder_memory(const models::VaeConfig& c, DType dt, int64_t H, int64_t W, bool cpu_kernels);
-StageMemory decoder_memory(const models::VaeConfig& c, DType dt, int64_t h, int64_t w, bool cpu_kernels);
+                        bool cpu_kernels, bool winograd = true);
+StageMemory encoder_memory(const models::VaeConfig& c, DType dt, int64_t H, int64_t W, bool cpu_kernels,
+                           bool winograd = true);
+StageMemory decoder_memory(const models::VaeConfig& c, DType dt, int64_t h, int64_t w, bool cpu_kernels,
+                           bool winograd = true);
 
 // Where tiles of `tile` with `overlap` start to cover `size`, as the tiled decode
 // places them (Pipeline::decode) and the plan counts them: at steps of tile -

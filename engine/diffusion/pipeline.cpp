@@ -174,6 +174,7 @@ Executor& Pipeline::encoder(int64_t H, int64_t W, DType dt) {
     models::Weights w = weights("vae", dt);
     b.graph = std::make_unique<Graph>(dt);
     b.graph->set_cpu_kernels(rt_.context().cpu_kernels());
+    b.graph->set_winograd(winograd_);
     Value mean = models::build_vae_encoder(*b.graph, w, vae_cfg_, b.graph->input("image", {1, 3, H, W}, DType::f32));
     b.graph->mark_output(mean, "mean");
     make_room(key, graph_memory(*b.graph).total());
@@ -190,6 +191,7 @@ Executor& Pipeline::decoder(int64_t h, int64_t w, DType dt) {
     models::Weights wt = weights("vae", dt);
     b.graph = std::make_unique<Graph>(dt);
     b.graph->set_cpu_kernels(rt_.context().cpu_kernels());
+    b.graph->set_winograd(winograd_);
     Value img = models::build_vae_decoder(*b.graph, wt, vae_cfg_,
                                           b.graph->input("latent", {1, vae_cfg_.latent_channels, h, w}, DType::f32));
     b.graph->mark_output(img, "image");
@@ -207,6 +209,7 @@ Executor& Pipeline::unet(int64_t batch, int64_t h, int64_t w) {
     b.graph = std::make_unique<Graph>(precision_);
     Graph& g = *b.graph;
     g.set_cpu_kernels(rt_.context().cpu_kernels());
+    g.set_winograd(winograd_);
     Value y = models::build_unet(g, wt, unet_cfg_, g.input("sample", {batch, unet_cfg_.in_channels, h, w}, DType::f32),
                                  g.input("t", {batch}),
                                  // the empty-text embedding, shared by every member: the cross
@@ -352,6 +355,10 @@ RunResult Pipeline::run(const HostTensor& image, const RunOptions& o) {
 
   // 1-2. encode; the latent is the mean of the distribution, scaled
   r.plan = plan(H, W, E, o.max_batch);
+  if (r.plan.winograd != winograd_) {  // the cached graphs were built the other way
+    cache_.clear();
+    winograd_ = r.plan.winograd;
+  }
   auto t0 = std::chrono::steady_clock::now();
   std::vector<float> rgb;
   for (;;) {

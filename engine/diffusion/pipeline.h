@@ -94,6 +94,7 @@ class Pipeline {
   };
   Framed frame(const HostTensor& rgb, int64_t W, int64_t H) const;
   const Manifest& manifest() const { return manifest_; }
+  const models::UNetConfig& unet_config() const { return unet_cfg_; }
   const models::VaeConfig& vae_config() const { return vae_cfg_; }
   const DdimScheduler& scheduler() const { return scheduler_; }
   // Floating-point operations of one U-Net call at this batch and latent size (builds it if needed).
@@ -138,6 +139,7 @@ class Pipeline {
   };
   std::map<std::tuple<char, int64_t, int64_t, int64_t>, Built> cache_;
   bool vae_fp32_ = false;
+  bool winograd_ = true;  // the graphs in cache_ take Winograd convolutions (RunPlan::winograd)
   bool timing_ = false;
   bool random_weights_ = false;
   // plans by (H, W, ensemble, max_batch): sizing builds shape-only graphs, once per size

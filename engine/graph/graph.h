@@ -107,6 +107,10 @@ class Graph {
   // Any graph runs on any device; this only steers speed and memory.
   void set_cpu_kernels(bool on) { cpu_kernels_ = on; }
   bool cpu_kernels() const { return cpu_kernels_; }
+  // Winograd convolutions where the CPU kernels take them (on by default). A memory
+  // plan turns them off where their larger weights would not fit its budget.
+  void set_winograd(bool on) { winograd_ = on; }
+  bool winograd() const { return winograd_; }
   const std::vector<ValueInfo>& values() const { return values_; }
   const std::vector<Node>& nodes() const { return nodes_; }
   const ValueInfo& value(int id) const { return values_.at(id); }
@@ -118,6 +122,7 @@ class Graph {
  private:
   DType activation_dtype_;
   bool cpu_kernels_ = false;
+  bool winograd_ = true;
   std::vector<ValueInfo> values_;
   std::vector<Node> nodes_;
 };

@@ -158,18 +158,18 @@ std::optional<Value> winograd_conv3x3(Value x, Value weight, Value bias, Value r
   const ValueInfo& w = g.value(g.storage_of(weight.id()));
   // Where it pays on lavapipe (`bench --op conv`, README's Performance section): 64
   // tiles a sample or more (the GEMMs' rows: fewer, and the larger weights stream from
-  // memory with too little reuse), 128 channels or more (64 gain nothing), at most 640
-  // output channels. F(4x4) where a sample has 64 of its tiles, else F(2x2) where it
-  // has 64 of those (SD-2.1's 16x16 level at 256x256). F(2x2) would gain at 1280
-  // channels too (SD-2.1's 24x24 level at 768x768), but its weights (16/9 of the
-  // direct kernel's) would take the U-Net's fp32 weights there to 4.5 GiB. Not
-  // counted over the batch: a member's bits must not depend on how many members share
-  // its U-Net call (the memory plan's member batches). fp32 graphs only: U rounded to
-  // fp16 is off by 4e-3 of the output's range, and fp16 graphs are there to halve
-  // memory, which larger weights would undo.
-  const bool possible = enabled && g.cpu_kernels() && g.activation_dtype() == DType::f32 && w.dtype == DType::f32 &&
-                        w.kind == ValueKind::param && W % 4 == 0 && Ci % 4 == 0 && Co % 4 == 0 &&
-                        std::min(Ci, Co) >= 128 && Co <= 640;
+  // memory with too little reuse), 128 channels or more (64 gain nothing). F(4x4)
+  // where a sample has 64 of its tiles and at most 640 output channels (its weights
+  // grow 4x); else F(2x2) where it has 64 of those, at most 1280 output channels
+  // (16/9: SD-2.1's 16x16 level at 256x256, its 24x24 level at 768x768). Where their
+  // weights do not fit a device-memory budget, the memory plan turns them off
+  // (Graph::set_winograd). Not counted over the batch: a member's bits must not depend
+  // on how many members share its U-Net call (the memory plan's member batches). fp32
+  // graphs only: U rounded to fp16 is off by 4e-3 of the output's range, and fp16
+  // graphs are there to halve memory, which larger weights would undo.
+  const bool possible = enabled && g.cpu_kernels() && g.winograd() && g.activation_dtype() == DType::f32 &&
+                        w.dtype == DType::f32 && w.kind == ValueKind::param && W % 4 == 0 && Ci % 4 == 0 &&
+                        Co % 4 == 0 && std::min(Ci, Co) >= 128 && Co <= 1280;
   if (!possible) return std::nullopt;
   // A last tile row that H does not fill reads zeros below the image and writes only
   // its rows within it (the SD VAE's decode tiles of 55 latent rows).
