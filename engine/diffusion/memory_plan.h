@@ -10,7 +10,6 @@
 // fit is it an error. On CPU devices, fp32 graphs take Winograd convolutions, whose
 // weights are larger (up to 4x); where a stage does not fit with them, the plan
 // turns them off for every stage and tries again.
-
 #pragma once
 #include <cstdint>
 #include <string>

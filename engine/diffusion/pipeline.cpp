@@ -272,6 +272,12 @@ RunPlan Pipeline::plan(int64_t H, int64_t W, int64_t ensemble, int64_t max_batch
   return plans_[key] = plan_run(unet_cfg_, vae_cfg_, precision_, r);
 }
 
+void Pipeline::use_winograd(bool on) {
+  if (on == winograd_) return;
+  cache_.clear();  // built the other way
+  winograd_ = on;
+}
+
 void Pipeline::note_fp16_overflow(const char* stage) {
   if (!vae_fp32_)
     std::fprintf(stderr, "diffcalib: the fp16 %s overflowed (non-finite values); running the VAE in fp32 from here on\n", stage);
@@ -295,6 +301,7 @@ std::vector<float> Pipeline::decode_window(const std::vector<float>& z, int64_t 
 std::vector<float> Pipeline::decode(const std::vector<float>& z, int64_t h, int64_t w, const RunPlan& plan, bool* fell_back) {
   const int64_t L = vae_cfg_.latent_channels, f = vae_cfg_.downscale(), C = vae_cfg_.out_channels;
   check(static_cast<int64_t>(z.size()) == L * h * w, "decode: the latent is not [", L, ", ", h, ", ", w, "]");
+  use_winograd(plan.winograd);
   if (!plan.decode_tiled(h, w)) return decode_window(z, h, w, fell_back);
   // Overlapping tiles, each weighted by a ramp across the part it shares with a
   // neighbour, normalised by the summed weights.
@@ -355,10 +362,7 @@ RunResult Pipeline::run(const HostTensor& image, const RunOptions& o) {
 
   // 1-2. encode; the latent is the mean of the distribution, scaled
   r.plan = plan(H, W, E, o.max_batch);
-  if (r.plan.winograd != winograd_) {  // the cached graphs were built the other way
-    cache_.clear();
-    winograd_ = r.plan.winograd;
-  }
+  use_winograd(r.plan.winograd);
   auto t0 = std::chrono::steady_clock::now();
   std::vector<float> rgb;
   for (;;) {

@@ -121,6 +121,7 @@ class Pipeline {
   void make_room(const std::tuple<char, int64_t, int64_t, int64_t>& keep, uint64_t need);
   std::vector<float> decode_window(const std::vector<float>& latent, int64_t h, int64_t w, bool* fell_back);
   void note_fp16_overflow(const char* stage);
+  void use_winograd(bool on);  // as a plan says; clears cache_ when that changes
   models::Weights weights(const std::string& part, DType dt) const;
   ExecutorOptions executor_options() const;
 
