@@ -307,20 +307,21 @@ TEST(MemoryPlan, WinogradYieldsToABudgetOnlyItsWeightsExceed) {
   EXPECT_TRUE(diffusion::plan_run(unet, vae, DType::f32, r).winograd);
 }
 
-// The pipeline builds its graphs as its plan says: the shipped model's U-Net has one
-// Winograd convolution (its 16x16 upsampler, 128 channels); under a budget for the
-// direct U-Net alone a whole run works, within 1e-3 of the Winograd run and not equal
-// to it (a pipeline that built Winograd graphs anyway would give the same bits).
+// The pipeline builds its graphs as its plan says: with CPU kernels (on any device) the
+// shipped model's U-Net has one Winograd convolution (its 16x16 upsampler, 128
+// channels); under a budget for the direct U-Net alone a whole run works, within 1e-3
+// of the Winograd run and not equal to it (a pipeline that built Winograd graphs
+// anyway would give the same bits).
 TEST_F(PipelineTest, RunsWithoutWinogradWhereItsWeightsDoNotFit) {
-  if (!runtime().context().cpu_kernels()) GTEST_SKIP() << "Winograd convolutions are CPU devices' kernels";
   const std::string model = std::string(DIFFCALIB_SOURCE_DIR) + "/models/diffcalib-default";
-  diffusion::Pipeline whole(runtime(), model, DType::f32);
+  auto cpu = budget_runtime(0, "cpu");
+  diffusion::Pipeline whole(*cpu, model, DType::f32);
   auto one_call = [&](bool winograd) {
     return diffusion::with_headroom(
         diffusion::unet_memory(whole.unet_config(), DType::f32, 1, 16, 16, 2, true, winograd).memory.total());
   };
   ASSERT_GT(one_call(true), one_call(false));
-  auto small = budget_runtime(one_call(false));
+  auto small = budget_runtime(one_call(false), "cpu");
   diffusion::Pipeline direct(*small, model, DType::f32);
   diffusion::RunOptions o;
   o.ensemble = 1;

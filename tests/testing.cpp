@@ -38,10 +38,11 @@ Runtime& runtime() {
   return *rt;
 }
 
-std::unique_ptr<Runtime> budget_runtime(uint64_t max_device_memory) {
+std::unique_ptr<Runtime> budget_runtime(uint64_t max_device_memory, const std::string& kernels) {
   RuntimeOptions o;
   o.context = test_context();
   o.max_device_memory = max_device_memory;
+  if (!kernels.empty()) o.context.kernels = kernels;
   return std::make_unique<Runtime>(o);
 }
 

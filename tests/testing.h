@@ -19,8 +19,9 @@ namespace diffcalib::testing {
 // The process-wide runtime used by tests (validation on when the layer is installed,
 // which the test script ensures; DIFFCALIB_TEST_NO_VALIDATION=1 turns it off).
 Runtime& runtime();
-// A runtime of its own with a device-memory budget (validation as runtime()).
-std::unique_ptr<Runtime> budget_runtime(uint64_t max_device_memory);
+// A runtime of its own with a device-memory budget (validation as runtime(); 0: the
+// device's memory), and with `kernels` ("cpu", "gpu") where given.
+std::unique_ptr<Runtime> budget_runtime(uint64_t max_device_memory, const std::string& kernels = "");
 // A runtime that uses the GPU kernel variants even on a CPU device, so both are tested.
 Runtime& gpu_kernel_runtime();
 // A runtime whose per-binding limit is `elements`, so ops must split their dispatches.
