@@ -307,6 +307,27 @@ TEST(MemoryPlan, WinogradYieldsToABudgetOnlyItsWeightsExceed) {
   EXPECT_TRUE(diffusion::plan_run(unet, vae, DType::f32, r).winograd);
 }
 
+// The decode takes the fewest tiles that fit, then the least decoding: a tile's group
+// norms and attention see only the tile, so many thin strips stray further from the
+// whole decode than a few wide ones. The shipped model at 4096x4096 under lavapipe's
+// 2^27 elements a binding (its decoder holds 32 x 4096 x 8t for strips of t latent
+// rows): by least work alone 86 strips of 7, now 6 of 107.
+TEST(MemoryPlan, DecodeTakesTheFewestTilesThatFit) {
+  const std::string dir = std::string(DIFFCALIB_SOURCE_DIR) + "/models/diffcalib-default/";
+  const auto unet = models::UNetConfig::parse(io::Config::load(dir + "unet/config.json"));
+  const auto vae = models::VaeConfig::parse(io::Config::load(dir + "vae/config.json"));
+  diffusion::PlanRequest r;
+  r.height = r.width = 4096, r.ensemble = 1, r.cpu_kernels = true;
+  r.max_activation_elements = diffusion::activation_limit(uint64_t{1} << 27, 16);
+  const diffusion::RunPlan p = diffusion::plan_run(unet, vae, DType::f32, r);
+  ASSERT_TRUE(p.decode_tiled(512, 512)) << p.describe(1, 512, 512);
+  EXPECT_LE(p.decoder.largest_activation, r.max_activation_elements);
+  const size_t tiles = diffusion::tile_starts(512, p.tile_h, p.overlap).size() *
+                       diffusion::tile_starts(512, p.tile_w, p.overlap).size();
+  EXPECT_EQ(tiles, 6u) << p.describe(1, 512, 512);
+  EXPECT_EQ(std::min(p.tile_h, p.tile_w), 107) << p.describe(1, 512, 512);
+}
+
 // The pipeline builds its graphs as its plan says: with CPU kernels (on any device) the
 // shipped model's U-Net has one Winograd convolution (its 16x16 upsampler, 128
 // channels); under a budget for the direct U-Net alone a whole run works, within 1e-3

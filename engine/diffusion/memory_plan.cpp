@@ -109,10 +109,14 @@ RunPlan plan_with(const models::UNetConfig& unet, const models::VaeConfig& vae, 
   p.unet_batch = hi;
 
   // the decoder: whole, else the tile that fits the budget, and whose activations each
-  // fit one binding, with the least decoding to do (tiles x their area): full-width
-  // or full-height strips where they fit (at 768x768 on lavapipe, two strips of 55 x
-  // 96 latent pixels: 1.15x the whole decode, against 2.25x for nine 48 x 48 squares),
-  // else squares
+  // fit one binding, in the fewest tiles, then with the least decoding to do (tiles x
+  // their area): full-width or full-height strips where they fit (at 768x768 on
+  // lavapipe, two strips of 55 x 96 latent pixels: 1.15x the whole decode, against
+  // 2.25x for nine 48 x 48 squares), else squares. Fewest first: a tile's group norms
+  // and attention see only the tile, so thin strips stray further from the whole
+  // decode (the shipped VAE, 32 x 48 latent: mean difference 0.033 in strips of 4
+  // rows, 0.020 of 8, 0.012 of 12), and by least work alone the shipped model at
+  // 4096x4096 on lavapipe took 86 strips of 7 latent pixels instead of 6 of 107.
   const auto decoder_fits = [&](const GraphMemory& m) {
     return fits(m) && (r.max_activation_elements == 0 || m.largest_activation <= r.max_activation_elements);
   };
@@ -120,23 +124,25 @@ RunPlan plan_with(const models::UNetConfig& unet, const models::VaeConfig& vae, 
   p.decoder = decoder_memory(vae, dt, h, w, cpu, winograd).memory;
   if (!decoder_fits(p.decoder)) {
     struct Tile {
-      int64_t th, tw, overlap, work;
+      int64_t th, tw, overlap, count, work;
     };
     std::vector<Tile> tiles;
     auto add = [&](int64_t th, int64_t tw) {
       if (th < 4 || tw < 4 || (th == h && tw == w)) return;
       const int64_t ov = std::max<int64_t>(1, std::min(th, tw) / 4);
-      const int64_t work = static_cast<int64_t>(tile_starts(h, th, ov).size() * tile_starts(w, tw, ov).size()) * th * tw;
-      tiles.push_back({th, tw, ov, work});
+      const int64_t count = static_cast<int64_t>(tile_starts(h, th, ov).size() * tile_starts(w, tw, ov).size());
+      tiles.push_back({th, tw, ov, count, count * th * tw});
     };
     for (int64_t t = 4; t <= std::max(h, w); ++t) {
       if (t < h) add(t, w);
       if (t < w) add(h, t);
       if (t < h && t < w) add(t, t);
     }
-    // least work first; of equal work, the larger tile (fewer seams)
-    std::sort(tiles.begin(), tiles.end(),
-              [](const Tile& a, const Tile& b) { return a.work != b.work ? a.work < b.work : a.th * a.tw > b.th * b.tw; });
+    // fewest tiles first, then the least work; of equal work, the larger tile
+    std::sort(tiles.begin(), tiles.end(), [](const Tile& a, const Tile& b) {
+      if (a.count != b.count) return a.count < b.count;
+      return a.work != b.work ? a.work < b.work : a.th * a.tw > b.th * b.tw;
+    });
     bool found = false;
     int64_t smallest_failed = std::numeric_limits<int64_t>::max();  // a tile at least this large does not fit
     for (const Tile& t : tiles) {
