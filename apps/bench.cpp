@@ -314,7 +314,9 @@ void run_model_bench(const BenchOptions& o) {
             {"total_ms", std::chrono::duration<double, std::milli>(t2 - t0).count()},
             {"peak_device_bytes", rt.allocator().stats().peak}, {"peak_host_bytes", peak_host_bytes()},
             {"reserved_device_bytes", rt.allocator().stats().reserved}, {"unet_gflop", gflop},
-            {"unet_gflops_per_s", gflop / (step * 1e-3)}});
+            {"unet_gflops_per_s", gflop / (step * 1e-3)},
+            // how the run fitted the budget: members per U-Net call, decode tiles, Winograd
+            {"plan", r.plan.describe(o.ensemble, H / f, W / f)}});
   if (o.profile) add_profile(j, pipe);
   std::printf("%s\n", o.json ? j.dump().c_str() : j.dump(2).c_str());
 }

@@ -401,6 +401,9 @@ TEST(BenchCli, ModelBenchReportsTheContractKeysAndMedians) {
   EXPECT_NE(j.value("driver", std::string()).find("Mesa"), std::string::npos) << r.out;
   EXPECT_DOUBLE_EQ(j["unet_step_ms"].get<double>(), median(j["unet_steps_ms"].get<std::vector<double>>()));
   EXPECT_GT(j["unet_gflop"].get<double>(), 0);
+  // the plan the run took, in words (no budget here: both members in one call)
+  EXPECT_NE(j.value("plan", std::string()).find("U-Net 2 of 2 members per call"), std::string::npos) << r.out;
+  EXPECT_NE(j.value("plan", std::string()).find("decode whole"), std::string::npos) << r.out;
   EXPECT_NEAR(j["unet_gflops_per_s"].get<double>(), j["unet_gflop"].get<double>() / (j["unet_step_ms"].get<double>() * 1e-3),
               1e-9 * j["unet_gflops_per_s"].get<double>());
 
