@@ -13,12 +13,7 @@
 layout(local_size_x = 8, local_size_y = 8) in;  // x: channel quads, y: tile pairs
 INPUT(0, X4);
 OUTPUT4(1, V);
-layout(push_constant) uniform P {
-  int Ci, H, Wd;           // the input's channels and size
-  int tiles_x, tiles;      // tiles across, tiles of one sample
-  int t0, nt;              // this dispatch's tiles: t0 .. t0 + nt - 1 of the window's samples (both even)
-  int x_off4, x_sb4, v_off4;  // in texels
-} p;
+#include "winograd.glsl"
 
 // B^T of F(2x2, 3x3) applied to 4 values
 vec4[4] bt(vec4 d[4]) { return vec4[4](d[0] - d[2], d[1] + d[2], d[2] - d[1], d[1] - d[3]); }

@@ -15,13 +15,8 @@ INPUT(0, M4);
 INPUT(1, BIASV);
 INPUT(2, R4);
 OUTPUT4(3, Y);
-layout(push_constant) uniform P {
-  int Co, H, Wd;           // the output's channels and size
-  int tiles_x, tiles, t0, nt;  // this dispatch's tiles: t0 .. t0 + nt - 1 of the window's samples (both even)
-  int m_off4, y_off4, y_sb4, r_off4;  // in texels
-  int bias_off;
-  float div;
-} p;
+#define WINOGRAD_OUTPUT
+#include "winograd.glsl"
 
 // A^T of F(2x2, 3x3) applied to 4 values
 vec4[2] at(vec4 m[4]) { return vec4[2](m[0] + m[1] + m[2], m[1] - m[2] - m[3]); }
@@ -47,16 +42,7 @@ void main() {
       o[0][2 * k + j] = col[0], o[1][2 * k + j] = col[1];
     }
   }
-  const int row4 = p.Wd >> 2, plane4 = p.H * row4;
-  [[unroll]] for (int c = 0; c < 4; ++c) {
-    const int co = 4 * q + c;
-    const float bias = HAS_BIAS == 1 ? LOAD(BIASV, p.bias_off + co) : 0.0;
-    [[unroll]] for (int i = 0; i < 2; ++i) {
-      if (2 * ty + i >= p.H) break;
-      const int y = b * p.y_sb4 + co * plane4 + (2 * ty + i) * row4 + tx4;
-      vec4 v = vec4(o[i][0][c], o[i][1][c], o[i][2][c], o[i][3][c]) + bias;
-      if (RESIDUAL == 1) v = texelFetch(R4, p.r_off4 + y) + v;
-      STORE4(Y, p.y_off4 + y, v / p.div);
-    }
-  }
+  [[unroll]] for (int c = 0; c < 4; ++c)
+    [[unroll]] for (int i = 0; i < 2; ++i)
+      store_output_row(b, 4 * q + c, 2 * ty + i, tx4, vec4(o[i][0][c], o[i][1][c], o[i][2][c], o[i][3][c]));
 }

@@ -12,12 +12,7 @@
 layout(local_size_x = 8, local_size_y = 8) in;  // x: channel quads, y: tiles
 INPUT(0, X4);
 OUTPUT4(1, V);
-layout(push_constant) uniform P {
-  int Ci, H, Wd;           // the input's channels and size
-  int tiles_x, tiles;      // tiles across, tiles of one sample
-  int t0, nt;              // this dispatch's tiles: t0 .. t0 + nt - 1 of the window's samples
-  int x_off4, x_sb4, v_off4;  // in texels
-} p;
+#include "winograd.glsl"
 
 // B^T applied to 6 values (Lavin and Gray's F(4x4, 3x3), points 0, +-1, +-2)
 vec4[6] bt(vec4 d[6]) {
