@@ -3,6 +3,7 @@
 // for bit, inputs change without re-recording, and the result matches the CPU.
 #include <gtest/gtest.h>
 
+#include <algorithm>
 #include <array>
 #include <random>
 #include <thread>
@@ -103,11 +104,13 @@ struct HostBlocks {
 class GraphTest : public VulkanTest {};
 
 // The resnet + transformer block graph both graph tests run: inputs x, temb, ctx; output y.
-void build_blocks(Graph& g, Weights& w) {
+// With hold_ctx, ctx is a held input (Graph::hold_input).
+void build_blocks(Graph& g, Weights& w, bool hold_ctx = false) {
   DeviceBlocks dev{g, w};
   Value x = g.input("x", {B, C, H, W});
   Value temb = g.input("temb", {B, TEMB});
   Value ctx = g.input("ctx", {B, T, CTX});
+  if (hold_ctx) g.hold_input(ctx);
   g.mark_output(dev.transformer(dev.resnet(x, temb), ctx), "y");
 }
 
@@ -142,6 +145,54 @@ TEST_F(GraphTest, ResnetAndTransformerBlocks) {
   ex.set_input("x", hx2.data);
   ex.run();
   expect_close(ex.read("y"), host.transformer(host.resnet(hx2, ht), hc), 1e-5, 1e-5, "after changing an input");
+}
+
+// A held input's nodes (the cross attention's K and V projections of ctx) run in
+// the prologue, once per change of ctx: their results must survive the other
+// nodes' reuse of memory across runs, and the output is the same bits as without.
+TEST_F(GraphTest, HeldInputsRunTheirNodesOnlyWhenTheyChange) {
+  Weights w;
+  Graph plain, held;
+  build_blocks(plain, w);
+  build_blocks(held, w, true);
+  const std::vector<bool> none = plain.hoisted_nodes();
+  EXPECT_EQ(std::count(none.begin(), none.end(), true), 0);
+  std::mt19937 rng(4);
+  HostTensor hx = random_tensor({B, C, H, W}, rng), ht = random_tensor({B, TEMB}, rng);
+  HostTensor hc = random_tensor({B, T, CTX}, rng), hx2 = random_tensor({B, C, H, W}, rng);
+  HostTensor hc2 = random_tensor({B, T, CTX}, rng);
+  Executor ref(runtime(), plain), ex(runtime(), held);
+  EXPECT_EQ(ex.hoisted_nodes(), 2u) << "attn2's to_k and to_v";
+  auto run = [](Executor& e, const HostTensor& x, const HostTensor& t, const HostTensor& c) {
+    e.set_input("x", x.data);
+    e.set_input("temb", t.data);
+    e.set_input("ctx", c.data);
+    e.run();
+    return e.read("y");
+  };
+  HostBlocks host{w};
+  HostTensor first = run(ex, hx, ht, hc);
+  EXPECT_EQ(ex.prologue_runs(), 1u);
+  EXPECT_EQ(first.data, run(ref, hx, ht, hc).data) << "hoisting must not change a bit";
+  expect_close(first, host.transformer(host.resnet(hx, ht), hc), 1e-5, 1e-5, "held ctx");
+  // new x, the same ctx (set again, same bits): the prologue's K and V are reused
+  for (int i = 0; i < 2; ++i) {
+    HostTensor y = run(ex, hx2, ht, hc);
+    EXPECT_EQ(ex.prologue_runs(), 1u) << "ctx did not change";
+    EXPECT_EQ(y.data, run(ref, hx2, ht, hc).data) << "run " << i << " after the prologue";
+  }
+  // a new ctx reruns the prologue
+  HostTensor y2 = run(ex, hx, ht, hc2);
+  EXPECT_EQ(ex.prologue_runs(), 2u);
+  EXPECT_EQ(y2.data, run(ref, hx, ht, hc2).data);
+  expect_close(y2, host.transformer(host.resnet(hx, ht), hc2), 1e-5, 1e-5, "after changing ctx");
+}
+
+// Only inputs can be held.
+TEST(Graph, HoldInputRefusesOtherValues) {
+  Graph g;
+  Value p = g.param("p", {4}, std::vector<float>(4, 1.0f), DType::f32);
+  EXPECT_THROW(g.hold_input(p), Error);
 }
 
 // The documented thread-safety contract: one Runtime shared by threads, one

@@ -210,11 +210,13 @@ Executor& Pipeline::unet(int64_t batch, int64_t h, int64_t w) {
     Graph& g = *b.graph;
     g.set_cpu_kernels(rt_.context().cpu_kernels());
     g.set_winograd(winograd_);
+    // the empty-text embedding, shared by every member: the cross attentions project
+    // it once a call, not once a member, and as a held input only when it changes
+    // (once per executor), not once a step
+    Value context = g.input("context", {1, empty_embed_.shape[1], empty_embed_.shape[2]}, DType::f32);
+    g.hold_input(context);
     Value y = models::build_unet(g, wt, unet_cfg_, g.input("sample", {batch, unet_cfg_.in_channels, h, w}, DType::f32),
-                                 g.input("t", {batch}),
-                                 // the empty-text embedding, shared by every member: the cross
-                                 // attentions project it once a call, not once a member
-                                 g.input("context", {1, empty_embed_.shape[1], empty_embed_.shape[2]}, DType::f32));
+                                 g.input("t", {batch}), context);
     g.mark_output(y, "out");
     make_room({'u', batch, h, w}, graph_memory(g).total());
     b.exec = std::make_unique<Executor>(rt_, g, executor_options());

@@ -1,6 +1,7 @@
 #include "engine/graph/executor.h"
 
 #include <cstring>
+#include <optional>
 
 #include "engine/error.h"
 #include "engine/graph/dispatcher.h"
@@ -122,20 +123,33 @@ void Executor::upload_parameters() {
 }
 
 void Executor::record() {
+  const std::vector<bool> hoisted = g_.hoisted_nodes();
+  for (bool h : hoisted) hoisted_count_ += h ? 1 : 0;
+  auto begin = [&](vk::Program& p, bool held, bool timing) {
+    p.begin(timing);
+    for (auto& [id, link] : links_)
+      if (link.staging && g_.value(id).kind == ValueKind::input && g_.value(id).held == held)
+        p.copy(link.staging.buffer(), link.staging.offset(), own_[id].buffer(), own_[id].offset(),
+               value_bytes(g_.value(id)));
+  };
+  if (hoisted_count_ > 0) {
+    prologue_ = std::make_unique<vk::Program>(rt_.context());
+    begin(*prologue_, true, false);
+  }
   program_ = std::make_unique<vk::Program>(rt_.context());
-  program_->begin(options_.timing);
-  for (auto& [id, link] : links_)
-    if (link.staging && g_.value(id).kind == ValueKind::input)
-      program_->copy(link.staging.buffer(), link.staging.offset(), own_[id].buffer(), own_[id].offset(),
-                     value_bytes(g_.value(id)));
-  Dispatcher d(rt_.context(), rt_.pipelines(), *program_);
-  for (const Node& n : g_.nodes()) {
+  begin(*program_, false, options_.timing);
+  Dispatcher every_run(rt_.context(), rt_.pipelines(), *program_);
+  std::optional<Dispatcher> once;
+  if (prologue_) once.emplace(rt_.context(), rt_.pipelines(), *prologue_);
+  for (size_t k = 0; k < g_.nodes().size(); ++k) {
+    const Node& n = g_.nodes()[k];
     std::vector<TensorRef> inputs;
     for (int in : n.inputs) inputs.push_back(ref(in));
     TensorRef out = ref(n.output);
-    n.op->record(d, inputs, out);
+    n.op->record(hoisted[k] ? *once : every_run, inputs, out);
     flops_ += n.op->flops(inputs, out);
   }
+  if (prologue_) prologue_->end();
   for (auto& [id, link] : links_)
     if (link.staging && g_.value(id).output)
       program_->copy(own_[id].buffer(), own_[id].offset(), link.staging.buffer(), link.staging.offset(),
@@ -151,10 +165,27 @@ void Executor::set_input(const std::string& name, std::span<const float> data) {
   check(static_cast<int64_t>(data.size()) == numel(v.shape), "set_input '", name, "': ", data.size(),
         " values for shape ", v.shape);
   const HostLink& link = links_.at(id);
-  encode(data, v.dtype, link.staging ? link.staging.mapped() : own_[id].mapped());
+  uint8_t* dst = link.staging ? link.staging.mapped() : own_[id].mapped();
+  if (!v.held) {
+    encode(data, v.dtype, dst);
+    return;
+  }
+  // a held input: the prologue reruns only when its bits change
+  std::vector<uint8_t> bytes(value_bytes(v));
+  encode(data, v.dtype, bytes.data());
+  if (!prologue_stale_ && std::memcmp(bytes.data(), dst, bytes.size()) == 0) return;
+  std::memcpy(dst, bytes.data(), bytes.size());
+  prologue_stale_ = true;
 }
 
-void Executor::run() { program_->run(); }
+void Executor::run() {
+  if (prologue_ && prologue_stale_) {
+    prologue_->run();
+    ++prologue_runs_;
+    prologue_stale_ = false;
+  }
+  program_->run();
+}
 
 HostTensor Executor::read(const std::string& name) const {
   int id = g_.find(name);

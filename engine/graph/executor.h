@@ -1,6 +1,9 @@
 // Runs a finished graph: plans memory, uploads parameters once, records one
 // command buffer (with the input uploads and output downloads it needs) and
 // replays it. Changing an input (the timestep, the latents) needs no re-recording.
+// The nodes that depend only on parameters and held inputs (Graph::hold_input) go
+// to a second command buffer, the prologue, which runs before a run only when a
+// held input has changed since the last one.
 #pragma once
 #include <map>
 #include <memory>
@@ -28,6 +31,7 @@ class Executor {
   Executor& operator=(const Executor&) = delete;
 
   // Converts to the input's dtype; the count must equal the input's element count.
+  // A held input set to the bits it already holds leaves the prologue's results as they are.
   void set_input(const std::string& name, std::span<const float> data);
   void run();
   HostTensor read(const std::string& name) const;
@@ -39,7 +43,9 @@ class Executor {
   uint64_t device_bytes() const;
   // Per node: (op label, milliseconds) of the last run, when timing was enabled.
   std::vector<std::pair<std::string, double>> timings() const { return program_->timings(); }
-  double flops() const { return flops_; }
+  double flops() const { return flops_; }  // every node's, the prologue's included
+  size_t hoisted_nodes() const { return hoisted_count_; }
+  size_t prologue_runs() const { return prologue_runs_; }
 
  private:
   struct HostLink {  // where the host reads or writes a value
@@ -57,6 +63,9 @@ class Executor {
   std::vector<vk::Buffer> arenas_;
   std::map<int, HostLink> links_;   // inputs and outputs
   std::unique_ptr<vk::Program> program_;
+  std::unique_ptr<vk::Program> prologue_;  // the hoisted nodes; null when there are none
+  bool prologue_stale_ = true;             // a held input changed since it last ran
+  size_t hoisted_count_ = 0, prologue_runs_ = 0;
   uint64_t parameter_bytes_ = 0;
   double flops_ = 0;
 };

@@ -1,5 +1,7 @@
 #include "engine/graph/graph.h"
 
+#include <cstdlib>
+
 #include "engine/error.h"
 
 namespace diffcalib {
@@ -29,6 +31,32 @@ Value Graph::input(const std::string& name, const Shape& shape, DType dtype) {
   v.kind = ValueKind::input;
   values_.push_back(std::move(v));
   return {this, static_cast<int>(values_.size() - 1)};
+}
+
+void Graph::hold_input(Value v) {
+  check(v.graph() == this, "hold_input: the value belongs to another graph");
+  check(value(v.id()).kind == ValueKind::input, "hold_input: '", value(v.id()).name, "' is not an input");
+  value(v.id()).held = true;
+}
+
+std::vector<bool> Graph::hoisted_nodes() const {
+  std::vector<bool> constant(values_.size(), false), hoisted(nodes_.size(), false);
+  // DIFFCALIB_HOIST=0: every node runs on every run (for comparisons)
+  static const bool enabled = [] {
+    const char* env = std::getenv("DIFFCALIB_HOIST");
+    return env == nullptr || std::string(env) != "0";
+  }();
+  if (!enabled) return hoisted;
+  for (size_t i = 0; i < values_.size(); ++i)
+    constant[i] = values_[i].kind == ValueKind::param || (values_[i].kind == ValueKind::input && values_[i].held);
+  for (size_t k = 0; k < nodes_.size(); ++k) {  // nodes are in order: producers first
+    const Node& n = nodes_[k];
+    bool all = !n.inputs.empty();
+    for (int in : n.inputs) all = all && constant[static_cast<size_t>(storage_of(in))];
+    hoisted[k] = all;
+    if (all) constant[static_cast<size_t>(n.output)] = true;
+  }
+  return hoisted;
 }
 
 namespace {

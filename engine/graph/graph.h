@@ -40,6 +40,7 @@ struct ValueInfo {
   int producer = -1;        // node index for intermediates
   int alias_of = -1;        // for aliases (reshape): the value whose memory this is
   bool output = false;      // kept after execution, readable by the host
+  bool held = false;        // an input set once and seldom changed (Graph::hold_input)
   bool shape_only = false;  // a parameter without values (see Graph::shape_only_param)
   bool released = false;    // its values were dropped after upload (Graph::release_parameter_values)
   std::vector<float> data;  // parameters: host values, converted to dtype on upload
@@ -100,6 +101,13 @@ class Graph {
   Value reshape(Value v, const Shape& shape);
   Value add(std::unique_ptr<Op> op, std::vector<Value> inputs, const Shape& shape, DType dtype);
   void mark_output(Value v, const std::string& name);
+  // Marks an input as one the caller sets once and seldom changes (a text embedding):
+  // the nodes that depend only on held inputs and parameters (hoisted_nodes) then run
+  // when a held input changes, not on every run. Their results are the same bits.
+  void hold_input(Value v);
+  // Per node: true when every input is a parameter, a held input or a hoisted node's
+  // result (nodes without inputs, workspaces, never are). DIFFCALIB_HOIST=0: none.
+  std::vector<bool> hoisted_nodes() const;
 
   DType activation_dtype() const { return activation_dtype_; }
   // Set by a builder whose graph will run on a CPU device (Context::cpu_kernels):

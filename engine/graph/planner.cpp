@@ -20,10 +20,16 @@ MemoryPlan plan_memory(const Graph& g, uint64_t arena_capacity, uint64_t alignme
   std::vector<int> first(n, -1), last(n, -1);
   for (size_t i = 0; i < n; ++i)
     if (values[i].kind == ValueKind::intermediate && !values[i].output) first[i] = last[i] = values[i].producer;
+  const std::vector<bool> hoisted = g.hoisted_nodes();
+  const int end = static_cast<int>(nodes.size());
   for (size_t k = 0; k < nodes.size(); ++k)
     for (int in : nodes[k].inputs) {
       int s = g.storage_of(in);
-      if (first[s] >= 0) last[s] = std::max(last[s], static_cast<int>(k));
+      if (first[s] < 0) continue;
+      // a hoisted node's result that the other nodes read outlives every run of
+      // theirs (it is made once, before them): alive from the start to the end
+      if (hoisted[static_cast<size_t>(values[s].producer)] && !hoisted[k]) first[s] = 0, last[s] = end;
+      last[s] = std::max(last[s], static_cast<int>(k));
     }
 
   std::vector<size_t> order;
