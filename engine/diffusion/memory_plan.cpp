@@ -33,8 +33,11 @@ StageMemory unet_memory(const models::UNetConfig& c, DType dt, int64_t batch, in
   Graph g(dt);
   g.set_cpu_kernels(cpu);
   g.set_winograd(winograd);
+  // as Pipeline::unet builds it: the held context's K and V stay alive all run
+  Value context = g.input("context", {1, tokens, c.cross_attention_dim}, DType::f32);
+  g.hold_input(context);
   g.mark_output(models::build_unet(g, weights, c, g.input("sample", {batch, c.in_channels, h, w}, DType::f32),
-                                   g.input("t", {batch}), g.input("context", {1, tokens, c.cross_attention_dim}, DType::f32)),
+                                   g.input("t", {batch}), context),
                 "out");
   return {graph_memory(g), weights.parameter_count()};
 }
