@@ -1,7 +1,6 @@
 #include "engine/graph/graph.h"
 
-#include <cstdlib>
-
+#include "engine/env.h"
 #include "engine/error.h"
 
 namespace diffcalib {
@@ -42,10 +41,7 @@ void Graph::hold_input(Value v) {
 std::vector<bool> Graph::hoisted_nodes() const {
   std::vector<bool> constant(values_.size(), false), hoisted(nodes_.size(), false);
   // DIFFCALIB_HOIST=0: every node runs on every run (for comparisons)
-  static const bool enabled = [] {
-    const char* env = std::getenv("DIFFCALIB_HOIST");
-    return env == nullptr || std::string(env) != "0";
-  }();
+  static const bool enabled = env_switch_on("DIFFCALIB_HOIST");
   if (!enabled) return hoisted;
   for (size_t i = 0; i < values_.size(); ++i)
     constant[i] = values_[i].kind == ValueKind::param || (values_[i].kind == ValueKind::input && values_[i].held);

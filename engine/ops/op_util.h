@@ -8,6 +8,7 @@
 #include <string>
 #include <utility>
 
+#include "engine/env.h"
 #include "engine/error.h"
 #include "engine/graph/dispatcher.h"
 #include "engine/graph/graph.h"
@@ -16,10 +17,7 @@ namespace diffcalib::ops::detail {
 
 // A CPU-device kernel switch: on unless the environment sets `name` to "0" (for
 // comparisons: DIFFCALIB_WINOGRAD, DIFFCALIB_SMALLCONV, DIFFCALIB_ATTENTION_ROWS).
-inline bool kernel_switch_on(const char* name) {
-  const char* env = std::getenv(name);
-  return env == nullptr || std::string(env) != "0";
-}
+inline bool kernel_switch_on(const char* name) { return env_switch_on(name); }
 
 inline Graph& graph_of(const char* op, std::initializer_list<Value> vs) {
   Graph* g = nullptr;

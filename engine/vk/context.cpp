@@ -6,6 +6,7 @@
 #include <cstdlib>
 #include <cstring>
 
+#include "engine/env.h"
 #include "engine/error.h"
 
 namespace diffcalib::vk {
@@ -204,7 +205,7 @@ Context::Context(const ContextOptions& options) {
         kernels, "'");
   cpu_kernels_ = kernels.empty() ? is_cpu() : kernels == "cpu";
   storage_outputs_ = options.storage_outputs;
-  if (const char* env = std::getenv("DIFFCALIB_STORAGE_OUTPUTS")) storage_outputs_ = storage_outputs_ && std::string(env) != "0";
+  storage_outputs_ = storage_outputs_ && env_switch_on("DIFFCALIB_STORAGE_OUTPUTS");
   cache_dir_ = options.cache_dir.empty() ? default_cache_dir() : (options.cache_dir == "-" ? "" : options.cache_dir);
 }
 
