@@ -1,17 +1,24 @@
 #!/bin/bash
 # Every measurement of the README's performance section, in one run:
 #   tools/bench/run_all.sh [OUT]   (default /tmp/perf; needs build/, .venv and /tmp/sd21,
-#                                   see tools/bench/make_sd21_folder.py)
+#                                   see tools/bench/make_sd21_folder.py; a folder of configs
+#                                   alone, without weights, runs both sides on random weights)
 # Stop anything else that uses the CPU first: the figures swing with load.
 set -eu
 cd "$(dirname "$0")/../.."
 out=${1:-/tmp/perf}
 model=${SD21:-/tmp/sd21}
 mkdir -p "$out"
-.venv/bin/python tools/bench/unet_step.py "$model" --res 256 --batch 1 --precision fp32 --reps 3 > "$out/step256_fp32.json"
-build/diffcalib bench --model "$model" --processing-res 256 --unet-only --steps 3 --precision fp16 --json > "$out/step256_fp16.json"
-build/diffcalib bench --model "$model" --processing-res 768 --unet-only --steps 2 --precision fp32 --profile --json > "$out/step768_fp32.json"
-build/diffcalib bench --model "$model" --processing-res 768 --unet-only --steps 1 --precision fp16 --json > "$out/step768_fp16.json"
+# no U-Net checkpoint in the folder: random weights on both sides
+py_random=() random=()
+shopt -s nullglob
+weights=("$model"/unet/*.safetensors "$model"/unet/*.bin)
+shopt -u nullglob
+if [ ${#weights[@]} -eq 0 ]; then py_random=(--random) random=(--random-weights); fi
+.venv/bin/python tools/bench/unet_step.py "$model" "${py_random[@]}" --res 256 --batch 1 --precision fp32 --reps 3 > "$out/step256_fp32.json"
+build/diffcalib bench --model "$model" "${random[@]}" --processing-res 256 --unet-only --steps 3 --precision fp16 --json > "$out/step256_fp16.json"
+build/diffcalib bench --model "$model" "${random[@]}" --processing-res 768 --unet-only --steps 2 --precision fp32 --profile --json > "$out/step768_fp32.json"
+build/diffcalib bench --model "$model" "${random[@]}" --processing-res 768 --unet-only --steps 1 --precision fp16 --json > "$out/step768_fp16.json"
 for p in fp32 fp16; do
   build/diffcalib info "$model" --processing-res 768 --batch 10 --precision $p --max-device-memory 4 > "$out/plan768_$p.txt"
 done
