@@ -223,7 +223,7 @@ bool attention_via_gemm(int64_t head_dim, int64_t keys) {
 // than the GEMMs and 2 slower) and its one counted loop, over key blocks, stays under
 // lavapipe's loop limit.
 bool attention_by_rows(const Graph& g, int64_t head_dim, int64_t keys) {
-  static const bool enabled = kernel_switch_on("DIFFCALIB_ATTENTION_ROWS");
+  static const bool enabled = env_switch_on("DIFFCALIB_ATTENTION_ROWS");
   return enabled && g.cpu_kernels() && head_dim % 4 == 0 && head_dim <= 64 && keys / kRowsKeyBlock < 60000;
 }
 

@@ -127,7 +127,7 @@ std::optional<Value> blocked_weight(Value w) {
 // where the tiled kernel runs instead: a tile is up to 32 pixels, whole rows.
 int64_t small_conv_tile_rows(int stride, int64_t H, int64_t W, int64_t Ho, int64_t Wo) {
   if ((Wo != 4 && Wo != 8 && Wo != 12) || W != stride * Wo || H != stride * Ho) return 0;
-  static const bool enabled = kernel_switch_on("DIFFCALIB_SMALLCONV");  // 0: the tiled kernel
+  static const bool enabled = env_switch_on("DIFFCALIB_SMALLCONV");  // 0: the tiled kernel
   if (!enabled) return 0;
   int64_t tr = std::min<int64_t>(Ho, 32 / Wo);
   while (Ho % tr != 0) --tr;

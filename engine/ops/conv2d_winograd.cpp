@@ -152,8 +152,8 @@ class WinogradConvNode : public Op {
 
 std::optional<Value> winograd_conv3x3(Value x, Value weight, Value bias, Value residual, float output_scale) {
   Graph& g = *x.graph();
-  static const bool enabled = kernel_switch_on("DIFFCALIB_WINOGRAD");
-  static const bool enabled2 = kernel_switch_on("DIFFCALIB_WINOGRAD2");  // F(2x2) alone
+  static const bool enabled = env_switch_on("DIFFCALIB_WINOGRAD");
+  static const bool enabled2 = env_switch_on("DIFFCALIB_WINOGRAD2");  // F(2x2) alone
   const int64_t B = x.dim(0), Ci = x.dim(1), H = x.dim(2), W = x.dim(3), Co = weight.dim(0);
   const ValueInfo& w = g.value(g.storage_of(weight.id()));
   // Where it pays on lavapipe (`bench --op conv`, README's Performance section): 64

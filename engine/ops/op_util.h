@@ -1,6 +1,5 @@
 // Helpers shared by the op files (not part of the public op API).
 #pragma once
-#include <cstdlib>
 #include <functional>
 #include <memory>
 #include <optional>
@@ -14,10 +13,6 @@
 #include "engine/graph/graph.h"
 
 namespace diffcalib::ops::detail {
-
-// A CPU-device kernel switch: on unless the environment sets `name` to "0" (for
-// comparisons: DIFFCALIB_WINOGRAD, DIFFCALIB_SMALLCONV, DIFFCALIB_ATTENTION_ROWS).
-inline bool kernel_switch_on(const char* name) { return env_switch_on(name); }
 
 inline Graph& graph_of(const char* op, std::initializer_list<Value> vs) {
   Graph* g = nullptr;
