@@ -25,12 +25,18 @@ class Cancelled : public Error {
 // Shapes print as [1, 2, 3] in messages (defined in engine/graph/tensor.cpp).
 std::ostream& operator<<(std::ostream& o, const std::vector<int64_t>& shape);
 
-// Builds a message from streamable parts: fail("conv2d: weight ", shape, " ...").
+// A message from streamable parts: message("conv2d: weight ", shape, " ...").
 template <typename... Parts>
-[[noreturn]] void fail(Parts&&... parts) {
+std::string message(Parts&&... parts) {
   std::ostringstream s;
   (s << ... << std::forward<Parts>(parts));
-  throw Error(s.str());
+  return s.str();
+}
+
+// Throws an Error with the message of `parts`: fail("conv2d: weight ", shape, " ...").
+template <typename... Parts>
+[[noreturn]] void fail(Parts&&... parts) {
+  throw Error(message(std::forward<Parts>(parts)...));
 }
 
 template <typename... Parts>

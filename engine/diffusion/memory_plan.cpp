@@ -77,6 +77,18 @@ std::string RunPlan::describe(int64_t ensemble, int64_t h, int64_t w) const {
 
 namespace {
 
+// A stage that does not fit the budget or the device's bindings: plan_run then tries
+// the direct convolutions, whose weights are smaller.
+class DoesNotFit : public Error {
+ public:
+  using Error::Error;
+};
+
+template <typename... Parts>
+void check_fits(bool ok, Parts&&... parts) {
+  if (!ok) throw DoesNotFit(message(std::forward<Parts>(parts)...));
+}
+
 // The plan with Winograd convolutions on or off in every stage's graph.
 RunPlan plan_with(const models::UNetConfig& unet, const models::VaeConfig& vae, DType dt, const PlanRequest& r,
                   bool winograd) {
@@ -89,7 +101,7 @@ RunPlan plan_with(const models::UNetConfig& unet, const models::VaeConfig& vae, 
   p.winograd = winograd;
 
   p.encoder = encoder_memory(vae, dt, r.height, r.width, cpu, winograd).memory;
-  check(fits(p.encoder), "the VAE encoder at ", r.width, "x", r.height, " needs ", mib(with_headroom(p.encoder.total())),
+  check_fits(fits(p.encoder), "the VAE encoder at ", r.width, "x", r.height, " needs ", mib(with_headroom(p.encoder.total())),
         ", more than the device-memory budget of ", mib(r.budget), " (use a smaller --processing-res or raise --max-device-memory)");
 
   // the largest member batch that fits (binary search; memory grows with the batch)
@@ -97,7 +109,7 @@ RunPlan plan_with(const models::UNetConfig& unet, const models::VaeConfig& vae, 
   p.unet = unet_memory(unet, dt, hi, h, w, r.context_tokens, cpu, winograd).memory;
   if (!fits(p.unet)) {
     GraphMemory one = unet_memory(unet, dt, 1, h, w, r.context_tokens, cpu, winograd).memory;
-    check(fits(one), "one U-Net call at latent ", w, "x", h, " needs ", mib(with_headroom(one.total())),
+    check_fits(fits(one), "one U-Net call at latent ", w, "x", h, " needs ", mib(with_headroom(one.total())),
           ", more than the device-memory budget of ", mib(r.budget), " (use a smaller --processing-res, fp16, or raise --max-device-memory)");
     GraphMemory best = one;
     while (hi - lo > 1) {
@@ -158,9 +170,9 @@ RunPlan plan_with(const models::UNetConfig& unet, const models::VaeConfig& vae, 
       p.tile_h = t.th, p.tile_w = t.tw, p.overlap = t.overlap, p.decoder = m, found = true;
       break;
     }
-    check(found || r.budget == 0, "the VAE decoder does not fit the device-memory budget of ", mib(r.budget),
+    check_fits(found || r.budget == 0, "the VAE decoder does not fit the device-memory budget of ", mib(r.budget),
           " even in 4x4 latent tiles (raise --max-device-memory)");
-    check(found, "the VAE decoder's activations exceed the device's per-binding limit of ",
+    check_fits(found, "the VAE decoder's activations exceed the device's per-binding limit of ",
           r.max_activation_elements, " elements even in 4x4 latent tiles");
   }
   return p;
@@ -175,7 +187,7 @@ RunPlan plan_run(const models::UNetConfig& unet, const models::VaeConfig& vae, D
   if (r.cpu_kernels && r.budget > 0 && dt == DType::f32) {
     try {
       return plan_with(unet, vae, dt, r, true);
-    } catch (const Error&) {
+    } catch (const DoesNotFit&) {
     }
     return plan_with(unet, vae, dt, r, false);
   }
