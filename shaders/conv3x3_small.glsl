@@ -7,7 +7,12 @@
 // of the WO-wide image, each for its own 8 output channels. The tile's input rows are
 // then the same fetch in every lane (about one load), and a lane's only per-lane
 // fetches are its weights: per input channel 9 of them (fp16: one texel a tap, fp32:
-// two) feed 9 * TR * WO * 2 vec4 FMAs. The weights come blocked as
+// two) feed 9 * TR * WO * 2 vec4 FMAs. A step fetches CB channels' rows and weights,
+// then takes one output pixel at a time, its 8 sums in registers over the step's
+// taps: lavapipe keeps the TR * WO * 8 sums of a lane on the stack, and updating
+// every sum once a tap stored each again after every multiply-add (1.4-3x slower,
+// most on Mesa 25). Each sum still runs over the channels, then the taps, in order.
+// The weights come blocked as
 // [Cp / BW, Ci * 9, BW] (conv2d.cpp: Cp is Co rounded up to eights, the extra channels
 // zero and never stored). The output rows are whole vec4 texels.
 #include "common.glsl"
@@ -22,6 +27,7 @@ layout(constant_id = 4) const int TR = 4;   // output rows per tile; Ho % TR == 
 layout(constant_id = 5) const int BW = 16;  // output channels per block of the weights: 8 or 16
 layout(constant_id = 6) const int S = 1;    // stride, both axes: 1 or 2
 layout(constant_id = 7) const int PAD = 1;  // top and left padding: 1, or 0 (S = 2)
+layout(constant_id = 8) const int CB = 1;   // input channels a step: Ci % CB == 0
 INPUT(0, X4);
 #if H8
 layout(set = 0, binding = 1) uniform utextureBuffer W4;
@@ -52,36 +58,44 @@ void main() {
 
   int xbase = p.x_off4 + b * p.x_sb4;
   int wi = p.w_off4 + co0 / BW * p.w_blk4 + co0 % BW / WPT;  // the lane's first tap, in texels
-  for (int ci = 0; ci < p.Ci; ++ci, xbase += plane4) {
-    // seg[r][PAD + x]: input row S * oy0 + r - PAD, column x; the columns past the
-    // input are the padding
-    float seg[S * (TR - 1) + 3][S * WO + 2];
-    [[unroll]] for (int r = 0; r < S * (TR - 1) + 3; ++r) {
-      const int iy = S * oy0 + r - PAD;
-      const bool ok = iy >= 0 && iy < p.H;
-      const int t = xbase + (ok ? iy : 0) * row4;
-      seg[r][0] = seg[r][S * WO] = seg[r][S * WO + 1] = 0.0;  // the input row's data overwrites its own
-      [[unroll]] for (int q = 0; q < row4; ++q) {
-        const vec4 v = ok ? texelFetch(X4, t + q) : vec4(0.0);
-        seg[r][PAD + 4 * q] = v.x, seg[r][PAD + 4 * q + 1] = v.y, seg[r][PAD + 4 * q + 2] = v.z,
-                    seg[r][PAD + 4 * q + 3] = v.w;
-      }
-    }
-    [[unroll]] for (int tap = 0; tap < 9; ++tap, wi += BW / WPT) {
-#if H8
-      const uvec4 h = texelFetch(W4, wi);
-      const vec4 w0 = vec4(unpackHalf2x16(h.x), unpackHalf2x16(h.y)), w1 = vec4(unpackHalf2x16(h.z), unpackHalf2x16(h.w));
-#else
-      const vec4 w0 = texelFetch(W4, wi), w1 = texelFetch(W4, wi + 1);
-#endif
-      const int ky = tap / 3, kx = tap % 3;
-      [[unroll]] for (int r = 0; r < TR; ++r)
-        [[unroll]] for (int j = 0; j < WO; ++j) {
-          const float xv = seg[S * r + ky][S * j + kx];
-          acc[r][j][0] = fma(vec4(xv), w0, acc[r][j][0]);
-          acc[r][j][1] = fma(vec4(xv), w1, acc[r][j][1]);
+  for (int ci = 0; ci < p.Ci; ci += CB, xbase += CB * plane4) {
+    // seg[c][r][PAD + x]: channel ci + c, input row S * oy0 + r - PAD, column x; the
+    // columns past the input are the padding
+    float seg[CB][S * (TR - 1) + 3][S * WO + 2];
+    [[unroll]] for (int c = 0; c < CB; ++c)
+      [[unroll]] for (int r = 0; r < S * (TR - 1) + 3; ++r) {
+        const int iy = S * oy0 + r - PAD;
+        const bool ok = iy >= 0 && iy < p.H;
+        const int t = xbase + c * plane4 + (ok ? iy : 0) * row4;
+        seg[c][r][0] = seg[c][r][S * WO] = seg[c][r][S * WO + 1] = 0.0;  // the input row's data overwrites its own
+        [[unroll]] for (int q = 0; q < row4; ++q) {
+          const vec4 v = ok ? texelFetch(X4, t + q) : vec4(0.0);
+          seg[c][r][PAD + 4 * q] = v.x, seg[c][r][PAD + 4 * q + 1] = v.y, seg[c][r][PAD + 4 * q + 2] = v.z,
+                            seg[c][r][PAD + 4 * q + 3] = v.w;
         }
-    }
+      }
+    vec4 w[CB][9][2];
+    [[unroll]] for (int c = 0; c < CB; ++c)
+      [[unroll]] for (int tap = 0; tap < 9; ++tap, wi += BW / WPT) {
+#if H8
+        const uvec4 h = texelFetch(W4, wi);
+        w[c][tap][0] = vec4(unpackHalf2x16(h.x), unpackHalf2x16(h.y)), w[c][tap][1] = vec4(unpackHalf2x16(h.z), unpackHalf2x16(h.w));
+#else
+        w[c][tap][0] = texelFetch(W4, wi), w[c][tap][1] = texelFetch(W4, wi + 1);
+#endif
+      }
+    // each output pixel's 8 sums in registers over the CB channels' taps
+    [[unroll]] for (int r = 0; r < TR; ++r)
+      [[unroll]] for (int j = 0; j < WO; ++j) {
+        vec4 a0 = acc[r][j][0], a1 = acc[r][j][1];
+        [[unroll]] for (int c = 0; c < CB; ++c)
+          [[unroll]] for (int tap = 0; tap < 9; ++tap) {
+            const float xv = seg[c][S * r + tap / 3][S * j + tap % 3];
+            a0 = fma(vec4(xv), w[c][tap][0], a0);
+            a1 = fma(vec4(xv), w[c][tap][1], a1);
+          }
+        acc[r][j][0] = a0, acc[r][j][1] = a1;
+      }
   }
 
   const int npix = p.H / S * WO;
