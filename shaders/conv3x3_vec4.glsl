@@ -29,6 +29,7 @@ layout(constant_id = 6) const int CO4 = 2;  // output channels per invocation, i
 layout(constant_id = 7) const int S = 1;    // stride, both axes: 1 or 2
 layout(constant_id = 8) const int PAD = 1;  // top and left padding: 1, or 0 (S = 2)
 layout(constant_id = 9) const int BW4 = 4;  // texels across a block of the weights (CO4 <= BW4)
+layout(constant_id = 10) const int PIXEL_MAJOR = 0;  // CPU devices: 1, the sums' order below
 INPUT(0, X4);
 #if H8
 layout(set = 0, binding = 1) uniform utextureBuffer W4;
@@ -85,43 +86,82 @@ void main() {
   int xbase = p.x_off4 + b * p.x_sb4 + (ix0 >> 2);
   // in texels of the weights: a block is BW4 / WT of them a tap
   const int wbase = p.w_off4 + co0 / (4 * BW4) * p.w_blk4 + (co0 >> 2) % BW4 / WT;
-  for (int ci = 0; ci < p.Ci; ++ci, xbase += plane4) {
-    // tiles of several rows fetch the channel's 9 taps once; single rows fetch each
-    // tap where it is used (fewer live registers)
-    vec4 wts[9][CO4];
-    if (ROWS > 1) {
+  if (PIXEL_MAJOR == 1) {
+    // Per input channel: its input rows and 9 taps, then one output pixel at a time,
+    // its 4 * CO4 sums in registers over the taps. Lavapipe keeps the tile's sums on
+    // the stack, and updating each once a tap (the order below) stored it again after
+    // every multiply-add. Each sum runs over the taps in the same order as below.
+    // (Steps of 2 or 4 channels, as conv3x3_small takes, were no faster here.)
+    for (int ci = 0; ci < p.Ci; ++ci, xbase += plane4) {
+      vec4 wts[9][CO4];
       [[unroll]] for (int tap = 0; tap < 9; ++tap)
         [[unroll]] for (int c = 0; c < CO4; ++c) { FETCH_W(wts[tap], wbase + ((ci * 9 + tap) * BW4 + c) / WT, c); }
-    }
-    [[unroll]] for (int r = 0; r < S * (ROWS - 1) + 3; ++r) {
-      const int iy = S * oy0 + r - PAD;
-      const bool row_ok = iy >= 0 && iy < p.H;
-      const int t = xbase + (row_ok ? iy : 0) * row4;
-      // texels: one left of the tile, TN / 4 under it, one right of it
-      vec4 tx[MID + 2];
-      tx[0] = texelFetch(X4, has_left ? t - 1 : t);
-      [[unroll]] for (int q = 0; q < MID; ++q) tx[q + 1] = texelFetch(X4, t + q);
-      tx[MID + 1] = texelFetch(X4, has_right ? t + MID : t);
-      if (!has_left) tx[0] = vec4(0.0);
-      if (!has_right) tx[MID + 1] = vec4(0.0);
-      float seg[4 * MID + 8];  // seg[4] is input column ix0
-      [[unroll]] for (int q = 0; q < MID + 2; ++q) {
-        vec4 v = row_ok ? tx[q] : vec4(0.0);
-        seg[4 * q] = v.x, seg[4 * q + 1] = v.y, seg[4 * q + 2] = v.z, seg[4 * q + 3] = v.w;
+      float seg[S * (ROWS - 1) + 3][4 * MID + 8];  // seg[r][4] is input column ix0 of row S * oy0 + r - PAD
+      [[unroll]] for (int r = 0; r < S * (ROWS - 1) + 3; ++r) {
+        const int iy = S * oy0 + r - PAD;
+        const bool row_ok = iy >= 0 && iy < p.H;
+        const int t = xbase + (row_ok ? iy : 0) * row4;
+        vec4 tx[MID + 2];
+        tx[0] = texelFetch(X4, has_left ? t - 1 : t);
+        [[unroll]] for (int q = 0; q < MID; ++q) tx[q + 1] = texelFetch(X4, t + q);
+        tx[MID + 1] = texelFetch(X4, has_right ? t + MID : t);
+        if (!has_left) tx[0] = vec4(0.0);
+        if (!has_right) tx[MID + 1] = vec4(0.0);
+        [[unroll]] for (int q = 0; q < MID + 2; ++q) {
+          vec4 v = row_ok ? tx[q] : vec4(0.0);
+          seg[r][4 * q] = v.x, seg[r][4 * q + 1] = v.y, seg[r][4 * q + 2] = v.z, seg[r][4 * q + 3] = v.w;
+        }
       }
-      // input row r feeds output row (r - ky) / S through kernel row ky
-      [[unroll]] for (int ky = 0; ky < 3; ++ky) {
-        const int orow = (r - ky) / S;
-        if (r < ky || (r - ky) % S != 0 || orow >= ROWS) continue;
-        [[unroll]] for (int kx = 0; kx < 3; ++kx) {
-          vec4 w[CO4];
-          [[unroll]] for (int c = 0; c < CO4; ++c) {
-            if (ROWS > 1) w[c] = wts[ky * 3 + kx][c];
-            else { FETCH_W(w, wbase + (((ci * 3 + ky) * 3 + kx) * BW4 + c) / WT, c); }
+      [[unroll]] for (int r = 0; r < ROWS; ++r)
+        [[unroll]] for (int j = 0; j < TN; ++j) {
+          vec4 a[CO4];
+          [[unroll]] for (int c = 0; c < CO4; ++c) a[c] = acc[r][j][c];
+          [[unroll]] for (int tap = 0; tap < 9; ++tap) {
+            const float xv = seg[S * r + tap / 3][4 + S * j + tap % 3 - PAD];
+            [[unroll]] for (int c = 0; c < CO4; ++c) a[c] = fma(vec4(xv), wts[tap][c], a[c]);
           }
-          [[unroll]] for (int j = 0; j < TN; ++j) {
-            float xv = seg[4 + S * j + kx - PAD];
-            [[unroll]] for (int c = 0; c < CO4; ++c) acc[orow][j][c] = fma(vec4(xv), w[c], acc[orow][j][c]);
+          [[unroll]] for (int c = 0; c < CO4; ++c) acc[r][j][c] = a[c];
+        }
+    }
+  } else {
+    for (int ci = 0; ci < p.Ci; ++ci, xbase += plane4) {
+      // tiles of several rows fetch the channel's 9 taps once; single rows fetch each
+      // tap where it is used (fewer live registers)
+      vec4 wts[9][CO4];
+      if (ROWS > 1) {
+        [[unroll]] for (int tap = 0; tap < 9; ++tap)
+          [[unroll]] for (int c = 0; c < CO4; ++c) { FETCH_W(wts[tap], wbase + ((ci * 9 + tap) * BW4 + c) / WT, c); }
+      }
+      [[unroll]] for (int r = 0; r < S * (ROWS - 1) + 3; ++r) {
+        const int iy = S * oy0 + r - PAD;
+        const bool row_ok = iy >= 0 && iy < p.H;
+        const int t = xbase + (row_ok ? iy : 0) * row4;
+        // texels: one left of the tile, TN / 4 under it, one right of it
+        vec4 tx[MID + 2];
+        tx[0] = texelFetch(X4, has_left ? t - 1 : t);
+        [[unroll]] for (int q = 0; q < MID; ++q) tx[q + 1] = texelFetch(X4, t + q);
+        tx[MID + 1] = texelFetch(X4, has_right ? t + MID : t);
+        if (!has_left) tx[0] = vec4(0.0);
+        if (!has_right) tx[MID + 1] = vec4(0.0);
+        float seg[4 * MID + 8];  // seg[4] is input column ix0
+        [[unroll]] for (int q = 0; q < MID + 2; ++q) {
+          vec4 v = row_ok ? tx[q] : vec4(0.0);
+          seg[4 * q] = v.x, seg[4 * q + 1] = v.y, seg[4 * q + 2] = v.z, seg[4 * q + 3] = v.w;
+        }
+        // input row r feeds output row (r - ky) / S through kernel row ky
+        [[unroll]] for (int ky = 0; ky < 3; ++ky) {
+          const int orow = (r - ky) / S;
+          if (r < ky || (r - ky) % S != 0 || orow >= ROWS) continue;
+          [[unroll]] for (int kx = 0; kx < 3; ++kx) {
+            vec4 w[CO4];
+            [[unroll]] for (int c = 0; c < CO4; ++c) {
+              if (ROWS > 1) w[c] = wts[ky * 3 + kx][c];
+              else { FETCH_W(w, wbase + (((ci * 3 + ky) * 3 + kx) * BW4 + c) / WT, c); }
+            }
+            [[unroll]] for (int j = 0; j < TN; ++j) {
+              float xv = seg[4 + S * j + kx - PAD];
+              [[unroll]] for (int c = 0; c < CO4; ++c) acc[orow][j][c] = fma(vec4(xv), w[c], acc[orow][j][c]);
+            }
           }
         }
       }

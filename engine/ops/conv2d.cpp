@@ -193,6 +193,15 @@ class Conv3x3Vec4Node : public Op {
     // image of 640 channels at 16x16: 43 against 31-46; 10 samples at 16x16 and one
     // at 24x24 within 5 %), so they keep this kernel.
     const int64_t small_rows = cpu ? small_conv_tile_rows(stride_, H, W, Ho, Wo) : 0;
+    // CPU devices: each output pixel's sums in registers over an input channel's taps
+    // (conv3x3_vec4.glsl). Lavapipe, `bench --op conv`, DIFFCALIB_PIXELMAJOR=0 against
+    // it, minima of 2-3 interleaved rounds (ms): fp32 direct (DIFFCALIB_WINOGRAD=0) one
+    // image of 320 channels at 96x96 428 -> 295, 640 at 48x48 416 -> 291, 1280 at
+    // 24x24 595 -> 390; fp16 320 at 96x96 757 -> 330, 640 at 48x48 520 -> 381; the
+    // shipped VAE's 16 channels at 128x128 4.6 -> 3.4, 10 samples of its U-Net's 64 at
+    // 16x16 9.1 -> 3.6. GPUs keep the other order: their sums are in registers anyway.
+    static const bool pixel_major_on = env_switch_on("DIFFCALIB_PIXELMAJOR");
+    const bool pixel_major = cpu && pixel_major_on;
     for (int64_t b0 = 0; b0 < B; b0 += batch_chunk) {
       const int64_t nb = std::min(batch_chunk, B - b0);
       // 32 invocations per workgroup, on channels rather than idle tiles for small images
@@ -261,7 +270,8 @@ class Conv3x3Vec4Node : public Op {
         const char* shader = packed ? (o4 ? "conv3x3_h8_o4" : "conv3x3_h8") : (o4 ? "conv3x3_vec4_o4" : "conv3x3_vec4");
         d.dispatch(shader,
                    {wg_x, wg_y, first && bias_ ? 1u : 0u, first ? (residual_ ? 1u : 0u) : 1u, tn, rows, co4,
-                    static_cast<uint32_t>(stride_), static_cast<uint32_t>(pad_), static_cast<uint32_t>(bw / 4)},
+                    static_cast<uint32_t>(stride_), static_cast<uint32_t>(pad_), static_cast<uint32_t>(bw / 4),
+                    pixel_major ? 1u : 0u},
                    {*wx, *ww, wb, first ? wr : wp}, target, p, groups, name());
       }
     }
