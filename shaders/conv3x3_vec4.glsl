@@ -64,6 +64,27 @@ layout(push_constant) uniform P {
   int Ho, Wo;
 } p;
 
+const int MID = S * TN / 4;  // input texels under a tile row
+
+// Fills DST, a float[4 * MID + 8], with input row IY of the channel whose plane
+// starts at texel xbase, around the tile: one texel left of it, MID under it, one
+// right of it (DST[4] is the tile's first input column); zeros outside the image.
+#define INPUT_ROW(DST, IY)                                                                                         \
+  {                                                                                                                \
+    const bool row_ok_ = (IY) >= 0 && (IY) < p.H;                                                                  \
+    const int t_ = xbase + (row_ok_ ? (IY) : 0) * row4;                                                            \
+    vec4 tx_[MID + 2];                                                                                             \
+    tx_[0] = texelFetch(X4, has_left ? t_ - 1 : t_);                                                               \
+    [[unroll]] for (int q_ = 0; q_ < MID; ++q_) tx_[q_ + 1] = texelFetch(X4, t_ + q_);                             \
+    tx_[MID + 1] = texelFetch(X4, has_right ? t_ + MID : t_);                                                      \
+    if (!has_left) tx_[0] = vec4(0.0);                                                                             \
+    if (!has_right) tx_[MID + 1] = vec4(0.0);                                                                      \
+    [[unroll]] for (int q_ = 0; q_ < MID + 2; ++q_) {                                                              \
+      const vec4 v_ = row_ok_ ? tx_[q_] : vec4(0.0);                                                               \
+      DST[4 * q_] = v_.x, DST[4 * q_ + 1] = v_.y, DST[4 * q_ + 2] = v_.z, DST[4 * q_ + 3] = v_.w;                  \
+    }                                                                                                              \
+  }
+
 void main() {
   // x runs over the tiles of every sample, so the lanes that share a weight fetch
   // (the same output channels) can be tiles of different samples in small images
@@ -74,7 +95,6 @@ void main() {
   const int oy0 = (tile / tiles_per_row) * ROWS, ox0 = (tile % tiles_per_row) * TN;
   if (b >= p.samples || co0 >= p.Co) return;
   const int ix0 = S * ox0;  // the input column under the tile's first pixel
-  const int MID = S * TN / 4;  // texels under the tile
   const bool has_left = ix0 > 0, has_right = ix0 + S * TN < p.Wd;
   const int row4 = p.Wd >> 2, plane4 = p.H * row4;
 
@@ -96,22 +116,8 @@ void main() {
       vec4 wts[9][CO4];
       [[unroll]] for (int tap = 0; tap < 9; ++tap)
         [[unroll]] for (int c = 0; c < CO4; ++c) { FETCH_W(wts[tap], wbase + ((ci * 9 + tap) * BW4 + c) / WT, c); }
-      float seg[S * (ROWS - 1) + 3][4 * MID + 8];  // seg[r][4] is input column ix0 of row S * oy0 + r - PAD
-      [[unroll]] for (int r = 0; r < S * (ROWS - 1) + 3; ++r) {
-        const int iy = S * oy0 + r - PAD;
-        const bool row_ok = iy >= 0 && iy < p.H;
-        const int t = xbase + (row_ok ? iy : 0) * row4;
-        vec4 tx[MID + 2];
-        tx[0] = texelFetch(X4, has_left ? t - 1 : t);
-        [[unroll]] for (int q = 0; q < MID; ++q) tx[q + 1] = texelFetch(X4, t + q);
-        tx[MID + 1] = texelFetch(X4, has_right ? t + MID : t);
-        if (!has_left) tx[0] = vec4(0.0);
-        if (!has_right) tx[MID + 1] = vec4(0.0);
-        [[unroll]] for (int q = 0; q < MID + 2; ++q) {
-          vec4 v = row_ok ? tx[q] : vec4(0.0);
-          seg[r][4 * q] = v.x, seg[r][4 * q + 1] = v.y, seg[r][4 * q + 2] = v.z, seg[r][4 * q + 3] = v.w;
-        }
-      }
+      float seg[S * (ROWS - 1) + 3][4 * MID + 8];  // seg[r]: input row S * oy0 + r - PAD
+      [[unroll]] for (int r = 0; r < S * (ROWS - 1) + 3; ++r) INPUT_ROW(seg[r], S * oy0 + r - PAD)
       [[unroll]] for (int r = 0; r < ROWS; ++r)
         [[unroll]] for (int j = 0; j < TN; ++j) {
           vec4 a[CO4];
@@ -133,21 +139,8 @@ void main() {
           [[unroll]] for (int c = 0; c < CO4; ++c) { FETCH_W(wts[tap], wbase + ((ci * 9 + tap) * BW4 + c) / WT, c); }
       }
       [[unroll]] for (int r = 0; r < S * (ROWS - 1) + 3; ++r) {
-        const int iy = S * oy0 + r - PAD;
-        const bool row_ok = iy >= 0 && iy < p.H;
-        const int t = xbase + (row_ok ? iy : 0) * row4;
-        // texels: one left of the tile, TN / 4 under it, one right of it
-        vec4 tx[MID + 2];
-        tx[0] = texelFetch(X4, has_left ? t - 1 : t);
-        [[unroll]] for (int q = 0; q < MID; ++q) tx[q + 1] = texelFetch(X4, t + q);
-        tx[MID + 1] = texelFetch(X4, has_right ? t + MID : t);
-        if (!has_left) tx[0] = vec4(0.0);
-        if (!has_right) tx[MID + 1] = vec4(0.0);
-        float seg[4 * MID + 8];  // seg[4] is input column ix0
-        [[unroll]] for (int q = 0; q < MID + 2; ++q) {
-          vec4 v = row_ok ? tx[q] : vec4(0.0);
-          seg[4 * q] = v.x, seg[4 * q + 1] = v.y, seg[4 * q + 2] = v.z, seg[4 * q + 3] = v.w;
-        }
+        float seg[4 * MID + 8];
+        INPUT_ROW(seg, S * oy0 + r - PAD)
         // input row r feeds output row (r - ky) / S through kernel row ky
         [[unroll]] for (int ky = 0; ky < 3; ++ky) {
           const int orow = (r - ky) / S;
