@@ -134,10 +134,11 @@ int64_t small_conv_tile_rows(int stride, int64_t H, int64_t W, int64_t Ho, int64
   return tr;
 }
 
-// Input channels a step of conv3x3_small: 4, else 2, else 1, whichever divides Ci.
-// Its stack holds the step's input rows and weights (about 17 KiB of the 8 lanes at 4;
-// 8 was no faster, 1 3-10 % slower at 8x8).
-static uint32_t small_channels_per_step(int64_t Ci) { return Ci % 4 == 0 ? 4 : Ci % 2 == 0 ? 2 : 1; }
+// Input channels a step of conv3x3_small: 2 where they divide Ci, else 1. At 8x8, 1
+// was 3-10 % slower; 4 and 8 were no faster than 2, and 4 took the shipped model's
+// first calibration on a machine without a shader cache from 47 to 78 s (LLVM
+// compiling the unrolled body).
+static uint32_t small_channels_per_step(int64_t Ci) { return Ci % 2 == 0 ? 2 : 1; }
 
 // 3x3, stride 1 or 2, over rows of whole vec4 texels (shaders/conv3x3_vec4.comp), with
 // the weights blocked once (blocked_weight). `pad` is the top and left padding.
