@@ -1,8 +1,7 @@
 // Switches read from the environment, for comparisons: on unless the variable is
 // set to "0" (the CPU-device kernels' DIFFCALIB_WINOGRAD, DIFFCALIB_WINOGRAD2,
 // DIFFCALIB_SMALLCONV, DIFFCALIB_PIXELMAJOR, DIFFCALIB_ATTENTION_ROWS;
-// DIFFCALIB_STORAGE_OUTPUTS,
-// DIFFCALIB_HOIST).
+// DIFFCALIB_STORAGE_OUTPUTS, DIFFCALIB_HOIST).
 #pragma once
 #include <cstdlib>
 #include <string>

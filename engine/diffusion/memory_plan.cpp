@@ -102,7 +102,7 @@ RunPlan plan_with(const models::UNetConfig& unet, const models::VaeConfig& vae, 
 
   p.encoder = encoder_memory(vae, dt, r.height, r.width, cpu, winograd).memory;
   check_fits(fits(p.encoder), "the VAE encoder at ", r.width, "x", r.height, " needs ", mib(with_headroom(p.encoder.total())),
-        ", more than the device-memory budget of ", mib(r.budget), " (use a smaller --processing-res or raise --max-device-memory)");
+             ", more than the device-memory budget of ", mib(r.budget), " (use a smaller --processing-res or raise --max-device-memory)");
 
   // the largest member batch that fits (binary search; memory grows with the batch)
   int64_t hi = r.max_batch > 0 ? std::min(r.max_batch, r.ensemble) : r.ensemble, lo = 1;
@@ -110,7 +110,7 @@ RunPlan plan_with(const models::UNetConfig& unet, const models::VaeConfig& vae, 
   if (!fits(p.unet)) {
     GraphMemory one = unet_memory(unet, dt, 1, h, w, r.context_tokens, cpu, winograd).memory;
     check_fits(fits(one), "one U-Net call at latent ", w, "x", h, " needs ", mib(with_headroom(one.total())),
-          ", more than the device-memory budget of ", mib(r.budget), " (use a smaller --processing-res, fp16, or raise --max-device-memory)");
+               ", more than the device-memory budget of ", mib(r.budget), " (use a smaller --processing-res, fp16, or raise --max-device-memory)");
     GraphMemory best = one;
     while (hi - lo > 1) {
       const int64_t mid = (lo + hi) / 2;
@@ -171,9 +171,9 @@ RunPlan plan_with(const models::UNetConfig& unet, const models::VaeConfig& vae, 
       break;
     }
     check_fits(found || r.budget == 0, "the VAE decoder does not fit the device-memory budget of ", mib(r.budget),
-          " even in 4x4 latent tiles (raise --max-device-memory)");
+               " even in 4x4 latent tiles (raise --max-device-memory)");
     check_fits(found, "the VAE decoder's activations exceed the device's per-binding limit of ",
-          r.max_activation_elements, " elements even in 4x4 latent tiles");
+               r.max_activation_elements, " elements even in 4x4 latent tiles");
   }
   return p;
 }
