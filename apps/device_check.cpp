@@ -110,7 +110,7 @@ std::vector<Check> checks() {
       conv_check("conv 3x3 1x64x8x8 -> 64 (vec4 tiles)", {1, 64, 8, 8}, 64, 3, 1),
       conv_check("conv 3x3 stride 2 2x8x12x10 -> 16", {2, 8, 12, 10}, 16, 3, 2),
       conv_check("conv 1x1 2x32x7x9 -> 20", {2, 32, 7, 9}, 20, 1, 1),
-      conv_check("conv 3x3 1x128x32x32 -> 128 (Winograd, CPU fp32)", {1, 128, 32, 32}, 128, 3, 1, 3e-5),
+      conv_check("conv 3x3 1x128x32x32 -> 128 (Winograd on CPU devices)", {1, 128, 32, 32}, 128, 3, 1, 3e-5),
       {"group norm + SiLU 2x32x9x7, 8 groups", {1e-5, 1e-6}, {2e-3, 1e-5},
        [](Case& c) {
          Value y = ops::group_norm(c.in("x", {2, 32, 9, 7}), 8, c.param("g", {32}), c.param("b", {32}), 1e-5f, true);

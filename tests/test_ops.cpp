@@ -264,15 +264,6 @@ TEST_P(OpTest, Conv2dAnyKernelStridePadding) {
 // every border, batches, no bias, residuals, chunks that end inside a sample.
 TEST_P(OpTest, Conv2dWinograd) {
   const ops::Conv2dParams same{1, 1, 1, 1};
-  if (f16()) {  // fp32 graphs only (conv2d_winograd.cpp)
-    for (const Shape& shape : {Shape{1, 128, 32, 32}, Shape{1, 128, 16, 16}}) {
-      reset();
-      g_->set_cpu_kernels(true);
-      ops::conv2d(in("x", random_tensor(shape, rng)), param("w", random_tensor({128, 128, 3, 3}, rng)), Value{}, same);
-      EXPECT_EQ(g_->nodes().back().op->name(), "conv2d_3x3");
-    }
-    return;
-  }
   const std::string f4 = "conv2d_3x3_winograd", f2 = "conv2d_3x3_winograd2";
   struct C {
     Shape x;
@@ -318,8 +309,10 @@ TEST_P(OpTest, Conv2dWinograd) {
                                        c.residual ? &host("r") : nullptr, c.residual ? 2.0f : 1.0f);
     // F(4x4, 3x3)'s transforms (coefficients up to 8, U's 1/24) cost precision: about
     // 1e-5 of the output's range here, 5-10x the direct kernel's. F(2x2)'s (0.5 and 1)
-    // cost little.
-    expect_close(got, want, c.kernel == f4 ? 3e-5 : 6e-6, 1e-6, c.kernel + " " + to_string(c.x));
+    // cost little. fp16 graphs keep U, V and M in fp32: their error is the fp16
+    // activations' and output's rounding, as for the direct kernel.
+    const Tol t = tol({c.kernel == f4 ? 3e-5 : 6e-6, 1e-6}, {2e-3, 1e-5});
+    expect_close(got, want, t.rtol, t.atol, c.kernel + " " + to_string(c.x));
   }
   // a sample's bits do not depend on the samples beside it (chunks smaller than a
   // sample, so the GEMMs' rows split differently in the two runs)

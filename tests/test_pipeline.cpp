@@ -272,7 +272,7 @@ TEST_F(PipelineTest, SmallMemoryBudgetTilesTheDecodeCloseToTheWhole) {
   EXPECT_THROW(none.plan(h * 8, w * 8, 4), Error);
 }
 
-// CPU devices' fp32 graphs take Winograd convolutions, whose weights are larger. Under
+// CPU devices' graphs take Winograd convolutions, whose weights are larger. Under
 // a budget they do not fit and the direct convolutions do, the plan turns them off
 // for every stage instead of failing: SD-2.1 at 256x256 (shape-only graphs), where
 // they add 332 MiB to the U-Net's weights.
@@ -293,8 +293,16 @@ TEST(MemoryPlan, WinogradYieldsToABudgetOnlyItsWeightsExceed) {
   EXPECT_NE(p.describe(2, 32, 32).find("direct convolutions"), std::string::npos) << p.describe(2, 32, 32);
   r.budget = one_call(true);
   EXPECT_TRUE(diffusion::plan_run(unet, vae, DType::f32, r).winograd);
-  // GPU kernels and fp16 graphs have no Winograd to drop; a budget neither fits is
-  // the direct plan's error, with its smaller need
+  // fp16 graphs the same (their Winograd weights are fp32: 8x the fp16 ones)
+  auto one_call16 = [&](bool winograd) {
+    return diffusion::with_headroom(diffusion::unet_memory(unet, DType::f16, 1, 32, 32, 2, true, winograd).memory.total());
+  };
+  ASSERT_GT(one_call16(true), one_call16(false));
+  r.budget = one_call16(false);
+  EXPECT_FALSE(diffusion::plan_run(unet, vae, DType::f16, r).winograd);
+  r.budget = one_call16(true);
+  EXPECT_TRUE(diffusion::plan_run(unet, vae, DType::f16, r).winograd);
+  // a budget neither fits is the direct plan's error, with its smaller need
   r.budget = one_call(false) - (1 << 20);
   try {
     diffusion::plan_run(unet, vae, DType::f32, r);
@@ -302,6 +310,7 @@ TEST(MemoryPlan, WinogradYieldsToABudgetOnlyItsWeightsExceed) {
   } catch (const Error& e) {
     EXPECT_NE(std::string(e.what()).find("one U-Net call"), std::string::npos) << e.what();
   }
+  // GPU kernels have no Winograd to drop
   r.cpu_kernels = false;
   r.budget = diffusion::with_headroom(diffusion::unet_memory(unet, DType::f32, 1, 32, 32, 2, false).memory.total());
   EXPECT_TRUE(diffusion::plan_run(unet, vae, DType::f32, r).winograd);

@@ -184,7 +184,7 @@ RunPlan plan_run(const models::UNetConfig& unet, const models::VaeConfig& vae, D
   // Winograd graphs where the budget takes them: their weights are larger, so a
   // budget they do not fit may still fit the direct convolutions (which then report
   // their own error if they do not)
-  if (r.cpu_kernels && r.budget > 0 && dt == DType::f32) {
+  if (r.cpu_kernels && r.budget > 0) {
     try {
       return plan_with(unet, vae, dt, r, true);
     } catch (const DoesNotFit&) {

@@ -61,7 +61,7 @@ Value winograd_weight(Value w, WinogradTile f) {
                 static_cast<float>(gk[i][0] * G[j][0] + gk[i][1] * G[j][1] + gk[i][2] * G[j][2]);
       }
     return u;
-  });
+  }, DType::f32);
 }
 
 class WinogradConvNode : public Op {
@@ -164,11 +164,13 @@ std::optional<Value> winograd_conv3x3(Value x, Value weight, Value bias, Value r
   // (16/9: SD-2.1's 16x16 level at 256x256, its 24x24 level at 768x768). Where their
   // weights do not fit a device-memory budget, the memory plan turns them off
   // (Graph::set_winograd). Not counted over the batch: a member's bits must not depend
-  // on how many members share its U-Net call (the memory plan's member batches). fp32
-  // graphs only: U rounded to fp16 is off by 4e-3 of the output's range, and fp16
-  // graphs are there to halve memory, which larger weights would undo.
-  const bool possible = enabled && g.cpu_kernels() && g.winograd() && g.activation_dtype() == DType::f32 &&
-                        w.dtype == DType::f32 && w.kind == ValueKind::param && W % 4 == 0 && Ci % 4 == 0 &&
+  // on how many members share its U-Net call (the memory plan's member batches). fp16
+  // graphs too, with U, V and M in fp32 (U rounded to fp16 was off by 4e-3 of the
+  // output's range; in fp32 the error is the fp16 activations' own): their direct
+  // kernel is no faster than fp32's, so without Winograd they ran 1.3-1.5x slower a
+  // U-Net step. U is then 8x (F(4x4)) the fp16 weights it replaces; a budget that
+  // does not take that turns Winograd off as in fp32.
+  const bool possible = enabled && g.cpu_kernels() && g.winograd() && w.kind == ValueKind::param && W % 4 == 0 && Ci % 4 == 0 &&
                         Co % 4 == 0 && std::min(Ci, Co) >= 128 && Co <= 1280;
   if (!possible) return std::nullopt;
   // A last tile row that H does not fill reads zeros below the image and writes only

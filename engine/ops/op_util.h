@@ -50,14 +50,15 @@ inline Value workspace(Graph& g, const Shape& shape, DType dtype) {
 // named after w's storage with `suffix`, found again on the next call, and
 // shape-only when w is. `make` maps w's values to the new ones; it runs when the
 // executor uploads the parameter (a lazy parameter), so it must own what it
-// captures.
+// captures. Its dtype is w's unless `as` says otherwise.
 inline Value derived_param(Value w, const std::string& suffix, const Shape& shape,
-                           std::function<std::vector<float>(const std::vector<float>&)> make) {
+                           std::function<std::vector<float>(const std::vector<float>&)> make,
+                           std::optional<DType> as = std::nullopt) {
   Graph& g = *w.graph();
   const int storage = g.storage_of(w.id());
   const std::string name = g.value(storage).name + suffix;
   if (int id = g.find(name); id >= 0) return Value(&g, id);
-  const DType dtype = g.value(storage).dtype;
+  const DType dtype = as.value_or(g.value(storage).dtype);
   if (g.value(storage).shape_only) return g.shape_only_param(name, shape, dtype);
   const Graph* owner = &g;
   return g.lazy_param(
