@@ -218,8 +218,8 @@ void add_info_command(CLI::App& app) {
   cmd->add_option("--batch", o->batch, "ensemble members per U-Net batch (default 10)");
   cmd->add_option("--precision", o->precision, "fp16 | fp32 (default fp16)");
   cmd->add_option("--kernels", o->kernels,
-                  "gpu | cpu: memory of the GPU kernels (default) or of CPU devices' (Winograd weights in fp32: 4x, 8x in fp16); "
-                  "not with --device");
+                  "gpu | cpu: memory of the GPU kernels (default) or of CPU devices' (Winograd weights in fp32: "
+                  "4x, 8x in fp16); not with --device");
   cmd->add_option("--max-device-memory", o->max_device_memory_gib,
                   "GiB: show how a run fits this budget (members per U-Net call, VAE decode tiles)");
   cmd->add_flag("--check", o->check,

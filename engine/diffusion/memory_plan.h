@@ -8,8 +8,8 @@
 // activations would exceed the device's per-binding limit (lavapipe: 2^27 elements;
 // SD's VAE at 768x768 holds 256 x 768 x 768). Only when the smallest plan does not
 // fit is it an error. On CPU devices, graphs take Winograd convolutions, whose
-// weights are larger (up to 4x, and always fp32: 8x in fp16 graphs); where a stage does not fit with them, the plan
-// turns them off for every stage and tries again.
+// weights are larger (up to 4x, and always fp32: 8x in fp16 graphs); where a stage
+// does not fit with them, the plan turns them off for every stage and tries again.
 #pragma once
 #include <cstdint>
 #include <string>

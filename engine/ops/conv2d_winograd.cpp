@@ -170,8 +170,8 @@ std::optional<Value> winograd_conv3x3(Value x, Value weight, Value bias, Value r
   // kernel is no faster than fp32's, so without Winograd they ran 1.3-1.5x slower a
   // U-Net step. U is then 8x (F(4x4)) the fp16 weights it replaces; a budget that
   // does not take that turns Winograd off as in fp32.
-  const bool possible = enabled && g.cpu_kernels() && g.winograd() && w.kind == ValueKind::param && W % 4 == 0 && Ci % 4 == 0 &&
-                        Co % 4 == 0 && std::min(Ci, Co) >= 128 && Co <= 1280;
+  const bool possible = enabled && g.cpu_kernels() && g.winograd() && w.kind == ValueKind::param && W % 4 == 0 &&
+                        Ci % 4 == 0 && Co % 4 == 0 && std::min(Ci, Co) >= 128 && Co <= 1280;
   if (!possible) return std::nullopt;
   // A last tile row that H does not fill reads zeros below the image and writes only
   // its rows within it (the SD VAE's decode tiles of 55 latent rows).
