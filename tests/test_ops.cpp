@@ -300,6 +300,10 @@ TEST_P(OpTest, Conv2dWinograd) {
     Value r = c.residual ? in("r", random_tensor({c.x[0], c.co, c.x[2], c.x[3]}, rng)) : Value{};
     Value y = ops::conv2d(x, param("w", w), bias, same, r, c.residual ? 2.0f : 1.0f);
     ASSERT_EQ(g_->nodes().back().op->name(), c.kernel) << to_string(c.x);
+    // the transformed weights are fp32 in fp16 graphs too
+    const int u = g_->find(c.kernel == f4 ? "w^winograd" : "w^winograd2");
+    ASSERT_GE(u, 0);
+    EXPECT_EQ(g_->value(u).dtype, DType::f32);
     g_->mark_output(y, "out");
     std::map<std::string, HostTensor> feed{{"x", host("x")}};
     if (c.residual) feed["r"] = host("r");
