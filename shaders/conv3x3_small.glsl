@@ -79,7 +79,8 @@ void main() {
       [[unroll]] for (int tap = 0; tap < 9; ++tap, wi += BW / WPT) {
 #if H8
         const uvec4 h = texelFetch(W4, wi);
-        w[c][tap][0] = vec4(unpackHalf2x16(h.x), unpackHalf2x16(h.y)), w[c][tap][1] = vec4(unpackHalf2x16(h.z), unpackHalf2x16(h.w));
+        w[c][tap][0] = vec4(unpackHalf2x16(h.x), unpackHalf2x16(h.y));
+        w[c][tap][1] = vec4(unpackHalf2x16(h.z), unpackHalf2x16(h.w));
 #else
         w[c][tap][0] = texelFetch(W4, wi), w[c][tap][1] = texelFetch(W4, wi + 1);
 #endif

@@ -280,8 +280,8 @@ TEST(MemoryPlan, WinogradYieldsToABudgetOnlyItsWeightsExceed) {
   const std::string dir = std::string(DIFFCALIB_SOURCE_DIR) + "/tests/data/sd21-config/";
   const auto unet = models::UNetConfig::parse(io::Config::load(dir + "unet/config.json"));
   const auto vae = models::VaeConfig::parse(io::Config::load(dir + "vae/config.json"));
-  auto one_call = [&](bool winograd) {
-    return diffusion::with_headroom(diffusion::unet_memory(unet, DType::f32, 1, 32, 32, 2, true, winograd).memory.total());
+  auto one_call = [&](bool winograd, DType dt = DType::f32) {
+    return diffusion::with_headroom(diffusion::unet_memory(unet, dt, 1, 32, 32, 2, true, winograd).memory.total());
   };
   ASSERT_GT(one_call(true), one_call(false));
   diffusion::PlanRequest r;
@@ -294,13 +294,10 @@ TEST(MemoryPlan, WinogradYieldsToABudgetOnlyItsWeightsExceed) {
   r.budget = one_call(true);
   EXPECT_TRUE(diffusion::plan_run(unet, vae, DType::f32, r).winograd);
   // fp16 graphs the same (their Winograd weights are fp32: 8x the fp16 ones)
-  auto one_call16 = [&](bool winograd) {
-    return diffusion::with_headroom(diffusion::unet_memory(unet, DType::f16, 1, 32, 32, 2, true, winograd).memory.total());
-  };
-  ASSERT_GT(one_call16(true), one_call16(false));
-  r.budget = one_call16(false);
+  ASSERT_GT(one_call(true, DType::f16), one_call(false, DType::f16));
+  r.budget = one_call(false, DType::f16);
   EXPECT_FALSE(diffusion::plan_run(unet, vae, DType::f16, r).winograd);
-  r.budget = one_call16(true);
+  r.budget = one_call(true, DType::f16);
   EXPECT_TRUE(diffusion::plan_run(unet, vae, DType::f16, r).winograd);
   // a budget neither fits is the direct plan's error, with its smaller need
   r.budget = one_call(false) - (1 << 20);

@@ -138,7 +138,7 @@ int64_t small_conv_tile_rows(int stride, int64_t H, int64_t W, int64_t Ho, int64
 // was 3-10 % slower; 4 and 8 were no faster than 2, and 4 took the shipped model's
 // first calibration on a machine without a shader cache from 47 to 78 s (LLVM
 // compiling the unrolled body).
-static uint32_t small_channels_per_step(int64_t Ci) { return Ci % 2 == 0 ? 2 : 1; }
+uint32_t small_channels_per_step(int64_t Ci) { return Ci % 2 == 0 ? 2 : 1; }
 
 // 3x3, stride 1 or 2, over rows of whole vec4 texels (shaders/conv3x3_vec4.comp), with
 // the weights blocked once (blocked_weight). `pad` is the top and left padding.
@@ -306,7 +306,8 @@ class Conv3x3Vec4Node : public Op {
     constexpr uint32_t kLanes = 8;
     d.dispatch(packed ? "conv3x3_small_h8" : "conv3x3_small",
                {kLanes, bias_ ? 1u : 0u, residual_ ? 1u : 0u, static_cast<uint32_t>(Wo), static_cast<uint32_t>(tr),
-                static_cast<uint32_t>(bw), static_cast<uint32_t>(stride_), static_cast<uint32_t>(pad_), small_channels_per_step(Ci)},
+                static_cast<uint32_t>(bw), static_cast<uint32_t>(stride_), static_cast<uint32_t>(pad_),
+                small_channels_per_step(Ci)},
                {wx, *ww, wb, wr}, wy, push,
                {ceil_div(static_cast<uint64_t>(Cp / 8), kLanes), static_cast<uint32_t>(Ho / tr), static_cast<uint32_t>(nb)},
                name());
