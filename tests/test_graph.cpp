@@ -5,6 +5,7 @@
 
 #include <algorithm>
 #include <array>
+#include <cmath>
 #include <random>
 #include <thread>
 
@@ -264,6 +265,45 @@ TEST(Executor, OutOfDeviceMemoryIsAClearError) {
     FAIL() << "expected out of memory";
   } catch (const Error& e) {
     EXPECT_NE(std::string(e.what()).find("out of device memory"), std::string::npos) << e.what();
+  }
+}
+
+// Dispatches are kept until the program ends and written then (their pipelines
+// compile meanwhile): a chain that needs every barrier in its place gives the CPU's
+// result, and a timed run labels each dispatch in graph order.
+TEST(Executor, TimedRunLabelsEveryDispatchInOrder) {
+  Graph g;
+  Value x = g.input("x", {3, 100});
+  g.mark_output(ops::scale(ops::gelu(ops::scale(ops::silu(ops::scale(x, 2.0f)), -3.0f)), 0.5f), "y");
+  std::mt19937 rng(9);
+  HostTensor hx = random_tensor({3, 100}, rng);
+  HostTensor want = hx;
+  for (float& v : want.data) {
+    const float s = 2.0f * v, silu = s / (1.0f + std::exp(-s)), t = -3.0f * silu;
+    v = 0.5f * (0.5f * t * (1.0f + std::erf(t / std::sqrt(2.0f))));
+  }
+  ExecutorOptions timed;
+  timed.timing = true;
+  std::vector<float> untimed_out;
+  for (bool timing : {false, true}) {
+    Executor ex(runtime(), g, timing ? timed : ExecutorOptions{});
+    ex.set_input("x", hx.data);
+    ex.run();
+    HostTensor y = ex.read("y");
+    expect_close(y, want, 1e-5, 1e-5, timing ? "timed" : "untimed");
+    if (!timing) {
+      untimed_out = y.data;
+      EXPECT_TRUE(ex.timings().empty());
+      continue;
+    }
+    EXPECT_EQ(y.data, untimed_out) << "timestamps change the result";
+    const auto t = ex.timings();
+    const std::vector<std::string> want_labels{"scale", "silu", "scale", "gelu", "scale"};
+    ASSERT_EQ(t.size(), want_labels.size());
+    for (size_t i = 0; i < t.size(); ++i) {
+      EXPECT_EQ(t[i].first, want_labels[i]) << "dispatch " << i;
+      EXPECT_GE(t[i].second, 0.0) << "dispatch " << i;
+    }
   }
 }
 

@@ -3,8 +3,11 @@
 
 #include <cstdlib>
 #include <filesystem>
+#include <set>
+#include <thread>
 
 #include "engine/error.h"
+#include "engine/vk/pipeline.h"
 #include "engine/vk/shader_registry.h"
 #include "tests/testing.h"
 
@@ -97,6 +100,35 @@ TEST(Vk, PipelineCacheIsWrittenAtomically) {
     EXPECT_NO_THROW(pc.get("unary", vk::Output::texel_f32, 1, std::vector<uint32_t>{1}));
   }
   std::filesystem::remove_all(dir);
+}
+
+// get() returns before the driver has compiled (workers do that); a key asked for
+// again, from any thread, gives the same pipeline, and a cache destroyed with
+// compiles still queued waits for them and destroys what they made.
+TEST(Vk, PipelineCacheCompilesOnWorkersOnePipelinePerKey) {
+  vk::PipelineCache pc(runtime().context());
+  const std::vector<vk::Output> outputs{vk::Output::texel_f32, vk::Output::storage_f32};
+  std::vector<std::vector<const vk::Pipeline*>> seen(3);
+  std::vector<std::thread> threads;
+  for (size_t t = 0; t < seen.size(); ++t)
+    threads.emplace_back([&, t] {
+      for (vk::Output o : outputs)
+        for (uint32_t mode = 0; mode < 3; ++mode) seen[t].push_back(&pc.get("unary", o, 1, std::vector<uint32_t>{mode}));
+    });
+  for (auto& t : threads) t.join();
+  ASSERT_EQ(pc.size(), 6u);
+  std::set<VkPipeline> handles;
+  for (size_t i = 0; i < seen[0].size(); ++i) {
+    for (size_t t = 1; t < seen.size(); ++t) EXPECT_EQ(seen[t][i], seen[0][i]) << "key " << i << ", thread " << t;
+    VkPipeline h = seen[0][i]->handle();
+    EXPECT_NE(h, VK_NULL_HANDLE) << "key " << i;
+    handles.insert(h);
+  }
+  EXPECT_EQ(handles.size(), 6u) << "each key is its own pipeline";
+  {
+    vk::PipelineCache in_flight(runtime().context());
+    for (uint32_t mode = 0; mode < 3; ++mode) in_flight.get("unary", vk::Output::texel_f16, 1, std::vector<uint32_t>{mode});
+  }
 }
 
 TEST(Vk, TestsRunUnderTheValidationLayer) {

@@ -2,6 +2,7 @@
 
 #include <unistd.h>
 
+#include <algorithm>
 #include <cstdio>
 #include <cstring>
 #include <filesystem>
@@ -53,13 +54,20 @@ PipelineCache::PipelineCache(Context& ctx) : ctx_(ctx) {
 }
 
 PipelineCache::~PipelineCache() {
+  stop_workers();
   try {
     save();
   } catch (...) {
     // A cache that cannot be written only costs time on the next start.
   }
   VkDevice d = ctx_.device();
-  for (auto& [key, p] : pipelines_) vkDestroyPipeline(d, p->pipeline, nullptr);
+  for (auto& [key, p] : pipelines_) {
+    try {
+      vkDestroyPipeline(d, p->handle(), nullptr);
+    } catch (...) {
+      // its compile failed: there is nothing to destroy
+    }
+  }
   for (auto m : modules_) vkDestroyShaderModule(d, m, nullptr);
   for (auto& [n, l] : layouts_) vkDestroyPipelineLayout(d, l, nullptr);
   for (auto& [n, l] : set_layouts_) vkDestroyDescriptorSetLayout(d, l, nullptr);
@@ -72,7 +80,47 @@ std::string PipelineCache::cache_path() const {
   return ctx_.cache_dir() + "/pipelines-" + hex + ".bin";
 }
 
+void PipelineCache::compile_later(std::function<void()> job) {
+  std::lock_guard guard(jobs_mutex_);
+  if (workers_.empty()) {
+    const unsigned n = std::clamp(std::thread::hardware_concurrency(), 1u, 8u);
+    for (unsigned i = 0; i < n; ++i)
+      workers_.emplace_back([this] {
+        std::unique_lock lock(jobs_mutex_);
+        for (;;) {
+          jobs_cv_.wait(lock, [this] { return stopping_ || !jobs_.empty(); });
+          if (jobs_.empty()) return;  // stopping, and every queued compile done
+          std::function<void()> next = std::move(jobs_.front());
+          jobs_.pop_front();
+          ++jobs_running_;
+          lock.unlock();
+          next();  // a packaged task: its error goes to the pipeline's future
+          lock.lock();
+          if (--jobs_running_ == 0 && jobs_.empty()) idle_cv_.notify_all();
+        }
+      });
+  }
+  jobs_.push_back(std::move(job));
+  jobs_cv_.notify_one();
+}
+
+void PipelineCache::wait_for_compiles() {
+  std::unique_lock lock(jobs_mutex_);
+  idle_cv_.wait(lock, [this] { return jobs_.empty() && jobs_running_ == 0; });
+}
+
+void PipelineCache::stop_workers() {
+  {
+    std::lock_guard lock(jobs_mutex_);
+    stopping_ = true;
+  }
+  jobs_cv_.notify_all();
+  for (std::thread& t : workers_) t.join();
+  workers_.clear();
+}
+
 void PipelineCache::save() {
+  wait_for_compiles();
   std::lock_guard lock(mutex_);
   if (!dirty_ || ctx_.cache_dir().empty()) return;
   size_t n = 0;
@@ -169,20 +217,30 @@ const Pipeline& PipelineCache::get(const std::string& shader, Output output, int
   p->set_layout = set_layout(inputs, is_storage(output));
   p->layout = layouts_.at({inputs, is_storage(output)});
 
-  std::vector<VkSpecializationMapEntry> entries(spec.size());
-  for (size_t i = 0; i < spec.size(); ++i)
-    entries[i] = {static_cast<uint32_t>(i), static_cast<uint32_t>(i * sizeof(uint32_t)), sizeof(uint32_t)};
-  VkSpecializationInfo si{static_cast<uint32_t>(entries.size()), entries.data(), spec.size() * sizeof(uint32_t),
-                          spec.data()};
-  VkComputePipelineCreateInfo ci{VK_STRUCTURE_TYPE_COMPUTE_PIPELINE_CREATE_INFO};
-  ci.stage = {VK_STRUCTURE_TYPE_PIPELINE_SHADER_STAGE_CREATE_INFO};
-  ci.stage.stage = VK_SHADER_STAGE_COMPUTE_BIT;
-  ci.stage.module = module;
-  ci.stage.pName = "main";
-  ci.stage.pSpecializationInfo = spec.empty() ? nullptr : &si;
-  ci.layout = p->layout;
-  check_vk(vkCreateComputePipelines(ctx_.device(), cache_, 1, &ci, nullptr, &p->pipeline),
-           ("vkCreateComputePipelines(" + shader + ")").c_str());
+  // The compile reads the shader module and layout, which live as long as the cache,
+  // and its own copy of the constants.
+  std::packaged_task<VkPipeline()> compile([device = ctx_.device(), cache = cache_, module, layout = p->layout,
+                                            shader, values = std::vector<uint32_t>(spec.begin(), spec.end())] {
+    std::vector<VkSpecializationMapEntry> entries(values.size());
+    for (size_t i = 0; i < values.size(); ++i)
+      entries[i] = {static_cast<uint32_t>(i), static_cast<uint32_t>(i * sizeof(uint32_t)), sizeof(uint32_t)};
+    VkSpecializationInfo si{static_cast<uint32_t>(entries.size()), entries.data(),
+                            values.size() * sizeof(uint32_t), values.data()};
+    VkComputePipelineCreateInfo ci{VK_STRUCTURE_TYPE_COMPUTE_PIPELINE_CREATE_INFO};
+    ci.stage = {VK_STRUCTURE_TYPE_PIPELINE_SHADER_STAGE_CREATE_INFO};
+    ci.stage.stage = VK_SHADER_STAGE_COMPUTE_BIT;
+    ci.stage.module = module;
+    ci.stage.pName = "main";
+    ci.stage.pSpecializationInfo = values.empty() ? nullptr : &si;
+    ci.layout = layout;
+    VkPipeline pipeline = VK_NULL_HANDLE;
+    // Pipeline caches are internally synchronised (no EXTERNALLY_SYNCHRONIZED flag).
+    check_vk(vkCreateComputePipelines(device, cache, 1, &ci, nullptr, &pipeline),
+             ("vkCreateComputePipelines(" + shader + ")").c_str());
+    return pipeline;
+  });
+  p->compiled = compile.get_future().share();
+  compile_later([task = std::make_shared<std::packaged_task<VkPipeline()>>(std::move(compile))] { (*task)(); });
   dirty_ = true;
   const Pipeline& ref = *p;
   pipelines_[key] = std::move(p);

@@ -1,5 +1,7 @@
 // Compute pipelines from the embedded SPIR-V, keyed by shader, output format,
 // input count and specialization constants; backed by an on-disk VkPipelineCache.
+// The driver compiles each new pipeline on one of a few worker threads while the
+// caller goes on recording; Pipeline::handle() waits for it.
 //
 // Binding convention shared by every shader: bindings 0..n-1 are the inputs as
 // uniform texel buffers (samplerBuffer, R32F or R16F views), binding n is the
@@ -8,12 +10,17 @@
 #pragma once
 #include <vulkan/vulkan.h>
 
+#include <condition_variable>
 #include <cstdint>
+#include <deque>
+#include <functional>
+#include <future>
 #include <map>
 #include <memory>
 #include <mutex>
 #include <span>
 #include <string>
+#include <thread>
 #include <tuple>
 #include <vector>
 
@@ -24,9 +31,11 @@ class Context;
 struct Pipeline {
   std::string name;
   int inputs = 0;
-  VkPipeline pipeline = VK_NULL_HANDLE;
   VkPipelineLayout layout = VK_NULL_HANDLE;
   VkDescriptorSetLayout set_layout = VK_NULL_HANDLE;
+  // Waits until the driver has compiled the pipeline; rethrows the compile's error.
+  VkPipeline handle() const { return compiled.get(); }
+  std::shared_future<VkPipeline> compiled;
 };
 
 // The output binding a shader variant writes: its SPIR-V variant in the registry.
@@ -42,8 +51,10 @@ class PipelineCache {
   PipelineCache& operator=(const PipelineCache&) = delete;
 
   // Thread-safe. `output` picks the shader variant (what the output binding is).
+  // Returns at once: a new pipeline compiles on a worker thread (Pipeline::handle).
   const Pipeline& get(const std::string& shader, Output output, int inputs, std::span<const uint32_t> spec = {});
-  // Writes the cache file atomically (temporary file + rename); also done by the destructor.
+  // Waits for the pipelines being compiled, then writes the cache file atomically
+  // (temporary file + rename); also done by the destructor.
   void save();
   size_t size() const { return pipelines_.size(); }
   static constexpr uint32_t kPushConstantBytes = 128;
@@ -51,6 +62,10 @@ class PipelineCache {
  private:
   VkDescriptorSetLayout set_layout(int inputs, bool storage_output);
   std::string cache_path() const;
+  // Queues a compile; starts the workers at the first one.
+  void compile_later(std::function<void()> job);
+  void wait_for_compiles();
+  void stop_workers();
 
   Context& ctx_;
   VkPipelineCache cache_ = VK_NULL_HANDLE;
@@ -61,6 +76,16 @@ class PipelineCache {
   std::map<std::pair<std::string, Output>, VkShaderModule> module_by_name_;
   std::mutex mutex_;
   bool dirty_ = false;
+
+  // Compile workers: one a core, at most 8. A driver compiles one pipeline at a
+  // time per call, and a U-Net's first recording creates 30-40 of them
+  // (lavapipe: 30-180 ms each even from its shader cache).
+  std::vector<std::thread> workers_;
+  std::deque<std::function<void()>> jobs_;
+  size_t jobs_running_ = 0;
+  std::mutex jobs_mutex_;
+  std::condition_variable jobs_cv_, idle_cv_;
+  bool stopping_ = false;
 };
 
 }  // namespace diffcalib::vk

@@ -1,6 +1,7 @@
 #include "engine/vk/program.h"
 
 #include <algorithm>
+#include <cstring>
 
 #include "engine/error.h"
 #include "engine/vk/context.h"
@@ -39,8 +40,6 @@ Program::~Program() {
 void Program::begin(bool timing) {
   check(!recorded_ && !recording_, "Program::begin: a program is recorded once");
   timing_ = timing && ctx_.limits().timestamps;
-  VkCommandBufferBeginInfo bi{VK_STRUCTURE_TYPE_COMMAND_BUFFER_BEGIN_INFO};
-  check_vk(vkBeginCommandBuffer(cb_, &bi), "vkBeginCommandBuffer");
   recording_ = true;
 }
 
@@ -103,12 +102,7 @@ void Program::hazard_barrier(std::span<const Range> reads, const Range& write) {
   }
   for (const Range& r : read_) hazard |= overlaps(write.buffer, write.begin, write.end, r.buffer, r.begin, r.end);
   if (hazard) {
-    VkMemoryBarrier mb{VK_STRUCTURE_TYPE_MEMORY_BARRIER};
-    mb.srcAccessMask = VK_ACCESS_SHADER_WRITE_BIT | VK_ACCESS_TRANSFER_WRITE_BIT;
-    mb.dstAccessMask = VK_ACCESS_SHADER_READ_BIT | VK_ACCESS_SHADER_WRITE_BIT | VK_ACCESS_TRANSFER_READ_BIT |
-                       VK_ACCESS_TRANSFER_WRITE_BIT;
-    VkPipelineStageFlags stages = VK_PIPELINE_STAGE_COMPUTE_SHADER_BIT | VK_PIPELINE_STAGE_TRANSFER_BIT;
-    vkCmdPipelineBarrier(cb_, stages, stages, 0, 1, &mb, 0, nullptr, 0, nullptr);
+    commands_.emplace_back(Barrier{});
     ++barriers_;
     written_.clear();
     read_.clear();
@@ -161,6 +155,9 @@ void Program::dispatch(const Pipeline& p, std::span<const TensorBinding> inputs,
   }
   vkUpdateDescriptorSets(ctx_.device(), static_cast<uint32_t>(writes.size()), writes.data(), 0, nullptr);
 
+  static_assert(sizeof(Dispatch::push) == PipelineCache::kPushConstantBytes);
+  Dispatch cmd{&p, set, {}, push_bytes, groups, -1};
+  if (push_bytes) std::memcpy(cmd.push.data(), push, push_bytes);
   if (timing_) {
     if (queries_used_ + 2 > query_capacity_) {
       // Queries live in one pool; grow by re-creating is impossible mid-recording, so
@@ -172,31 +169,53 @@ void Program::dispatch(const Pipeline& p, std::span<const TensorBinding> inputs,
       qi.queryCount = query_capacity_;
       check_vk(vkCreateQueryPool(ctx_.device(), &qi, nullptr, &queries_), "vkCreateQueryPool");
     }
-    vkCmdResetQueryPool(cb_, queries_, queries_used_, 2);
-    vkCmdWriteTimestamp(cb_, VK_PIPELINE_STAGE_TOP_OF_PIPE_BIT, queries_, queries_used_);
-  }
-  vkCmdBindPipeline(cb_, VK_PIPELINE_BIND_POINT_COMPUTE, p.pipeline);
-  vkCmdBindDescriptorSets(cb_, VK_PIPELINE_BIND_POINT_COMPUTE, p.layout, 0, 1, &set, 0, nullptr);
-  if (push_bytes) vkCmdPushConstants(cb_, p.layout, VK_SHADER_STAGE_COMPUTE_BIT, 0, push_bytes, push);
-  vkCmdDispatch(cb_, groups[0], groups[1], groups[2]);
-  if (timing_) {
-    vkCmdWriteTimestamp(cb_, VK_PIPELINE_STAGE_BOTTOM_OF_PIPE_BIT, queries_, queries_used_ + 1);
+    cmd.query = queries_used_;
     queries_used_ += 2;
     labels_.push_back(label);
   }
+  commands_.emplace_back(cmd);
   ++dispatches_;
 }
+
+void Program::write(const Barrier&) {
+  VkMemoryBarrier mb{VK_STRUCTURE_TYPE_MEMORY_BARRIER};
+  mb.srcAccessMask = VK_ACCESS_SHADER_WRITE_BIT | VK_ACCESS_TRANSFER_WRITE_BIT;
+  mb.dstAccessMask = VK_ACCESS_SHADER_READ_BIT | VK_ACCESS_SHADER_WRITE_BIT | VK_ACCESS_TRANSFER_READ_BIT |
+                     VK_ACCESS_TRANSFER_WRITE_BIT;
+  VkPipelineStageFlags stages = VK_PIPELINE_STAGE_COMPUTE_SHADER_BIT | VK_PIPELINE_STAGE_TRANSFER_BIT;
+  vkCmdPipelineBarrier(cb_, stages, stages, 0, 1, &mb, 0, nullptr, 0, nullptr);
+}
+
+void Program::write(const Dispatch& d) {
+  const auto q = static_cast<uint32_t>(d.query);
+  if (d.query >= 0) {
+    vkCmdResetQueryPool(cb_, queries_, q, 2);
+    vkCmdWriteTimestamp(cb_, VK_PIPELINE_STAGE_TOP_OF_PIPE_BIT, queries_, q);
+  }
+  vkCmdBindPipeline(cb_, VK_PIPELINE_BIND_POINT_COMPUTE, d.pipeline->handle());
+  vkCmdBindDescriptorSets(cb_, VK_PIPELINE_BIND_POINT_COMPUTE, d.pipeline->layout, 0, 1, &d.set, 0, nullptr);
+  if (d.push_bytes)
+    vkCmdPushConstants(cb_, d.pipeline->layout, VK_SHADER_STAGE_COMPUTE_BIT, 0, d.push_bytes, d.push.data());
+  vkCmdDispatch(cb_, d.groups[0], d.groups[1], d.groups[2]);
+  if (d.query >= 0) vkCmdWriteTimestamp(cb_, VK_PIPELINE_STAGE_BOTTOM_OF_PIPE_BIT, queries_, q + 1);
+}
+
+void Program::write(const Copy& c) { vkCmdCopyBuffer(cb_, c.src, c.dst, 1, &c.region); }
 
 void Program::copy(VkBuffer src, VkDeviceSize src_offset, VkBuffer dst, VkDeviceSize dst_offset, VkDeviceSize bytes) {
   check(recording_, "Program::copy outside begin/end");
   Range r{src, src_offset, src_offset + bytes};
   hazard_barrier({&r, 1}, {dst, dst_offset, dst_offset + bytes});
-  VkBufferCopy c{src_offset, dst_offset, bytes};
-  vkCmdCopyBuffer(cb_, src, dst, 1, &c);
+  commands_.emplace_back(Copy{src, dst, {src_offset, dst_offset, bytes}});
 }
 
 void Program::end() {
   check(recording_, "Program::end without begin");
+  VkCommandBufferBeginInfo bi{VK_STRUCTURE_TYPE_COMMAND_BUFFER_BEGIN_INFO};
+  check_vk(vkBeginCommandBuffer(cb_, &bi), "vkBeginCommandBuffer");
+  for (const auto& c : commands_) std::visit([this](const auto& cmd) { write(cmd); }, c);
+  commands_.clear();
+  commands_.shrink_to_fit();
   // Make every write visible to the host and to whatever the next submission does.
   VkMemoryBarrier mb{VK_STRUCTURE_TYPE_MEMORY_BARRIER};
   mb.srcAccessMask = VK_ACCESS_SHADER_WRITE_BIT | VK_ACCESS_TRANSFER_WRITE_BIT;

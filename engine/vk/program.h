@@ -2,7 +2,8 @@
 // descriptor sets, timestamp queries). Recorded once, replayed many times.
 // Barriers are inserted only where a dispatch touches a range that an earlier
 // dispatch wrote (read-after-write, write-after-write) or read (write-after-read)
-// since the last barrier.
+// since the last barrier. Commands are kept until end(), which writes them to the
+// command buffer, so the pipelines they use compile meanwhile (PipelineCache).
 #pragma once
 #include <vulkan/vulkan.h>
 
@@ -12,6 +13,7 @@
 #include <span>
 #include <string>
 #include <tuple>
+#include <variant>
 #include <vector>
 
 namespace diffcalib::vk {
@@ -68,7 +70,23 @@ class Program {
     VkBuffer buffer;
     VkDeviceSize begin, end;
   };
+  struct Barrier {};
+  struct Dispatch {
+    const Pipeline* pipeline;
+    VkDescriptorSet set;
+    std::array<uint8_t, 128> push;  // PipelineCache::kPushConstantBytes
+    uint32_t push_bytes;
+    std::array<uint32_t, 3> groups;
+    int64_t query;  // first of its timestamp pair, or -1
+  };
+  struct Copy {
+    VkBuffer src, dst;
+    VkBufferCopy region;
+  };
   void hazard_barrier(std::span<const Range> reads, const Range& write);
+  void write(const Barrier&);
+  void write(const Dispatch& d);
+  void write(const Copy& c);
   VkBufferView view(const TensorBinding& b);
   VkDescriptorSet allocate_set(VkDescriptorSetLayout layout);
 
@@ -79,6 +97,7 @@ class Program {
   uint32_t sets_left_ = 0;
   std::map<std::tuple<VkBuffer, VkDeviceSize, uint64_t, bool, bool, bool>, VkBufferView> views_;
   std::vector<Range> written_, read_;
+  std::vector<std::variant<Barrier, Dispatch, Copy>> commands_;
   VkQueryPool queries_ = VK_NULL_HANDLE;
   uint32_t query_capacity_ = 0, queries_used_ = 0;
   std::vector<std::string> labels_;
