@@ -81,13 +81,13 @@ void main() {
         [[unroll]] for (int c = 0; c < D4; ++c) d += dot(q[t][c], kt[jj][c]);
         s[t][jj] = j0 + jj < p.Nk ? d : -3.402823466e38;
       }
-    // online softmax: rescale what was summed so far to the new running max
+    // online softmax: what was summed so far is rescaled to the new running max
+    float corr[TQ];
     [[unroll]] for (int t = 0; t < TQ; ++t) {
       float mx = m[t];
       [[unroll]] for (int jj = 0; jj < KB; ++jj) mx = max(mx, s[t][jj]);
-      const float corr = exp(m[t] - mx);
-      l[t] *= corr;
-      [[unroll]] for (int c = 0; c < D4; ++c) o[t][c] *= corr;
+      corr[t] = exp(m[t] - mx);
+      l[t] *= corr[t];
       [[unroll]] for (int jj = 0; jj < KB; ++jj) {
         s[t][jj] = j0 + jj < p.Nk ? exp(s[t][jj] - mx) : 0.0;
         l[t] += s[t][jj];
@@ -99,9 +99,14 @@ void main() {
       const int j = min(j0 + jj, p.Nk - 1);
       FETCH_ROW(vt[jj], V4, vb + j * p.v_sn)
     }
+    // the rescale in the same pass as the block's sums: o, which lives on the
+    // stack, is read and written once a block
     [[unroll]] for (int t = 0; t < TQ; ++t)
-      [[unroll]] for (int c = 0; c < D4; ++c)
-        [[unroll]] for (int jj = 0; jj < KB; ++jj) o[t][c] = fma(vec4(s[t][jj]), vt[jj][c], o[t][c]);
+      [[unroll]] for (int c = 0; c < D4; ++c) {
+        vec4 acc = o[t][c] * corr[t];
+        [[unroll]] for (int jj = 0; jj < KB; ++jj) acc = fma(vec4(s[t][jj]), vt[jj][c], acc);
+        o[t][c] = acc;
+      }
   }
   [[unroll]] for (int t = 0; t < TQ; ++t) {
     if (i0 + t >= p.Nq) break;

@@ -471,6 +471,40 @@ TEST_P(OpTest, AttentionBitsDoNotDependOnTheBatch) {
     }
 }
 
+// The fused rows kernel takes 4, 8 or 16 queries an invocation by the attention's
+// length (DIFFCALIB_ATTENTION_QUERIES forces one): each query's sums run in the same
+// order whatever the count, so all three give the same bits, and the reference's
+// values. Query counts that leave the last invocation and SIMD vector part full,
+// key counts with a partial block, packed fp16 k and v (D = 64, 32) and vec4 ones
+// (D = 12); the first case takes 16 by default. Both runtimes of the suite take the
+// rows kernel here (CPU kernels forced on the graph).
+TEST_P(OpTest, AttentionRowsQueryCountChangesNoBits) {
+  struct C {
+    int64_t B, Nq, Nk, heads, D;
+  };
+  for (const C& c : {C{1, 300, 258, 2, 64}, C{2, 45, 37, 3, 32}, C{1, 130, 77, 2, 12}}) {
+    const int64_t HD = c.heads * c.D;
+    HostTensor q = random_tensor({c.B, c.Nq, HD}, rng, -2, 2), k = random_tensor({c.B, c.Nk, HD}, rng, -2, 2),
+               v = random_tensor({c.B, c.Nk, HD}, rng);
+    const std::string what = "Nq=" + std::to_string(c.Nq) + " Nk=" + std::to_string(c.Nk) + " D=" + std::to_string(c.D);
+    std::vector<float> first;
+    for (const char* count : {"4", "8", "16"}) {
+      ::setenv("DIFFCALIB_ATTENTION_QUERIES", count, 1);
+      reset();
+      g_->set_cpu_kernels(true);
+      Value a = ops::attention(in("q", q), in("k", k), in("v", v), static_cast<int>(c.heads));
+      ASSERT_EQ(g_->nodes().back().op->name(), "attention_rows") << what;
+      HostTensor got = run_one(a);
+      ::unsetenv("DIFFCALIB_ATTENTION_QUERIES");
+      Tol t = tol({1e-5, 1e-6}, {2e-3, 1e-5});
+      expect_close(got, ops::ref::attention(host("q"), host("k"), host("v"), static_cast<int>(c.heads)), t.rtol,
+                   t.atol, what + ", " + count + " queries");
+      if (first.empty()) first = got.data;
+      EXPECT_TRUE(got.data == first) << what << ": " << count << " queries against 4";
+    }
+  }
+}
+
 // One k and v [1, Nk, H*D] for every sample (the U-Net's cross attention on the one
 // empty-text context): the same bits as k and v repeated for each sample, and the
 // reference's values. Fused kernel (77 keys, and a chain of 2 links), GEMMs batched

@@ -12,6 +12,8 @@
 //   odd sizes): QK^T, online softmax and the product with V in one kernel.
 #include <algorithm>
 #include <cmath>
+#include <cstdlib>
+#include <string>
 
 #include "engine/ops/op_util.h"
 #include "engine/ops/ops.h"
@@ -76,10 +78,27 @@ class AttentionNode : public Op {
 };
 
 // Fused attention for CPU devices (shaders/attention_rows.glsl): lanes over queries,
-// kRowsQueries of them an invocation, keys in blocks of kRowsKeyBlock with an online
-// softmax. Both 4: on lavapipe (`bench --op attention --shape 1,1024,1024,5,64` and
-// `1,256,256,10,64`, 2026-12-16) 2 or 8 queries and 2 or 8 keys ran 5-50 % slower.
-constexpr int64_t kRowsQueries = 4, kRowsKeyBlock = 4;
+// rows_queries() of them an invocation, keys in blocks of kRowsKeyBlock with an online
+// softmax. Each key and value fetch serves every query of the invocation, and on
+// lavapipe the fetches cost more than the multiply-adds, so long attentions take 16
+// queries (`bench --op attention`, 2026-12-17, AMD EPYC VM, against 4: 1,9216,9216,5,64
+// 3.5-4.1 s against 7.3-7.6, 1,2304,2304,10,64 0.40-0.56 s against 0.83-0.94,
+// 1,256,256,10,64 5.7-7.4 ms against 9.6-9.9); short ones keep 4 or 8, where 16
+// leaves SIMD lanes idle or costs more than it saves (10,64,64,4,32: 3.8 ms against
+// 1.8; 1,128,128,20,64: 6.2 against 5.2; 1,1024,77,5,64: 7.0 with 16, 5.7 with 8, 6.7
+// with 4). The count changes no arithmetic: each query's sums run in the same order.
+// 8 keys a block were slower with 16 queries (5.3 against 3.5 s at 9216), and 2 or 8
+// with 4 queries (2026-12-16).
+constexpr int64_t kRowsKeyBlock = 4;
+
+int64_t rows_queries(int64_t Nq, int64_t Nk) {
+  if (const char* env = std::getenv("DIFFCALIB_ATTENTION_QUERIES")) {  // for comparisons
+    const std::string v(env);
+    if (v == "4" || v == "8" || v == "16") return std::stoi(v);
+  }
+  if (Nq >= 256 && Nk >= 256) return 16;
+  return Nq >= 1024 ? 8 : 4;
+}
 
 class AttentionRowsNode : public Op {
  public:
@@ -113,9 +132,10 @@ class AttentionRowsNode : public Op {
         float scale;
       } push{i32(Nq), i32(Nk), i32(wq->shift / 4), q4, row4, i32(wk->shift / kt), kv_sb, kv_row,
              i32(wv->shift / kt), kv_sb, kv_row, i32(wo->shift / 4), q4, row4, scale_};
-      const uint32_t invocations = ceil_div(Nq, kRowsQueries);
+      const int64_t tq = rows_queries(Nq, Nk);
+      const uint32_t invocations = ceil_div(Nq, tq);
       d.dispatch(packed ? "attention_rows_h8" : "attention_rows",
-                 {static_cast<uint32_t>(D / 4), static_cast<uint32_t>(kRowsQueries), static_cast<uint32_t>(kRowsKeyBlock)},
+                 {static_cast<uint32_t>(D / 4), static_cast<uint32_t>(tq), static_cast<uint32_t>(kRowsKeyBlock)},
                  {*wq, *wk, *wv}, *wo, push,
                  {ceil_div(invocations, 64), static_cast<uint32_t>(heads_), static_cast<uint32_t>(n)}, name());
     });
