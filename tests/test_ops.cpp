@@ -4,6 +4,7 @@
 #include <gtest/gtest.h>
 
 #include <cmath>
+#include <cstdlib>
 #include <random>
 
 #include "engine/error.h"
@@ -475,14 +476,17 @@ TEST_P(OpTest, AttentionBitsDoNotDependOnTheBatch) {
 // length (DIFFCALIB_ATTENTION_QUERIES forces one): each query's sums run in the same
 // order whatever the count, so all three give the same bits, and the reference's
 // values. Query counts that leave the last invocation and SIMD vector part full,
-// key counts with a partial block, packed fp16 k and v (D = 64, 32) and vec4 ones
-// (D = 12); the first case takes 16 by default. Both runtimes of the suite take the
-// rows kernel here (CPU kernels forced on the graph).
-TEST_P(OpTest, AttentionRowsQueryCountChangesNoBits) {
+// key counts with a partial block, packed fp16 k and v (D = 16, 8) and vec4 ones
+// (D = 12); the first case takes 16 by default. Small head dimensions: the kernel's
+// body is unrolled over D x queries, and 64 x 16 takes minutes to compile on Mesa
+// 25. A CPU-device kernel, so the suite runs it on the device-kernel runtime only.
+class AttentionRowsTest : public OpTest {};
+
+TEST_P(AttentionRowsTest, QueryCountChangesNoBits) {
   struct C {
     int64_t B, Nq, Nk, heads, D;
   };
-  for (const C& c : {C{1, 300, 258, 2, 64}, C{2, 45, 37, 3, 32}, C{1, 130, 77, 2, 12}}) {
+  for (const C& c : {C{1, 300, 1030, 2, 16}, C{2, 45, 37, 3, 8}, C{1, 130, 77, 2, 12}}) {
     const int64_t HD = c.heads * c.D;
     HostTensor q = random_tensor({c.B, c.Nq, HD}, rng, -2, 2), k = random_tensor({c.B, c.Nk, HD}, rng, -2, 2),
                v = random_tensor({c.B, c.Nk, HD}, rng);
@@ -579,6 +583,9 @@ TEST_P(OpTest, TimestepEmbeddingMatchesDiffusers) {
 
 INSTANTIATE_TEST_SUITE_P(Precision, OpTest,
                          ::testing::Combine(::testing::Values(DType::f32, DType::f16), ::testing::Bool()), case_name);
+INSTANTIATE_TEST_SUITE_P(Precision, AttentionRowsTest,
+                         ::testing::Combine(::testing::Values(DType::f32, DType::f16), ::testing::Values(false)),
+                         case_name);
 
 // fp16 outputs through storage buffers (float16_t stores) round to nearest even,
 // as PyTorch's .half(); lavapipe's R16F texel stores (the fallback) may round

@@ -83,10 +83,14 @@ class AttentionNode : public Op {
 // lavapipe the fetches cost more than the multiply-adds, so long attentions take 16
 // queries (`bench --op attention`, 2026-12-17, AMD EPYC VM, against 4: 1,9216,9216,5,64
 // 3.5-4.1 s against 7.3-7.6, 1,2304,2304,10,64 0.40-0.56 s against 0.83-0.94,
-// 1,256,256,10,64 5.7-7.4 ms against 9.6-9.9); short ones keep 4 or 8, where 16
-// leaves SIMD lanes idle or costs more than it saves (10,64,64,4,32: 3.8 ms against
-// 1.8; 1,128,128,20,64: 6.2 against 5.2; 1,1024,77,5,64: 7.0 with 16, 5.7 with 8, 6.7
-// with 4). The count changes no arithmetic: each query's sums run in the same order.
+// 1,256,256,10,64 5.7-7.4 ms with 16, 7.7-8.5 with 8, against 9.6-9.9); short ones
+// keep 4 or 8, where 16 leaves SIMD lanes idle or costs more than it saves
+// (10,64,64,4,32: 3.8 ms against 1.8; 1,128,128,20,64: 6.2 against 5.2;
+// 1,1024,77,5,64: 7.0 with 16, 5.7 with 8, 6.7 with 4; the shipped model's
+// 10,256,256,2,32: 9.2 with 16, 9.1 with 8, 10.0 with 4). 16 only from 1,024 keys:
+// its unrolled body takes several times as long to compile once (12 s at D = 64 in
+// fp32, 23 in fp16, more on Mesa 25). The count changes no arithmetic: each query's
+// sums run in the same order.
 // 8 keys a block were slower with 16 queries (5.3 against 3.5 s at 9216), and 2 or 8
 // with 4 queries (2026-12-16).
 constexpr int64_t kRowsKeyBlock = 4;
@@ -96,8 +100,8 @@ int64_t rows_queries(int64_t Nq, int64_t Nk) {
     const std::string v(env);
     if (v == "4" || v == "8" || v == "16") return std::stoi(v);
   }
-  if (Nq >= 256 && Nk >= 256) return 16;
-  return Nq >= 1024 ? 8 : 4;
+  if (Nq >= 256 && Nk >= 1024) return 16;
+  return (Nq >= 256 && Nk >= 256) || Nq >= 1024 ? 8 : 4;
 }
 
 class AttentionRowsNode : public Op {

@@ -80,7 +80,7 @@ std::string PipelineCache::cache_path() const {
   return ctx_.cache_dir() + "/pipelines-" + hex + ".bin";
 }
 
-void PipelineCache::compile_later(std::function<void()> job) {
+void PipelineCache::compile_later(std::packaged_task<VkPipeline()> job) {
   std::lock_guard guard(jobs_mutex_);
   if (workers_.empty()) {
     const unsigned n = std::clamp(std::thread::hardware_concurrency(), 1u, 8u);
@@ -90,11 +90,11 @@ void PipelineCache::compile_later(std::function<void()> job) {
         for (;;) {
           jobs_cv_.wait(lock, [this] { return stopping_ || !jobs_.empty(); });
           if (jobs_.empty()) return;  // stopping, and every queued compile done
-          std::function<void()> next = std::move(jobs_.front());
+          std::packaged_task<VkPipeline()> next = std::move(jobs_.front());
           jobs_.pop_front();
           ++jobs_running_;
           lock.unlock();
-          next();  // a packaged task: its error goes to the pipeline's future
+          next();  // its error goes to the pipeline's future
           lock.lock();
           if (--jobs_running_ == 0 && jobs_.empty()) idle_cv_.notify_all();
         }
@@ -240,7 +240,7 @@ const Pipeline& PipelineCache::get(const std::string& shader, Output output, int
     return pipeline;
   });
   p->compiled = compile.get_future().share();
-  compile_later([task = std::make_shared<std::packaged_task<VkPipeline()>>(std::move(compile))] { (*task)(); });
+  compile_later(std::move(compile));
   dirty_ = true;
   const Pipeline& ref = *p;
   pipelines_[key] = std::move(p);

@@ -13,7 +13,6 @@
 #include <condition_variable>
 #include <cstdint>
 #include <deque>
-#include <functional>
 #include <future>
 #include <map>
 #include <memory>
@@ -63,7 +62,7 @@ class PipelineCache {
   VkDescriptorSetLayout set_layout(int inputs, bool storage_output);
   std::string cache_path() const;
   // Queues a compile; starts the workers at the first one.
-  void compile_later(std::function<void()> job);
+  void compile_later(std::packaged_task<VkPipeline()> job);
   void wait_for_compiles();
   void stop_workers();
 
@@ -81,7 +80,7 @@ class PipelineCache {
   // time per call, and a U-Net's first recording creates 30-40 of them
   // (lavapipe: 30-180 ms each even from its shader cache).
   std::vector<std::thread> workers_;
-  std::deque<std::function<void()>> jobs_;
+  std::deque<std::packaged_task<VkPipeline()>> jobs_;
   size_t jobs_running_ = 0;
   std::mutex jobs_mutex_;
   std::condition_variable jobs_cv_, idle_cv_;
