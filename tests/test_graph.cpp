@@ -5,7 +5,6 @@
 
 #include <algorithm>
 #include <array>
-#include <cmath>
 #include <random>
 #include <thread>
 
@@ -269,19 +268,21 @@ TEST(Executor, OutOfDeviceMemoryIsAClearError) {
 }
 
 // Dispatches are kept until the program ends and written then (their pipelines
-// compile meanwhile): a chain that needs every barrier in its place gives the CPU's
-// result, and a timed run labels each dispatch in graph order.
+// compile meanwhile): a chain whose result depends on its dispatches running in
+// order gives the CPU's result, and a timed run labels each dispatch in graph order.
 TEST(Executor, TimedRunLabelsEveryDispatchInOrder) {
   Graph g;
   Value x = g.input("x", {3, 100});
   g.mark_output(ops::scale(ops::gelu(ops::scale(ops::silu(ops::scale(x, 2.0f)), -3.0f)), 0.5f), "y");
   std::mt19937 rng(9);
   HostTensor hx = random_tensor({3, 100}, rng);
-  HostTensor want = hx;
-  for (float& v : want.data) {
-    const float s = 2.0f * v, silu = s / (1.0f + std::exp(-s)), t = -3.0f * silu;
-    v = 0.5f * (0.5f * t * (1.0f + std::erf(t / std::sqrt(2.0f))));
-  }
+  using ops::UnaryOp;
+  const HostTensor want = ops::ref::unary(
+      UnaryOp::scale,
+      ops::ref::unary(UnaryOp::gelu,
+                      ops::ref::unary(UnaryOp::scale,
+                                      ops::ref::unary(UnaryOp::silu, ops::ref::unary(UnaryOp::scale, hx, 2.0f)), -3.0f)),
+      0.5f);
   ExecutorOptions timed;
   timed.timing = true;
   std::vector<float> untimed_out;

@@ -102,9 +102,9 @@ TEST(Vk, PipelineCacheIsWrittenAtomically) {
   std::filesystem::remove_all(dir);
 }
 
-// get() returns before the driver has compiled (workers do that); a key asked for
-// again, from any thread, gives the same pipeline, and a cache destroyed with
-// compiles still queued waits for them and destroys what they made.
+// get() queues the driver's compile on a worker; a key asked for again, from any
+// thread, gives the same pipeline, and a cache destroyed with compiles still queued
+// waits for them and destroys what they made (this test only checks that it returns).
 TEST(Vk, PipelineCacheCompilesOnWorkersOnePipelinePerKey) {
   vk::PipelineCache pc(runtime().context());
   const std::vector<vk::Output> outputs{vk::Output::texel_f32, vk::Output::storage_f32};
