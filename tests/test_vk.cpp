@@ -7,7 +7,9 @@
 #include <thread>
 
 #include "engine/error.h"
+#include "engine/vk/memory.h"
 #include "engine/vk/pipeline.h"
+#include "engine/vk/program.h"
 #include "engine/vk/shader_registry.h"
 #include "tests/testing.h"
 
@@ -129,6 +131,39 @@ TEST(Vk, PipelineCacheCompilesOnWorkersOnePipelinePerKey) {
     vk::PipelineCache in_flight(runtime().context());
     for (uint32_t mode = 0; mode < 3; ++mode) in_flight.get("unary", vk::Output::texel_f16, 1, std::vector<uint32_t>{mode});
   }
+}
+
+// Program lengthens an input view by Allocator::kViewSlack where its byte size has
+// bits 8-15 zero (lavapipe would otherwise compile the kernel a second time), so
+// every block must hold that much past its last allocation. Here the input fills a
+// block of its own (the budget squeezes the block to the tensor's 64 KiB): the
+// validation layer fails the test if the lengthened view runs past the buffer, and
+// the output must still be exact.
+class VkViews : public diffcalib::testing::VulkanTest {};
+
+TEST_F(VkViews, InputViewsMayRunIntoTheBlocksSlack) {
+  vk::Context& ctx = runtime().context();
+  constexpr uint32_t n = 16384;  // 65,536 bytes: bits 8-15 zero
+  vk::Allocator alloc(ctx, 2 * n * sizeof(float));
+  vk::Buffer x(alloc, n * sizeof(float), "x"), y(alloc, n * sizeof(float), "y");
+  ASSERT_NE(x.buffer(), y.buffer()) << "each tensor should fill a block of its own";
+  if (!x.mapped() || !y.mapped()) GTEST_SKIP() << "device memory is not host-visible here";
+  auto* xs = reinterpret_cast<float*>(x.mapped());
+  for (uint32_t i = 0; i < n; ++i) xs[i] = static_cast<float>(i) - 5000.0f;
+  vk::PipelineCache pipelines(ctx);
+  const vk::Pipeline& scale = pipelines.get("unary", vk::Output::texel_f32, 1, std::vector<uint32_t>{0});
+  vk::Program program(ctx);
+  program.begin();
+  const vk::TensorBinding in{x.buffer(), 0, n}, out{y.buffer(), 0, n};
+  struct {
+    uint32_t n, x_off, y_off;
+    float scale;
+  } push{n, 0, 0, 2.0f};
+  program.dispatch(scale, {&in, 1}, out, &push, sizeof(push), {64, 1, 1}, "scale");
+  program.end();
+  program.run();
+  const auto* ys = reinterpret_cast<const float*>(y.mapped());
+  for (uint32_t i = 0; i < n; ++i) ASSERT_EQ(ys[i], 2.0f * xs[i]) << "element " << i;
 }
 
 TEST(Vk, TestsRunUnderTheValidationLayer) {

@@ -59,7 +59,7 @@ Allocator::Allocator(Context& ctx, uint64_t budget, bool never_map) : ctx_(ctx) 
     if (pages > 0 && page > 0) heap = std::max<uint64_t>(heap, static_cast<uint64_t>(pages) * page / 4 * 3);
   }
   budget_ = budget ? budget : heap;
-  block_size_ = std::min<VkDeviceSize>(256ull << 20, ctx.limits().max_allocation_size);
+  block_size_ = std::min<VkDeviceSize>(256ull << 20, ctx.limits().max_allocation_size - kViewSlack);
 }
 
 Allocator::~Allocator() {
@@ -70,7 +70,7 @@ Allocator::~Allocator() {
 }
 
 int Allocator::add_block(bool host, VkDeviceSize size, const std::string& what) {
-  const uint64_t max_alloc = ctx_.limits().max_allocation_size;
+  const uint64_t max_alloc = ctx_.limits().max_allocation_size - kViewSlack;
   if (size > max_alloc)
     fail("cannot allocate ", mib(size), " for ", what, ": larger than the device's largest allocation (",
          mib(max_alloc), ")");
@@ -81,7 +81,7 @@ int Allocator::add_block(bool host, VkDeviceSize size, const std::string& what) 
   b.size = size;
   b.host = host;
   VkBufferCreateInfo bi{VK_STRUCTURE_TYPE_BUFFER_CREATE_INFO};
-  bi.size = size;
+  bi.size = size + kViewSlack;
   bi.usage = VK_BUFFER_USAGE_STORAGE_BUFFER_BIT | VK_BUFFER_USAGE_UNIFORM_TEXEL_BUFFER_BIT |
              VK_BUFFER_USAGE_STORAGE_TEXEL_BUFFER_BIT | VK_BUFFER_USAGE_TRANSFER_SRC_BIT |
              VK_BUFFER_USAGE_TRANSFER_DST_BIT;

@@ -51,6 +51,9 @@ class Allocator {
   MemoryStats stats() const;
   uint64_t budget() const { return budget_; }
   static constexpr VkDeviceSize kAlignment = 256;
+  // Bytes past the end of every block's last allocation that still lie inside its
+  // VkBuffer, so an input view may run that far beyond its tensor (Program::view).
+  static constexpr VkDeviceSize kViewSlack = 256;
 
  private:
   struct Block {

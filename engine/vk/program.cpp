@@ -5,6 +5,7 @@
 
 #include "engine/error.h"
 #include "engine/vk/context.h"
+#include "engine/vk/memory.h"
 #include "engine/vk/pipeline.h"
 
 namespace diffcalib::vk {
@@ -31,7 +32,7 @@ Program::Program(Context& ctx) : ctx_(ctx) {
 
 Program::~Program() {
   VkDevice d = ctx_.device();
-  for (auto& [key, v] : views_) vkDestroyBufferView(d, v, nullptr);
+  for (auto& [key, v] : views_) vkDestroyBufferView(d, v.view, nullptr);
   for (auto p : descriptor_pools_) vkDestroyDescriptorPool(d, p, nullptr);
   if (queries_) vkDestroyQueryPool(d, queries_, nullptr);
   if (pool_) vkDestroyCommandPool(d, pool_, nullptr);
@@ -69,7 +70,7 @@ VkDescriptorSet Program::allocate_set(VkDescriptorSetLayout layout) {
   return set;
 }
 
-VkBufferView Program::view(const TensorBinding& b) {
+Program::View Program::view(const TensorBinding& b, bool input) {
   const auto& lim = ctx_.limits();
   check(b.elements > 0, "binding of zero elements");
   check(b.offset % lim.min_texel_offset_alignment == 0, "binding offset ", b.offset,
@@ -79,7 +80,7 @@ VkBufferView Program::view(const TensorBinding& b) {
   const uint64_t texels = b.packed8 ? b.elements / 8 : b.vec4 ? b.elements / 4 : b.elements;
   check(texels <= lim.max_texel_buffer_elements, "binding of ", b.elements,
         " elements exceeds the device's per-binding limit of ", lim.max_texel_buffer_elements, " texels");
-  auto key = std::make_tuple(b.buffer, b.offset, b.elements, b.f16, b.vec4, b.packed8);
+  auto key = std::make_tuple(b.buffer, b.offset, b.elements, b.f16, b.vec4, b.packed8, input);
   if (auto it = views_.find(key); it != views_.end()) return it->second;
   VkBufferViewCreateInfo ci{VK_STRUCTURE_TYPE_BUFFER_VIEW_CREATE_INFO};
   ci.buffer = b.buffer;
@@ -88,10 +89,23 @@ VkBufferView Program::view(const TensorBinding& b) {
                         : (b.f16 ? VK_FORMAT_R16_SFLOAT : VK_FORMAT_R32_SFLOAT);
   ci.offset = b.offset;
   ci.range = b.bytes();
+  // lavapipe compiles a kernel anew for each combination of its views' sizes having
+  // bits 8-15 zero or not (llvmpipe takes a sampler view's byte size, through a union,
+  // for its last mip level, and keys the compiled code by "level zero only"), so the
+  // same pipeline used on tensors of different sizes compiled twice or more, seconds
+  // each. An input view whose size has those bits zero is made 256 bytes longer; the
+  // block holds that much past its last allocation (Allocator::kViewSlack), and no
+  // kernel relies on a read past its tensor's elements returning zero. The hazard
+  // tracking counts the longer range as read (barriers cost nothing there). Outputs
+  // keep their exact range: stores past it must stay dropped. CPU devices only.
+  const uint64_t texel_bytes = b.bytes() / texels;
+  if (input && ctx_.is_cpu() && ((ci.range >> 8) & 0xff) == 0 &&
+      texels + Allocator::kViewSlack / texel_bytes <= lim.max_texel_buffer_elements)
+    ci.range += Allocator::kViewSlack;
   VkBufferView v;
   check_vk(vkCreateBufferView(ctx_.device(), &ci, nullptr, &v), "vkCreateBufferView");
-  views_[key] = v;
-  return v;
+  views_[key] = {v, ci.range};
+  return {v, ci.range};
 }
 
 void Program::hazard_barrier(std::span<const Range> reads, const Range& write) {
@@ -125,13 +139,14 @@ void Program::dispatch(const Pipeline& p, std::span<const TensorBinding> inputs,
   std::vector<Range> reads;
   std::vector<VkBufferView> views;
   for (const auto& in : inputs) {
-    views.push_back(view(in));
-    reads.push_back({in.buffer, in.offset, in.offset + in.bytes()});
+    const View v = view(in, true);
+    views.push_back(v.view);
+    reads.push_back({in.buffer, in.offset, in.offset + v.range});
   }
   check(!output.storage || (output.offset % ctx_.limits().min_storage_offset_alignment == 0 &&
                             output.bytes() <= ctx_.limits().max_storage_buffer_range),
         p.name, ": storage-buffer output outside the device's offset alignment or range");
-  if (!output.storage) views.push_back(view(output));
+  if (!output.storage) views.push_back(view(output, false).view);
   const VkDescriptorBufferInfo out_buffer{output.buffer, output.offset, output.bytes()};
   hazard_barrier(reads, {output.buffer, output.offset, output.offset + output.bytes()});
 

@@ -87,7 +87,11 @@ class Program {
   void write(const Barrier&);
   void write(const Dispatch& d);
   void write(const Copy& c);
-  VkBufferView view(const TensorBinding& b);
+  struct View {
+    VkBufferView view;
+    VkDeviceSize range;  // bytes from the binding's offset
+  };
+  View view(const TensorBinding& b, bool input);
   VkDescriptorSet allocate_set(VkDescriptorSetLayout layout);
 
   Context& ctx_;
@@ -95,7 +99,7 @@ class Program {
   VkCommandBuffer cb_ = VK_NULL_HANDLE;
   std::vector<VkDescriptorPool> descriptor_pools_;
   uint32_t sets_left_ = 0;
-  std::map<std::tuple<VkBuffer, VkDeviceSize, uint64_t, bool, bool, bool>, VkBufferView> views_;
+  std::map<std::tuple<VkBuffer, VkDeviceSize, uint64_t, bool, bool, bool, bool>, View> views_;  // last: input
   std::vector<Range> written_, read_;
   std::vector<std::variant<Barrier, Dispatch, Copy>> commands_;
   VkQueryPool queries_ = VK_NULL_HANDLE;
