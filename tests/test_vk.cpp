@@ -138,31 +138,35 @@ TEST(Vk, PipelineCacheCompilesOnWorkersOnePipelinePerKey) {
 // every block must hold that much past its last allocation. Here the input fills a
 // block of its own (the budget squeezes the block to the tensor's 64 KiB): the
 // validation layer fails the test if the lengthened view runs past the buffer, and
-// the output must still be exact.
+// the output must still be exact. Data moves through staging buffers, so the test
+// runs whether or not device memory is host-visible.
 class VkViews : public diffcalib::testing::VulkanTest {};
 
 TEST_F(VkViews, InputViewsMayRunIntoTheBlocksSlack) {
   vk::Context& ctx = runtime().context();
   constexpr uint32_t n = 16384;  // 65,536 bytes: bits 8-15 zero
-  vk::Allocator alloc(ctx, 2 * n * sizeof(float));
-  vk::Buffer x(alloc, n * sizeof(float), "x"), y(alloc, n * sizeof(float), "y");
+  constexpr VkDeviceSize bytes = n * sizeof(float);
+  vk::Allocator alloc(ctx, 2 * bytes);
+  vk::Buffer x(alloc, bytes, "x"), y(alloc, bytes, "y");
   ASSERT_NE(x.buffer(), y.buffer()) << "each tensor should fill a block of its own";
-  if (!x.mapped() || !y.mapped()) GTEST_SKIP() << "device memory is not host-visible here";
-  auto* xs = reinterpret_cast<float*>(x.mapped());
+  vk::Buffer x_host(alloc, bytes, "x staging", true), y_host(alloc, bytes, "y staging", true);
+  auto* xs = reinterpret_cast<float*>(x_host.mapped());
   for (uint32_t i = 0; i < n; ++i) xs[i] = static_cast<float>(i) - 5000.0f;
   vk::PipelineCache pipelines(ctx);
   const vk::Pipeline& scale = pipelines.get("unary", vk::Output::texel_f32, 1, std::vector<uint32_t>{0});
   vk::Program program(ctx);
   program.begin();
-  const vk::TensorBinding in{x.buffer(), 0, n}, out{y.buffer(), 0, n};
+  program.copy(x_host.buffer(), x_host.offset(), x.buffer(), x.offset(), bytes);
+  const vk::TensorBinding in{x.buffer(), x.offset(), n}, out{y.buffer(), y.offset(), n};
   struct {
     uint32_t n, x_off, y_off;
     float scale;
   } push{n, 0, 0, 2.0f};
   program.dispatch(scale, {&in, 1}, out, &push, sizeof(push), {64, 1, 1}, "scale");
+  program.copy(y.buffer(), y.offset(), y_host.buffer(), y_host.offset(), bytes);
   program.end();
   program.run();
-  const auto* ys = reinterpret_cast<const float*>(y.mapped());
+  const auto* ys = reinterpret_cast<const float*>(y_host.mapped());
   for (uint32_t i = 0; i < n; ++i) ASSERT_EQ(ys[i], 2.0f * xs[i]) << "element " << i;
 }
 
