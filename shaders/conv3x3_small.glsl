@@ -19,15 +19,19 @@
 #ifndef H8
 #define H8 0
 #endif
+// The bias and the residual are push constants (p.bias_on, p.residual_on), not
+// specialization constants: each constant value would be a pipeline of its own, and
+// lavapipe compiles this unrolled body for every one at its first dispatch (seconds
+// each). Where one is off, its binding holds some other tensor of the same format and
+// the (uniform) branch below skips it.
 layout(local_size_x_id = 0) in;
-layout(constant_id = 1) const int HAS_BIAS = 1;
-layout(constant_id = 2) const int RESIDUAL = 0;
-layout(constant_id = 3) const int WO = 4;   // the output's width: 4, 8 or 12
-layout(constant_id = 4) const int TR = 4;   // output rows per tile; Ho % TR == 0
-layout(constant_id = 5) const int BW = 16;  // output channels per block of the weights: 8 or 16
-layout(constant_id = 6) const int S = 1;    // stride, both axes: 1 or 2
-layout(constant_id = 7) const int PAD = 1;  // top and left padding: 1, or 0 (S = 2)
-layout(constant_id = 8) const int CB = 1;   // input channels a step: Ci % CB == 0
+layout(constant_id = 1) const int WO = 4;   // the output's width: 4, 8 or 12
+layout(constant_id = 2) const int TR = 4;   // output rows per tile; Ho % TR == 0
+layout(constant_id = 3) const int BW = 16;  // output channels per block of the weights: 8 or 16
+layout(constant_id = 4) const int S = 1;    // stride, both axes: 1 or 2
+layout(constant_id = 5) const int PAD = 1;  // top and left padding: 1, or 0 (S = 2)
+layout(constant_id = 6) const int CB = 1;   // input channels a step: Ci % CB == 0
+layout(constant_id = 7) const int R4 = 1;   // 1: R bound as vec4 texels (r_off a multiple of 4)
 INPUT(0, X4);
 #if H8
 layout(set = 0, binding = 1) uniform utextureBuffer W4;
@@ -44,6 +48,7 @@ layout(push_constant) uniform P {
   int x_off4, x_sb4, w_off4, w_blk4;  // in texels; w_blk4: one block of the weights
   int bias_off, r_off, y_off, y_sb;
   float div;
+  int bias_on, residual_on;  // 1: add the bias / the residual
 } p;
 
 void main() {
@@ -103,13 +108,15 @@ void main() {
   [[unroll]] for (int c = 0; c < 8; ++c) {
     const int co = co0 + c;
     if (co >= p.Co) break;  // the padding channels
-    const float bias = HAS_BIAS == 1 ? LOAD(BIASV, p.bias_off + co) : 0.0;
+    const float bias = p.bias_on == 1 ? LOAD(BIASV, p.bias_off + co) : 0.0;
     [[unroll]] for (int r = 0; r < TR; ++r)
       [[unroll]] for (int q = 0; q < WO / 4; ++q) {
         const int o = b * p.y_sb + co * npix + (oy0 + r) * WO + 4 * q;
         vec4 v = vec4(acc[r][4 * q][c >> 2][c & 3], acc[r][4 * q + 1][c >> 2][c & 3], acc[r][4 * q + 2][c >> 2][c & 3],
                       acc[r][4 * q + 3][c >> 2][c & 3]) + bias;
-        if (RESIDUAL == 1)
+        // (lavapipe runs this under a mask even where no lane takes it: one fetch, not four)
+        if (p.residual_on == 1 && R4 == 1) v += texelFetch(R, (p.r_off + o) >> 2);
+        if (p.residual_on == 1 && R4 == 0)
           v += vec4(LOAD(R, p.r_off + o), LOAD(R, p.r_off + o + 1), LOAD(R, p.r_off + o + 2), LOAD(R, p.r_off + o + 3));
         STORE4(Y, (p.y_off + o) >> 2, v / p.div);
       }

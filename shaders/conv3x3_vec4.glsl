@@ -20,16 +20,20 @@
 #ifndef H8
 #define H8 0
 #endif
+// The bias and the residual (or the partial sums of earlier channel slices) are push
+// constants, p.bias_on and p.residual_on, not specialization constants: lavapipe
+// compiles this unrolled body for every pipeline at its first dispatch, a second or
+// more each. Where one is off its binding holds some other tensor of the same format
+// (the residual's: x, as vec4 texels with R4) and the uniform branch skips it.
 layout(local_size_x_id = 0, local_size_y_id = 1) in;
-layout(constant_id = 2) const int HAS_BIAS = 1;
-layout(constant_id = 3) const int RESIDUAL = 0;
-layout(constant_id = 4) const int TN = 8;   // pixels per row of a tile: 8 or 4
-layout(constant_id = 5) const int ROWS = 1; // output rows per tile
-layout(constant_id = 6) const int CO4 = 2;  // output channels per invocation, in fours
-layout(constant_id = 7) const int S = 1;    // stride, both axes: 1 or 2
-layout(constant_id = 8) const int PAD = 1;  // top and left padding: 1, or 0 (S = 2)
-layout(constant_id = 9) const int BW4 = 4;  // texels across a block of the weights (CO4 <= BW4)
-layout(constant_id = 10) const int PIXEL_MAJOR = 0;  // CPU devices: 1, the sums' order below
+layout(constant_id = 2) const int TN = 8;   // pixels per row of a tile: 8 or 4
+layout(constant_id = 3) const int ROWS = 1; // output rows per tile
+layout(constant_id = 4) const int CO4 = 2;  // output channels per invocation, in fours
+layout(constant_id = 5) const int S = 1;    // stride, both axes: 1 or 2
+layout(constant_id = 6) const int PAD = 1;  // top and left padding: 1, or 0 (S = 2)
+layout(constant_id = 7) const int BW4 = 4;  // texels across a block of the weights (CO4 <= BW4)
+layout(constant_id = 8) const int PIXEL_MAJOR = 0;  // CPU devices: 1, the sums' order below
+layout(constant_id = 9) const int R4 = 0;   // VEC4_OUT only: 1, R bound as vec4 texels
 INPUT(0, X4);
 #if H8
 layout(set = 0, binding = 1) uniform utextureBuffer W4;
@@ -62,6 +66,7 @@ layout(push_constant) uniform P {
   float div;
   int samples;
   int Ho, Wo;
+  int bias_on, residual_on;  // 1: add the bias / R
 } p;
 
 const int MID = S * TN / 4;  // input texels under a tile row
@@ -169,13 +174,15 @@ void main() {
     [[unroll]] for (int c = 0; c < 4 * CO4; ++c) {
       const int co = co0 + c;
       if (co >= p.Co) break;  // the padding channels of a Co that is not a multiple of 4 * CO4
-      const float bias = HAS_BIAS == 1 ? LOAD(BIASV, p.bias_off + co) : 0.0;
+      const float bias = p.bias_on == 1 ? LOAD(BIASV, p.bias_off + co) : 0.0;
 #if VEC4_OUT
       [[unroll]] for (int q = 0; q < TN / 4; ++q) {
         const int o = b * p.y_sb + co * npix + oy * p.Wo + ox0 + 4 * q;
         vec4 v = vec4(acc[r][4 * q][c >> 2][c & 3], acc[r][4 * q + 1][c >> 2][c & 3], acc[r][4 * q + 2][c >> 2][c & 3],
                       acc[r][4 * q + 3][c >> 2][c & 3]) + bias;
-        if (RESIDUAL == 1)
+        // (lavapipe runs this under a mask even where no lane takes it: one fetch, not four)
+        if (p.residual_on == 1 && R4 == 1) v = texelFetch(R, (p.r_off + o) >> 2) + v;
+        if (p.residual_on == 1 && R4 == 0)
           v = vec4(LOAD(R, p.r_off + o), LOAD(R, p.r_off + o + 1), LOAD(R, p.r_off + o + 2), LOAD(R, p.r_off + o + 3)) + v;
         STORE4(Y, (p.y_off + o) >> 2, v / p.div);
       }
@@ -183,7 +190,7 @@ void main() {
       [[unroll]] for (int j = 0; j < TN; ++j) {
         const int o = b * p.y_sb + co * npix + oy * p.Wo + ox0 + j;
         float v = acc[r][j][c >> 2][c & 3] + bias;
-        if (RESIDUAL == 1) v = LOAD(R, p.r_off + o) + v;
+        if (p.residual_on == 1) v = LOAD(R, p.r_off + o) + v;
         STORE(Y, p.y_off + o, v / p.div);
       }
 #endif

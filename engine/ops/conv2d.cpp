@@ -134,11 +134,14 @@ int64_t small_conv_tile_rows(int stride, int64_t H, int64_t W, int64_t Ho, int64
   return tr;
 }
 
-// Input channels a step of conv3x3_small: 2 where they divide Ci, else 1. At 8x8, 1
-// was 3-10 % slower; 4 and 8 were no faster than 2, and 4 took the shipped model's
-// first calibration on a machine without a shader cache from 47 to 78 s (LLVM
-// compiling the unrolled body).
-uint32_t small_channels_per_step(int64_t Ci) { return Ci % 2 == 0 ? 2 : 1; }
+// Input channels a step of conv3x3_small: 2 where they divide Ci and the output is
+// wider than 4, else 1. At 8x8, 1 was 3-10 % slower; 4 and 8 were no faster than 2,
+// and 4 took the shipped model's first calibration on a machine without a shader cache
+// from 47 to 78 s (LLVM compiling the unrolled body). At 4x4 one channel a step runs
+// as fast (lavapipe, `bench --op conv`, 3 interleaved rounds, ms: one image of 1280
+// channels 18.6-21.9 with 2, 20.1-22.0 with 1; 10 of 192 4.2-5.2 and 5.1-5.5) and
+// compiles in 1.5 s instead of 3.9 (Mesa 22.3.6, fresh shader cache).
+uint32_t small_channels_per_step(int64_t Ci, int64_t Wo) { return Wo > 4 && Ci % 2 == 0 ? 2 : 1; }
 
 // 3x3, stride 1 or 2, over rows of whole vec4 texels (shaders/conv3x3_vec4.comp), with
 // the weights blocked once (blocked_weight). `pad` is the top and left padding.
@@ -242,9 +245,10 @@ class Conv3x3Vec4Node : public Op {
         int32_t bias_off, r_off, y_off, y_sb;
         float div;
         int32_t samples, Ho, Wo;
+        int32_t bias_on, residual_on;
       } push{i32(Ci), i32(H), i32(W), i32(Co), i32(wx->shift / 4), i32(x_per / 4), i32(ww->shift / wper),
              i32(Ci * 9 * bw / wper), i32(wb.shift),
-             i32(wr.shift), i32(wy.shift), i32(y_per), output_scale_, i32(nb), i32(Ho), i32(Wo)};
+             i32(wr.shift), i32(wy.shift), i32(y_per), output_scale_, i32(nb), i32(Ho), i32(Wo), 0, 0};
       std::array<uint32_t, 3> groups{ceil_div(tiles, wg_x), ceil_div(Cp / (4 * co4), wg_y), 1};
       // CPU devices: input channels in slices of kCpuChannelSlice, each dispatch adding
       // to the partial sums, so the slice's weights and input rows stay in cache
@@ -267,13 +271,21 @@ class Conv3x3Vec4Node : public Op {
         p.w_off4 = i32((ww->shift + c0 * 9 * bw) / wper);  // within each block
         p.div = last ? output_scale_ : 1.0f;
         p.y_off = i32(target.shift);
-        if (!first) p.r_off = i32(wp.shift);
+        p.bias_on = first && bias_ ? 1 : 0;
+        p.residual_on = !first || residual_ ? 1 : 0;
+        // what binding 3 holds: the residual in the first slice, the partial sums after;
+        // with vec4 outputs as vec4 texels where the window allows (one fetch for four),
+        // x where nothing is added, so that every slice can share one pipeline
+        const Window& r = first ? wr : wp;
+        std::optional<Window> r4;
+        if (o4) r4 = first ? (residual_ ? d.window_vec4(res, y_first, y_count) : wx) : wp4;
+        if (r4) p.r_off = i32(r4->shift);
+        else if (!first) p.r_off = i32(wp.shift);
         const char* shader = packed ? (o4 ? "conv3x3_h8_o4" : "conv3x3_h8") : (o4 ? "conv3x3_vec4_o4" : "conv3x3_vec4");
         d.dispatch(shader,
-                   {wg_x, wg_y, first && bias_ ? 1u : 0u, first ? (residual_ ? 1u : 0u) : 1u, tn, rows, co4,
-                    static_cast<uint32_t>(stride_), static_cast<uint32_t>(pad_), static_cast<uint32_t>(bw / 4),
-                    pixel_major ? 1u : 0u},
-                   {*wx, *ww, wb, first ? wr : wp}, target, p, groups, name());
+                   {wg_x, wg_y, tn, rows, co4, static_cast<uint32_t>(stride_), static_cast<uint32_t>(pad_),
+                    static_cast<uint32_t>(bw / 4), pixel_major ? 1u : 0u, r4 ? 1u : 0u},
+                   {*wx, *ww, wb, r4 ? *r4 : r}, target, p, groups, name());
       }
     }
   }
@@ -295,19 +307,27 @@ class Conv3x3Vec4Node : public Op {
     check(ww.has_value(), "conv2d_3x3: weights are not texel-aligned (internal error)");
     const uint64_t y_first = static_cast<uint64_t>(b0) * y_per, y_count = static_cast<uint64_t>(nb) * y_per;
     Window wb = bias_ ? d.whole(bias) : d.window(bias, 0, 1);
-    Window wr = residual_ ? d.window(res, y_first, y_count) : d.window(res, 0, 1);
+    // the residual as vec4 texels where its window starts on one; without a residual
+    // the binding holds x the same way, so both share a pipeline
+    const std::optional<Window> wr4 = residual_ ? d.window_vec4(res, y_first, y_count) : std::optional<Window>(wx);
+    const Window wr = wr4 ? *wr4 : d.window(res, y_first, y_count);
     struct {
       int32_t Ci, H, Co, Cp;
       int32_t x_off4, x_sb4, w_off4, w_blk4;
       int32_t bias_off, r_off, y_off, y_sb;
       float div;
-    } push{i32(Ci), i32(H), i32(Co), i32(Cp), i32(wx.shift / 4), i32(x_per / 4), i32(ww->shift / wper),
-           i32(Ci * 9 * bw / wper), i32(wb.shift), i32(wr.shift), i32(wy.shift), i32(y_per), output_scale_};
+      int32_t bias_on, residual_on;
+    } push{i32(Ci),      i32(H),         i32(Co),        i32(Cp),
+           i32(wx.shift / 4), i32(x_per / 4), i32(ww->shift / wper), i32(Ci * 9 * bw / wper),
+           i32(wb.shift), i32(wr.shift), i32(wy.shift), i32(y_per),
+           output_scale_, bias_ ? 1 : 0, residual_ ? 1 : 0};
     constexpr uint32_t kLanes = 8;
+    // bias and residual as push constants: one pipeline (one compile) for all four
+    // combinations (conv3x3_small.glsl)
     d.dispatch(packed ? "conv3x3_small_h8" : "conv3x3_small",
-               {kLanes, bias_ ? 1u : 0u, residual_ ? 1u : 0u, static_cast<uint32_t>(Wo), static_cast<uint32_t>(tr),
+               {kLanes, static_cast<uint32_t>(Wo), static_cast<uint32_t>(tr),
                 static_cast<uint32_t>(bw), static_cast<uint32_t>(stride_), static_cast<uint32_t>(pad_),
-                small_channels_per_step(Ci)},
+                small_channels_per_step(Ci, Wo), wr4 ? 1u : 0u},
                {wx, *ww, wb, wr}, wy, push,
                {ceil_div(static_cast<uint64_t>(Cp / 8), kLanes), static_cast<uint32_t>(Ho / tr), static_cast<uint32_t>(nb)},
                name());
