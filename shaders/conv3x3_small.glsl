@@ -32,6 +32,7 @@ layout(constant_id = 4) const int S = 1;    // stride, both axes: 1 or 2
 layout(constant_id = 5) const int PAD = 1;  // top and left padding: 1, or 0 (S = 2)
 layout(constant_id = 6) const int CB = 1;   // input channels a step: Ci % CB == 0
 layout(constant_id = 7) const int R4 = 1;   // 1: R bound as vec4 texels (r_off a multiple of 4)
+layout(constant_id = 8) const int ROW_LOOP = 0;  // 1: the output rows in a loop (common.glsl)
 INPUT(0, X4);
 #if H8
 layout(set = 0, binding = 1) uniform utextureBuffer W4;
@@ -50,6 +51,31 @@ layout(push_constant) uniform P {
   float div;
   int bias_on, residual_on;  // 1: add the bias / the residual
 } p;
+
+// The epilogue, one output row at a time: sums holds acc, and store_row reads it with
+// a constant row where the rows are unrolled (the copy then costs nothing) and a
+// varying one in the row loop that ROW_LOOP picks (common.glsl, ROW_STEP), so acc
+// itself is only ever indexed by constants. bias8: the lane's 8 biases.
+vec4 sums[TR][WO][2];
+float bias8[8];
+
+void store_row(int r, int co0, int oy0, int b) {
+  const int npix = p.H / S * WO;
+  [[unroll]] for (int c = 0; c < 8; ++c) {
+    const int co = co0 + c;
+    if (co >= p.Co) break;  // the padding channels
+    [[unroll]] for (int q = 0; q < WO / 4; ++q) {
+      const int o = b * p.y_sb + co * npix + (oy0 + r) * WO + 4 * q;
+      vec4 v = vec4(sums[r][4 * q][c >> 2][c & 3], sums[r][4 * q + 1][c >> 2][c & 3], sums[r][4 * q + 2][c >> 2][c & 3],
+                    sums[r][4 * q + 3][c >> 2][c & 3]) + bias8[c];
+      // (lavapipe runs this under a mask even where no lane takes it: one fetch, not four)
+      if (p.residual_on == 1 && R4 == 1) v += texelFetch(R, (p.r_off + o) >> 2);
+      if (p.residual_on == 1 && R4 == 0)
+        v += vec4(LOAD(R, p.r_off + o), LOAD(R, p.r_off + o + 1), LOAD(R, p.r_off + o + 2), LOAD(R, p.r_off + o + 3));
+      STORE4(Y, (p.y_off + o) >> 2, v / p.div);
+    }
+  }
+}
 
 void main() {
   const int co0 = int(gl_WorkGroupID.x * gl_WorkGroupSize.x + gl_LocalInvocationID.x) * 8;
@@ -104,21 +130,12 @@ void main() {
       }
   }
 
-  const int npix = p.H / S * WO;
-  [[unroll]] for (int c = 0; c < 8; ++c) {
-    const int co = co0 + c;
-    if (co >= p.Co) break;  // the padding channels
-    const float bias = p.bias_on == 1 ? LOAD(BIASV, p.bias_off + co) : 0.0;
-    [[unroll]] for (int r = 0; r < TR; ++r)
-      [[unroll]] for (int q = 0; q < WO / 4; ++q) {
-        const int o = b * p.y_sb + co * npix + (oy0 + r) * WO + 4 * q;
-        vec4 v = vec4(acc[r][4 * q][c >> 2][c & 3], acc[r][4 * q + 1][c >> 2][c & 3], acc[r][4 * q + 2][c >> 2][c & 3],
-                      acc[r][4 * q + 3][c >> 2][c & 3]) + bias;
-        // (lavapipe runs this under a mask even where no lane takes it: one fetch, not four)
-        if (p.residual_on == 1 && R4 == 1) v += texelFetch(R, (p.r_off + o) >> 2);
-        if (p.residual_on == 1 && R4 == 0)
-          v += vec4(LOAD(R, p.r_off + o), LOAD(R, p.r_off + o + 1), LOAD(R, p.r_off + o + 2), LOAD(R, p.r_off + o + 3));
-        STORE4(Y, (p.y_off + o) >> 2, v / p.div);
-      }
+  [[unroll]] for (int r = 0; r < TR; ++r)
+    [[unroll]] for (int j = 0; j < WO; ++j) sums[r][j][0] = acc[r][j][0], sums[r][j][1] = acc[r][j][1];
+  [[unroll]] for (int c = 0; c < 8; ++c) bias8[c] = p.bias_on == 1 ? LOAD(BIASV, p.bias_off + min(co0 + c, p.Co - 1)) : 0.0;
+  if (ROW_LOOP == 1) {
+    [[dont_unroll]] for (int r = 0; r < TR; ++r) store_row(r, co0, oy0, b);
+  } else {
+    [[unroll]] for (int r = 0; r < TR; ++r) store_row(r, co0, oy0, b);
   }
 }

@@ -34,6 +34,7 @@ layout(constant_id = 6) const int PAD = 1;  // top and left padding: 1, or 0 (S 
 layout(constant_id = 7) const int BW4 = 4;  // texels across a block of the weights (CO4 <= BW4)
 layout(constant_id = 8) const int PIXEL_MAJOR = 0;  // CPU devices: 1, the sums' order below
 layout(constant_id = 9) const int R4 = 0;   // VEC4_OUT only: 1, R bound as vec4 texels
+layout(constant_id = 10) const int ROW_LOOP = 0;  // 1: the tile's output rows in a loop (common.glsl)
 INPUT(0, X4);
 #if H8
 layout(set = 0, binding = 1) uniform utextureBuffer W4;
@@ -89,6 +90,41 @@ const int MID = S * TN / 4;  // input texels under a tile row
       DST[4 * q_] = v_.x, DST[4 * q_ + 1] = v_.y, DST[4 * q_ + 2] = v_.z, DST[4 * q_ + 3] = v_.w;                  \
     }                                                                                                              \
   }
+
+// The epilogue, one output row of the tile at a time: sums holds acc, read with a
+// constant row where the rows are unrolled (the copy then costs nothing) and a varying
+// one in the row loop that ROW_LOOP picks (common.glsl). bias_c: the invocation's biases.
+vec4 sums[ROWS][TN][CO4];
+float bias_c[4 * CO4];
+
+void store_row(int r, int co0, int oy0, int ox0, int b) {
+  const int npix = p.Ho * p.Wo;
+  const int oy = oy0 + r;
+  if (oy >= p.Ho) return;
+  [[unroll]] for (int c = 0; c < 4 * CO4; ++c) {
+    const int co = co0 + c;
+    if (co >= p.Co) break;  // the padding channels of a Co that is not a multiple of 4 * CO4
+#if VEC4_OUT
+    [[unroll]] for (int q = 0; q < TN / 4; ++q) {
+      const int o = b * p.y_sb + co * npix + oy * p.Wo + ox0 + 4 * q;
+      vec4 v = vec4(sums[r][4 * q][c >> 2][c & 3], sums[r][4 * q + 1][c >> 2][c & 3], sums[r][4 * q + 2][c >> 2][c & 3],
+                    sums[r][4 * q + 3][c >> 2][c & 3]) + bias_c[c];
+      // (lavapipe runs this under a mask even where no lane takes it: one fetch, not four)
+      if (p.residual_on == 1 && R4 == 1) v = texelFetch(R, (p.r_off + o) >> 2) + v;
+      if (p.residual_on == 1 && R4 == 0)
+        v = vec4(LOAD(R, p.r_off + o), LOAD(R, p.r_off + o + 1), LOAD(R, p.r_off + o + 2), LOAD(R, p.r_off + o + 3)) + v;
+      STORE4(Y, (p.y_off + o) >> 2, v / p.div);
+    }
+#else
+    [[unroll]] for (int j = 0; j < TN; ++j) {
+      const int o = b * p.y_sb + co * npix + oy * p.Wo + ox0 + j;
+      float v = sums[r][j][c >> 2][c & 3] + bias_c[c];
+      if (p.residual_on == 1) v = LOAD(R, p.r_off + o) + v;
+      STORE(Y, p.y_off + o, v / p.div);
+    }
+#endif
+  }
+}
 
 void main() {
   // x runs over the tiles of every sample, so the lanes that share a weight fetch
@@ -166,34 +202,16 @@ void main() {
     }
   }
 
-  const int npix = p.Ho * p.Wo;
-  // unrolled so acc is only ever indexed by constants (it stays in registers)
-  [[unroll]] for (int r = 0; r < ROWS; ++r) {
-    const int oy = oy0 + r;
-    if (oy >= p.Ho) break;
-    [[unroll]] for (int c = 0; c < 4 * CO4; ++c) {
-      const int co = co0 + c;
-      if (co >= p.Co) break;  // the padding channels of a Co that is not a multiple of 4 * CO4
-      const float bias = p.bias_on == 1 ? LOAD(BIASV, p.bias_off + co) : 0.0;
-#if VEC4_OUT
-      [[unroll]] for (int q = 0; q < TN / 4; ++q) {
-        const int o = b * p.y_sb + co * npix + oy * p.Wo + ox0 + 4 * q;
-        vec4 v = vec4(acc[r][4 * q][c >> 2][c & 3], acc[r][4 * q + 1][c >> 2][c & 3], acc[r][4 * q + 2][c >> 2][c & 3],
-                      acc[r][4 * q + 3][c >> 2][c & 3]) + bias;
-        // (lavapipe runs this under a mask even where no lane takes it: one fetch, not four)
-        if (p.residual_on == 1 && R4 == 1) v = texelFetch(R, (p.r_off + o) >> 2) + v;
-        if (p.residual_on == 1 && R4 == 0)
-          v = vec4(LOAD(R, p.r_off + o), LOAD(R, p.r_off + o + 1), LOAD(R, p.r_off + o + 2), LOAD(R, p.r_off + o + 3)) + v;
-        STORE4(Y, (p.y_off + o) >> 2, v / p.div);
-      }
-#else
-      [[unroll]] for (int j = 0; j < TN; ++j) {
-        const int o = b * p.y_sb + co * npix + oy * p.Wo + ox0 + j;
-        float v = acc[r][j][c >> 2][c & 3] + bias;
-        if (p.residual_on == 1) v = LOAD(R, p.r_off + o) + v;
-        STORE(Y, p.y_off + o, v / p.div);
-      }
-#endif
-    }
+  // acc is only ever indexed by constants (it stays in registers); the epilogue reads
+  // its copy, sums (store_row)
+  [[unroll]] for (int r = 0; r < ROWS; ++r)
+    [[unroll]] for (int j = 0; j < TN; ++j)
+      [[unroll]] for (int c = 0; c < CO4; ++c) sums[r][j][c] = acc[r][j][c];
+  [[unroll]] for (int c = 0; c < 4 * CO4; ++c)
+    bias_c[c] = p.bias_on == 1 ? LOAD(BIASV, p.bias_off + min(co0 + c, p.Co - 1)) : 0.0;
+  if (ROW_LOOP == 1) {
+    [[dont_unroll]] for (int r = 0; r < ROWS; ++r) store_row(r, co0, oy0, ox0, b);
+  } else {
+    [[unroll]] for (int r = 0; r < ROWS; ++r) store_row(r, co0, oy0, ox0, b);
   }
 }

@@ -26,6 +26,7 @@ layout(constant_id = 6) const int NT = 0;        // 1: B(k, n) at n * b_sn + k
 layout(constant_id = 7) const int TM = 8;        // rows of C per invocation (8 or 16)
 layout(constant_id = 8) const int R4 = 0;        // 1: R bound as vec4 texels (VEC4_OUT only)
 layout(constant_id = 9) const int GEGLU = 0;
+layout(constant_id = 10) const int ROW_LOOP = 0;  // 1: the block's rows written in a loop (common.glsl)
 #if H8
 layout(set = 0, binding = 0) uniform utextureBuffer A4;
 layout(set = 0, binding = 1) uniform utextureBuffer B4;
@@ -50,6 +51,57 @@ layout(push_constant) uniform P {
   int bias_off, r_off;
   float alpha, div;
 } p;
+
+// The epilogue, one row of the block at a time: sums holds acc, read with a constant
+// row where the rows are unrolled (the copy then costs nothing) and a varying one in the
+// row loop that ROW_LOOP picks (common.glsl). bias_n: the biases of the invocation's
+// columns where one fetch serves every row (GEGLU: h's and g's; VEC4_OUT: 8 columns).
+vec4 sums[TM][2];
+vec4 bias_n[2] = vec4[2](vec4(0.0), vec4(0.0));
+
+void store_row(int i, int m0, int n0, int b) {
+  const int m = m0 + i;
+  if (m >= p.M) return;
+  if (GEGLU == 1) {
+    const vec4 v = (sums[i][0] * p.alpha + bias_n[0]) * gelu4(sums[i][1] * p.alpha + bias_n[1]);
+    const int c = b * p.c_sb + m * p.c_sm + n0 * p.c_sn;
+#if VEC4_OUT
+    STORE4(C, (p.c_off + c) >> 2, v);
+#else
+    [[unroll]] for (int j = 0; j < 4; ++j) {
+      if (n0 + j < p.N) STORE(C, p.c_off + c + j * p.c_sn, v[j]);
+    }
+#endif
+    return;
+  }
+#if VEC4_OUT
+  // two vec4 stores a row (lavapipe: a vec4 store into a storage buffer costs less
+  // than four scalar ones)
+  [[unroll]] for (int h = 0; h < 2; ++h) {
+    int n = n0 + 4 * h;
+    if (n >= p.N) break;
+    vec4 v = sums[i][h] * p.alpha;
+    if (BIAS == 1) v += bias_n[h];
+    if (BIAS == 2) v += LOAD(BIASV, p.bias_off + m);
+    int c = b * p.c_sb + m * p.c_sm + n;
+    if (RESIDUAL == 1 && R4 == 1) v = texelFetch(R, (p.r_off + c) >> 2) + v;
+    if (RESIDUAL == 1 && R4 == 0)
+      v = vec4(LOAD(R, p.r_off + c), LOAD(R, p.r_off + c + 1), LOAD(R, p.r_off + c + 2), LOAD(R, p.r_off + c + 3)) + v;
+    STORE4(C, (p.c_off + c) >> 2, v / p.div);
+  }
+#else
+  [[unroll]] for (int j = 0; j < 8; ++j) {
+    int n = n0 + j;
+    if (n >= p.N) break;
+    float v = sums[i][j >> 2][j & 3] * p.alpha;
+    if (BIAS == 1) v += LOAD(BIASV, p.bias_off + n);
+    if (BIAS == 2) v += LOAD(BIASV, p.bias_off + m);
+    int c = b * p.c_sb + m * p.c_sm + n * p.c_sn;
+    if (RESIDUAL == 1) v = LOAD(R, p.r_off + c) + v;
+    STORE(C, p.c_off + c, v / p.div);
+  }
+#endif
+}
 
 void main() {
   const int cols = GEGLU == 1 ? 4 : 8;  // columns of C an invocation writes
@@ -149,68 +201,26 @@ void main() {
 #endif
   }
 
-  if (GEGLU == 1) {
-    // h's and g's biases of this invocation's 4 columns (as acc[i][0] and acc[i][1])
-    vec4 bias_n[2] = vec4[2](vec4(0.0), vec4(0.0));
-    if (BIAS == 1) {
-      [[unroll]] for (int h = 0; h < 2; ++h) {
-        [[unroll]] for (int j = 0; j < 4; ++j) bias_n[h][j] = LOAD(BIASV, p.bias_off + min(n0 + j, p.N - 1) + h * p.N);
-      }
+  // acc is only ever indexed by constants; the epilogue reads its copy (store_row)
+  [[unroll]] for (int i = 0; i < TM; ++i) sums[i][0] = acc[i][0], sums[i][1] = acc[i][1];
+  if (GEGLU == 1 && BIAS == 1) {
+    // h's and g's biases of this invocation's 4 columns (as sums[i][0] and sums[i][1])
+    [[unroll]] for (int h = 0; h < 2; ++h) {
+      [[unroll]] for (int j = 0; j < 4; ++j) bias_n[h][j] = LOAD(BIASV, p.bias_off + min(n0 + j, p.N - 1) + h * p.N);
     }
-    [[unroll]] for (int i = 0; i < TM; ++i) {
-      int m = m0 + i;
-      if (m >= p.M) break;
-      const vec4 v = (acc[i][0] * p.alpha + bias_n[0]) * gelu4(acc[i][1] * p.alpha + bias_n[1]);
-      const int c = b * p.c_sb + m * p.c_sm + n0 * p.c_sn;
-#if VEC4_OUT
-      STORE4(C, (p.c_off + c) >> 2, v);
-#else
-      [[unroll]] for (int j = 0; j < 4; ++j) {
-        if (n0 + j < p.N) STORE(C, p.c_off + c + j * p.c_sn, v[j]);
-      }
-#endif
-    }
-    return;
   }
 #if VEC4_OUT
   // the bias of this invocation's 8 columns, fetched once rather than once a row
-  vec4 bias_n[2] = vec4[2](vec4(0.0), vec4(0.0));
-  if (BIAS == 1) {
+  if (GEGLU == 0 && BIAS == 1) {
     [[unroll]] for (int h = 0; h < 2; ++h) {
       const int n = p.bias_off + n0 + 4 * h;
       if (n0 + 4 * h < p.N) bias_n[h] = vec4(LOAD(BIASV, n), LOAD(BIASV, n + 1), LOAD(BIASV, n + 2), LOAD(BIASV, n + 3));
     }
   }
 #endif
-  [[unroll]] for (int i = 0; i < TM; ++i) {
-    int m = m0 + i;
-    if (m >= p.M) break;
-#if VEC4_OUT
-    // two vec4 stores a row (lavapipe: a vec4 store into a storage buffer costs less
-    // than four scalar ones)
-    [[unroll]] for (int h = 0; h < 2; ++h) {
-      int n = n0 + 4 * h;
-      if (n >= p.N) break;
-      vec4 v = acc[i][h] * p.alpha;
-      if (BIAS == 1) v += bias_n[h];
-      if (BIAS == 2) v += LOAD(BIASV, p.bias_off + m);
-      int c = b * p.c_sb + m * p.c_sm + n;
-      if (RESIDUAL == 1 && R4 == 1) v = texelFetch(R, (p.r_off + c) >> 2) + v;
-      if (RESIDUAL == 1 && R4 == 0)
-        v = vec4(LOAD(R, p.r_off + c), LOAD(R, p.r_off + c + 1), LOAD(R, p.r_off + c + 2), LOAD(R, p.r_off + c + 3)) + v;
-      STORE4(C, (p.c_off + c) >> 2, v / p.div);
-    }
-#else
-    [[unroll]] for (int j = 0; j < 8; ++j) {
-      int n = n0 + j;
-      if (n >= p.N) break;
-      float v = acc[i][j >> 2][j & 3] * p.alpha;
-      if (BIAS == 1) v += LOAD(BIASV, p.bias_off + n);
-      if (BIAS == 2) v += LOAD(BIASV, p.bias_off + m);
-      int c = b * p.c_sb + m * p.c_sm + n * p.c_sn;
-      if (RESIDUAL == 1) v = LOAD(R, p.r_off + c) + v;
-      STORE(C, p.c_off + c, v / p.div);
-    }
-#endif
+  if (ROW_LOOP == 1) {
+    [[dont_unroll]] for (int i = 0; i < TM; ++i) store_row(i, m0, n0, b);
+  } else {
+    [[unroll]] for (int i = 0; i < TM; ++i) store_row(i, m0, n0, b);
   }
 }

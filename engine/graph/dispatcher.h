@@ -43,6 +43,9 @@ class Dispatcher {
   const vk::DeviceLimits& limits() const { return ctx_.limits(); }
   // True when ops should use their CPU-device kernel variants.
   bool cpu_device() const { return ctx_.cpu_kernels(); }
+  // 1 where kernels write their output rows in a loop (vk::Context::row_loops), as the
+  // ROW_LOOP specialization constant of the kernels that take it.
+  uint32_t row_loop() const { return ctx_.row_loops() ? 1u : 0u; }
   // The most elements one binding may span.
   uint64_t max_binding_elements() const { return ctx_.limits().max_texel_buffer_elements; }
 

@@ -284,7 +284,7 @@ class Conv3x3Vec4Node : public Op {
         const char* shader = packed ? (o4 ? "conv3x3_h8_o4" : "conv3x3_h8") : (o4 ? "conv3x3_vec4_o4" : "conv3x3_vec4");
         d.dispatch(shader,
                    {wg_x, wg_y, tn, rows, co4, static_cast<uint32_t>(stride_), static_cast<uint32_t>(pad_),
-                    static_cast<uint32_t>(bw / 4), pixel_major ? 1u : 0u, r4 ? 1u : 0u},
+                    static_cast<uint32_t>(bw / 4), pixel_major ? 1u : 0u, r4 ? 1u : 0u, d.row_loop()},
                    {*wx, *ww, wb, r4 ? *r4 : r}, target, p, groups, name());
       }
     }
@@ -327,7 +327,7 @@ class Conv3x3Vec4Node : public Op {
     d.dispatch(packed ? "conv3x3_small_h8" : "conv3x3_small",
                {kLanes, static_cast<uint32_t>(Wo), static_cast<uint32_t>(tr),
                 static_cast<uint32_t>(bw), static_cast<uint32_t>(stride_), static_cast<uint32_t>(pad_),
-                small_channels_per_step(Ci, Wo), wr4 ? 1u : 0u},
+                small_channels_per_step(Ci, Wo), wr4 ? 1u : 0u, d.row_loop()},
                {wx, *ww, wb, wr}, wy, push,
                {ceil_div(static_cast<uint64_t>(Cp / 8), kLanes), static_cast<uint32_t>(Ho / tr), static_cast<uint32_t>(nb)},
                name());

@@ -162,7 +162,8 @@ void record_gemm(Dispatcher& d, const std::string& label, const GemmSpec& s, con
           if (vec4_r) p.r_off = i32(r4->shift);
           const char* shader = packed ? (wc4 ? "gemm_h8_o4" : "gemm_h8") : (wc4 ? "gemm_vec4_o4" : "gemm_vec4");
           d.dispatch(shader,
-                     {8, 8, 8, 8, first ? bias_kind : 0u, first ? residual : 1u, nt, tm, vec4_r ? 1u : 0u, geglu},
+                     {8, 8, 8, 8, first ? bias_kind : 0u, first ? residual : 1u, nt, tm, vec4_r ? 1u : 0u, geglu,
+                      d.row_loop()},
                      {*wa4, *wb4, wbias, vec4_r ? *r4 : first ? wr : wc}, wc4 ? *wc4 : wc, p, groups, label);
         }
         continue;

@@ -117,6 +117,9 @@ DeviceInfo describe(VkPhysicalDevice pd, uint32_t index) {
     const std::string name(d.driverName, strnlen(d.driverName, VK_MAX_DRIVER_NAME_SIZE));
     const std::string version(d.driverInfo, strnlen(d.driverInfo, VK_MAX_DRIVER_INFO_SIZE));
     info.driver = version.empty() ? name : name.empty() ? version : name + ", " + version;
+    info.driver_id = d.driverID;
+    if (const size_t at = version.find("Mesa "); at != std::string::npos)
+      info.mesa_major = std::atoi(version.c_str() + at + 5);
   }
   for (uint32_t i = 0; i < m.memoryHeapCount; ++i)
     if (m.memoryHeaps[i].flags & VK_MEMORY_HEAP_DEVICE_LOCAL_BIT)
@@ -206,6 +209,8 @@ Context::Context(const ContextOptions& options) {
   cpu_kernels_ = kernels.empty() ? is_cpu() : kernels == "cpu";
   storage_outputs_ = options.storage_outputs;
   storage_outputs_ = storage_outputs_ && env_switch_on("DIFFCALIB_STORAGE_OUTPUTS");
+  row_loops_ = info_.driver_id == VK_DRIVER_ID_MESA_LLVMPIPE && info_.mesa_major >= 25;
+  if (const char* env = std::getenv("DIFFCALIB_ROW_LOOPS")) row_loops_ = std::string(env) != "0";
   cache_dir_ = options.cache_dir.empty() ? default_cache_dir() : (options.cache_dir == "-" ? "" : options.cache_dir);
 }
 

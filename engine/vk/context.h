@@ -24,6 +24,8 @@ struct DeviceInfo {
   // The driver's name and version string (VkPhysicalDeviceDriverProperties, Vulkan
   // 1.2), e.g. "llvmpipe, Mesa 22.3.6 (LLVM 15.0.6)"; empty on 1.0 / 1.1 devices.
   std::string driver;
+  VkDriverId driver_id = static_cast<VkDriverId>(0);  // 0 where the device does not say
+  int mesa_major = 0;  // Mesa drivers: the major version in the driver string (lavapipe's driverVersion is 1)
 };
 
 struct ContextOptions {
@@ -90,6 +92,12 @@ class Context {
   // Whether ops pick their CPU-device kernel variants (see ContextOptions::kernels).
   bool cpu_kernels() const { return cpu_kernels_; }
   bool storage_outputs() const { return storage_outputs_; }
+  // Whether kernels write their output rows in a loop rather than unrolled
+  // (ROW_STEP in shaders/common.glsl): on lavapipe from Mesa 25, whose compile time
+  // the unrolled stores dominate, measured on 25.0.7 against 22.3.6; the versions
+  // between were not measured and keep the unrolled rows. DIFFCALIB_ROW_LOOPS=0 / 1
+  // overrides, for comparisons.
+  bool row_loops() const { return row_loops_; }
   const std::string& cache_dir() const { return cache_dir_; }
   const uint8_t* pipeline_cache_uuid() const { return cache_uuid_; }
 
@@ -120,6 +128,7 @@ class Context {
   std::string cache_dir_;
   bool cpu_kernels_ = false;
   bool storage_outputs_ = true;
+  bool row_loops_ = false;
   std::mutex queue_mutex_;
   std::mutex messages_mutex_;
   std::vector<std::string> messages_;
