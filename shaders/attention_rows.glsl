@@ -23,6 +23,7 @@ layout(local_size_x = 64) in;
 layout(constant_id = 0) const int D4 = 16;  // head dimension / 4
 layout(constant_id = 1) const int TQ = 4;   // queries per invocation
 layout(constant_id = 2) const int KB = 4;   // keys per online-softmax block
+layout(constant_id = 3) const int ROW_LOOP = 0;  // 1: the queries' outputs written in a loop (common.glsl)
 INPUT(0, Q4);
 #if H8
 layout(set = 0, binding = 1) uniform utextureBuffer K4;
@@ -49,6 +50,18 @@ layout(push_constant) uniform P {
   int o_off, o_sb, o_sn;
   float scale;
 } p;
+
+// The output of query i0 + t: outs and inv_l hold o and 1 / l, read with a constant t
+// where the queries are unrolled (the copies then cost nothing) and a varying one in
+// the loop that ROW_LOOP picks (common.glsl), so o itself is only indexed by constants.
+vec4 outs[TQ][D4];
+float inv_l[TQ];
+
+void store_query(int t, int i0, int h, int b) {
+  if (i0 + t >= p.Nq) return;
+  const int ob = p.o_off + b * p.o_sb + (i0 + t) * p.o_sn + h * D4;
+  [[unroll]] for (int c = 0; c < D4; ++c) STORE4(O, ob + c, outs[t][c] * inv_l[t]);
+}
 
 void main() {
   const int i0 = int(gl_WorkGroupID.x * gl_WorkGroupSize.x + gl_LocalInvocationID.x) * TQ;
@@ -109,9 +122,12 @@ void main() {
       }
   }
   [[unroll]] for (int t = 0; t < TQ; ++t) {
-    if (i0 + t >= p.Nq) break;
-    const float inv = 1.0 / l[t];
-    const int ob = p.o_off + b * p.o_sb + (i0 + t) * p.o_sn + h * D4;
-    [[unroll]] for (int c = 0; c < D4; ++c) STORE4(O, ob + c, o[t][c] * inv);
+    inv_l[t] = 1.0 / l[t];
+    [[unroll]] for (int c = 0; c < D4; ++c) outs[t][c] = o[t][c];
+  }
+  if (ROW_LOOP == 1) {
+    [[dont_unroll]] for (int t = 0; t < TQ; ++t) store_query(t, i0, h, b);
+  } else {
+    [[unroll]] for (int t = 0; t < TQ; ++t) store_query(t, i0, h, b);
   }
 }

@@ -139,7 +139,8 @@ class AttentionRowsNode : public Op {
       const int64_t tq = rows_queries(Nq, Nk);
       const uint32_t invocations = ceil_div(Nq, tq);
       d.dispatch(packed ? "attention_rows_h8" : "attention_rows",
-                 {static_cast<uint32_t>(D / 4), static_cast<uint32_t>(tq), static_cast<uint32_t>(kRowsKeyBlock)},
+                 {static_cast<uint32_t>(D / 4), static_cast<uint32_t>(tq), static_cast<uint32_t>(kRowsKeyBlock),
+                  d.row_loop()},
                  {*wq, *wk, *wv}, *wo, push,
                  {ceil_div(invocations, 64), static_cast<uint32_t>(heads_), static_cast<uint32_t>(n)}, name());
     });
