@@ -48,12 +48,13 @@ vec4 fp16_checked(vec4 v) { return vec4(fp16_checked(v.x), fp16_checked(v.y), fp
 #endif
 
 // ROW_LOOP, a specialization constant of the register-blocked kernels (conv3x3_small,
-// conv3x3_vec4, gemm_vec4): 0 writes the output rows of an invocation's block unrolled,
-// 1 in a real loop over them, from a copy of the accumulators indexed by the loop's row
-// (the accumulators themselves only ever by constants). Lavapipe compiles every
-// unrolled store into a per-lane loop of its own: from Mesa 25 on that made most of a
-// kernel's compile time (conv3x3_small 21-28 -> 14 s), while Mesa 22.3 compiled and ran
-// the varying index slower (vk::Context::row_loops picks).
+// conv3x3_vec4, gemm_vec4, attention_rows): 0 writes the output rows of an
+// invocation's block unrolled, 1 in a real loop over them, from a copy of the
+// accumulators indexed by the loop's row (the accumulators themselves only ever by
+// constants). Lavapipe compiles every unrolled store into a per-lane loop of its own:
+// from Mesa 25 on that made most of a kernel's compile time (conv3x3_small 21-28 ->
+// 14 s, attention_rows 30 -> 7 s), while Mesa 22.3 compiled and ran the varying index
+// slower (vk::Context::row_loops picks).
 
 // 1-D kernels use workgroups of WG1 invocations and loop over their items with a
 // grid stride, so a capped number of workgroups covers any size. Indices are built
