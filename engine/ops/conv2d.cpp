@@ -317,10 +317,9 @@ class Conv3x3Vec4Node : public Op {
       int32_t bias_off, r_off, y_off, y_sb;
       float div;
       int32_t bias_on, residual_on;
-    } push{i32(Ci),      i32(H),         i32(Co),        i32(Cp),
-           i32(wx.shift / 4), i32(x_per / 4), i32(ww->shift / wper), i32(Ci * 9 * bw / wper),
-           i32(wb.shift), i32(wr.shift), i32(wy.shift), i32(y_per),
-           output_scale_, bias_ ? 1 : 0, residual_ ? 1 : 0};
+    } push{i32(Ci), i32(H), i32(Co), i32(Cp), i32(wx.shift / 4), i32(x_per / 4), i32(ww->shift / wper),
+           i32(Ci * 9 * bw / wper), i32(wb.shift), i32(wr.shift), i32(wy.shift), i32(y_per), output_scale_,
+           bias_ ? 1 : 0, residual_ ? 1 : 0};
     constexpr uint32_t kLanes = 8;
     // bias and residual as push constants: one pipeline (one compile) for all four
     // combinations (conv3x3_small.glsl)

@@ -93,7 +93,7 @@ class Context {
   bool cpu_kernels() const { return cpu_kernels_; }
   bool storage_outputs() const { return storage_outputs_; }
   // Whether kernels write their output rows in a loop rather than unrolled
-  // (ROW_STEP in shaders/common.glsl): on lavapipe from Mesa 25, whose compile time
+  // (ROW_LOOP in shaders/common.glsl): on lavapipe from Mesa 25, whose compile time
   // the unrolled stores dominate, measured on 25.0.7 against 22.3.6; the versions
   // between were not measured and keep the unrolled rows. DIFFCALIB_ROW_LOOPS=0 / 1
   // overrides, for comparisons.
