@@ -125,9 +125,5 @@ void main() {
     inv_l[t] = 1.0 / l[t];
     [[unroll]] for (int c = 0; c < D4; ++c) outs[t][c] = o[t][c];
   }
-  if (ROW_LOOP == 1) {
-    [[dont_unroll]] for (int t = 0; t < TQ; ++t) store_query(t, i0, h, b);
-  } else {
-    [[unroll]] for (int t = 0; t < TQ; ++t) store_query(t, i0, h, b);
-  }
+  EACH_ROW(t, TQ, store_query(t, i0, h, b));
 }

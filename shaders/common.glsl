@@ -54,7 +54,14 @@ vec4 fp16_checked(vec4 v) { return vec4(fp16_checked(v.x), fp16_checked(v.y), fp
 // constants). Lavapipe compiles every unrolled store into a per-lane loop of its own:
 // from Mesa 25 on that made most of a kernel's compile time (conv3x3_small 21-28 ->
 // 14 s, attention_rows 30 -> 7 s), while Mesa 22.3 compiled and ran the varying index
-// slower (vk::Context::row_loops picks).
+// slower (vk::Context::row_loops picks). EACH_ROW(r, n, STMT) runs STMT for r = 0 ..
+// n - 1 the way ROW_LOOP says.
+#define EACH_ROW(r, n, STMT)                                     \
+  if (ROW_LOOP == 1) {                                           \
+    [[dont_unroll]] for (int r = 0; r < (n); ++r) { STMT; }      \
+  } else {                                                       \
+    [[unroll]] for (int r = 0; r < (n); ++r) { STMT; }           \
+  }
 
 // 1-D kernels use workgroups of WG1 invocations and loop over their items with a
 // grid stride, so a capped number of workgroups covers any size. Indices are built

@@ -133,9 +133,5 @@ void main() {
   [[unroll]] for (int r = 0; r < TR; ++r)
     [[unroll]] for (int j = 0; j < WO; ++j) sums[r][j][0] = acc[r][j][0], sums[r][j][1] = acc[r][j][1];
   [[unroll]] for (int c = 0; c < 8; ++c) bias8[c] = p.bias_on == 1 ? LOAD(BIASV, p.bias_off + min(co0 + c, p.Co - 1)) : 0.0;
-  if (ROW_LOOP == 1) {
-    [[dont_unroll]] for (int r = 0; r < TR; ++r) store_row(r, co0, oy0, b);
-  } else {
-    [[unroll]] for (int r = 0; r < TR; ++r) store_row(r, co0, oy0, b);
-  }
+  EACH_ROW(r, TR, store_row(r, co0, oy0, b));
 }

@@ -209,9 +209,5 @@ void main() {
       [[unroll]] for (int c = 0; c < CO4; ++c) sums[r][j][c] = acc[r][j][c];
   [[unroll]] for (int c = 0; c < 4 * CO4; ++c)
     bias_c[c] = p.bias_on == 1 ? LOAD(BIASV, p.bias_off + min(co0 + c, p.Co - 1)) : 0.0;
-  if (ROW_LOOP == 1) {
-    [[dont_unroll]] for (int r = 0; r < ROWS; ++r) store_row(r, co0, oy0, ox0, b);
-  } else {
-    [[unroll]] for (int r = 0; r < ROWS; ++r) store_row(r, co0, oy0, ox0, b);
-  }
+  EACH_ROW(r, ROWS, store_row(r, co0, oy0, ox0, b));
 }

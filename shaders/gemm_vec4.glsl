@@ -218,9 +218,5 @@ void main() {
     }
   }
 #endif
-  if (ROW_LOOP == 1) {
-    [[dont_unroll]] for (int i = 0; i < TM; ++i) store_row(i, m0, n0, b);
-  } else {
-    [[unroll]] for (int i = 0; i < TM; ++i) store_row(i, m0, n0, b);
-  }
+  EACH_ROW(i, TM, store_row(i, m0, n0, b));
 }
