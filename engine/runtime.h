@@ -7,6 +7,7 @@
 #include "engine/vk/context.h"
 #include "engine/vk/memory.h"
 #include "engine/vk/pipeline.h"
+#include "engine/vk/prewarm.h"
 
 namespace diffcalib {
 
@@ -19,15 +20,21 @@ struct RuntimeOptions {
 class Runtime {
  public:
   explicit Runtime(const RuntimeOptions& o = {})
-      : ctx_(o.context), alloc_(ctx_, o.max_device_memory, o.staging_transfers), pipelines_(ctx_) {}
+      : ctx_(o.context), alloc_(ctx_, o.max_device_memory, o.staging_transfers), pipelines_(ctx_) {
+    if (vk::Prewarmer::wanted(ctx_)) prewarmer_ = std::make_unique<vk::Prewarmer>(ctx_);
+  }
   vk::Context& context() { return ctx_; }
   vk::Allocator& allocator() { return alloc_; }
   vk::PipelineCache& pipelines() { return pipelines_; }
+  // Compiles kernels on a second device where the driver compiles at first dispatch
+  // (vk/prewarm.h); null elsewhere.
+  vk::Prewarmer* prewarmer() { return prewarmer_.get(); }
 
  private:
   vk::Context ctx_;
   vk::Allocator alloc_;
   vk::PipelineCache pipelines_;
+  std::unique_ptr<vk::Prewarmer> prewarmer_;  // last: stops first
 };
 
 }  // namespace diffcalib

@@ -15,6 +15,7 @@ diffcalib_test(test_half)
 diffcalib_test(test_vk)
 diffcalib_test(test_ops)
 diffcalib_test(test_graph)
+diffcalib_test(test_prewarm)
 
 add_test(NAME cli_errors COMMAND ${CMAKE_CURRENT_SOURCE_DIR}/cli_errors.sh $<TARGET_FILE:diffcalib>)
 set_tests_properties(cli_errors PROPERTIES ENVIRONMENT "DIFFCALIB_CACHE_DIR=${CMAKE_BINARY_DIR}/pipeline-cache")

@@ -335,7 +335,17 @@ TEST_F(CalibrateCli, ProcessesShareOnePipelineCache) {
     EXPECT_EQ(io::read_npy((out / "incident.npy").string()).data, io::read_npy((dir_ / "out0" / "incident.npy").string()).data);
   }
   std::vector<fs::path> files;
-  for (const auto& e : fs::directory_iterator(cache)) files.push_back(e.path());
+  for (const auto& e : fs::directory_iterator(cache)) {
+    if (e.path().filename().string().rfind("compiled-kernels-", 0) == 0) {
+      // where lavapipe's kernels are known compiled (vk::Prewarmer): whole lines, however the processes met
+      std::ifstream list(e.path());
+      std::string line;
+      while (std::getline(list, line))
+        EXPECT_TRUE(line.size() == 16 && line.find_first_not_of("0123456789abcdef") == std::string::npos) << line;
+      continue;
+    }
+    files.push_back(e.path());
+  }
   ASSERT_EQ(files.size(), 1u) << "one cache file, no temporaries left";
   EXPECT_EQ(files[0].extension(), ".bin");
   EXPECT_GE(fs::file_size(files[0]), 32u);  // at least the Vulkan pipeline-cache header

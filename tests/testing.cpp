@@ -29,11 +29,32 @@ vk::ContextOptions test_context() {
 }
 }  // namespace
 
+namespace {
+// The runtimes below live until the exit handlers; their second devices (Prewarmer)
+// are stopped before those run, when the tests end.
+std::vector<Runtime*>& lasting_runtimes() {
+  static std::vector<Runtime*> all;
+  return all;
+}
+std::unique_ptr<Runtime> lasting_runtime(const RuntimeOptions& o) {
+  auto rt = std::make_unique<Runtime>(o);
+  lasting_runtimes().push_back(rt.get());
+  return rt;
+}
+class StopPrewarmers : public ::testing::Environment {
+  void TearDown() override {
+    for (Runtime* rt : lasting_runtimes())
+      if (rt->prewarmer()) rt->prewarmer()->stop();
+  }
+};
+const auto* const stop_prewarmers = ::testing::AddGlobalTestEnvironment(new StopPrewarmers);
+}  // namespace
+
 Runtime& runtime() {
   static std::unique_ptr<Runtime> rt = [] {
     RuntimeOptions o;
     o.context = test_context();
-    return std::make_unique<Runtime>(o);
+    return lasting_runtime(o);
   }();
   return *rt;
 }
@@ -51,7 +72,7 @@ Runtime& gpu_kernel_runtime() {
     RuntimeOptions o;
     o.context = test_context();
     o.context.kernels = "gpu";
-    return std::make_unique<Runtime>(o);
+    return lasting_runtime(o);
   }();
   return *rt;
 }
@@ -81,7 +102,7 @@ Runtime& texel_output_runtime() {
     RuntimeOptions o;
     o.context = test_context();
     o.context.storage_outputs = false;
-    return std::make_unique<Runtime>(o);
+    return lasting_runtime(o);
   }();
   return *rt;
 }
@@ -92,7 +113,7 @@ Runtime& small_binding_runtime(uint64_t elements) {
     RuntimeOptions o;
     o.context = test_context();
     o.context.max_binding_elements = elements;
-    rt = std::make_unique<Runtime>(o);
+    rt = lasting_runtime(o);
   }
   return *rt;
 }

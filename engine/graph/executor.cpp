@@ -63,7 +63,10 @@ Executor::Executor(Runtime& rt, const Graph& g, const ExecutorOptions& options)
   record();
 }
 
-Executor::~Executor() = default;
+Executor::~Executor() {
+  // the events the prewarmer may still look at die with the programs
+  if (vk::Prewarmer* w = rt_.prewarmer()) w->forget(kernel_progress());
+}
 
 TensorRef Executor::ref(int value) const {
   int s = g_.storage_of(value);
@@ -127,6 +130,7 @@ void Executor::record() {
   for (bool h : hoisted) hoisted_count_ += h ? 1 : 0;
   auto begin = [&](vk::Program& p, bool held, bool timing) {
     p.begin(timing);
+    if (rt_.prewarmer()) p.track_progress();
     for (auto& [id, link] : links_)
       if (link.staging && g_.value(id).kind == ValueKind::input && g_.value(id).held == held)
         p.copy(link.staging.buffer(), link.staging.offset(), own_[id].buffer(), own_[id].offset(),
@@ -156,6 +160,21 @@ void Executor::record() {
                      value_bytes(g_.value(id)));
   program_->end();
   rt_.pipelines().save();
+  if (vk::Prewarmer* w = rt_.prewarmer()) w->warm(kernel_uses(), kernel_progress());
+}
+
+std::vector<VkEvent> Executor::kernel_progress() const {
+  std::vector<VkEvent> events;
+  if (prologue_) events = prologue_->kernel_progress();
+  if (program_) events.insert(events.end(), program_->kernel_progress().begin(), program_->kernel_progress().end());
+  return events;
+}
+
+std::vector<vk::KernelUse> Executor::kernel_uses() const {
+  std::vector<vk::KernelUse> uses;
+  if (prologue_) uses = prologue_->kernel_uses();
+  uses.insert(uses.end(), program_->kernel_uses().begin(), program_->kernel_uses().end());
+  return uses;
 }
 
 void Executor::set_input(const std::string& name, std::span<const float> data) {
@@ -185,6 +204,10 @@ void Executor::run() {
     prologue_stale_ = false;
   }
   program_->run();
+  if (!ran_) {
+    ran_ = true;
+    if (vk::Prewarmer* w = rt_.prewarmer()) w->ran(kernel_uses());
+  }
 }
 
 HostTensor Executor::read(const std::string& name) const {

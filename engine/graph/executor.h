@@ -38,6 +38,11 @@ class Executor {
 
   const MemoryPlan& plan() const { return plan_; }
   const vk::Program& program() const { return *program_; }
+  // The kernels the prologue and then the program dispatch (vk::Program::kernel_uses).
+  std::vector<vk::KernelUse> kernel_uses() const;
+  // Where the Runtime has a Prewarmer: per kernel use, the event set when its first
+  // dispatch is done (vk::Program::track_progress); empty otherwise.
+  std::vector<VkEvent> kernel_progress() const;
   uint64_t parameter_bytes() const { return parameter_bytes_; }
   // Bytes this executor holds on the device: parameters, inputs, outputs and arenas.
   uint64_t device_bytes() const;
@@ -65,6 +70,7 @@ class Executor {
   std::unique_ptr<vk::Program> program_;
   std::unique_ptr<vk::Program> prologue_;  // the hoisted nodes; null when there are none
   bool prologue_stale_ = true;             // a held input changed since it last ran
+  bool ran_ = false;                       // run() has been called (Prewarmer::ran)
   size_t hoisted_count_ = 0, prologue_runs_ = 0;
   uint64_t parameter_bytes_ = 0;
   double flops_ = 0;

@@ -3,6 +3,7 @@
 #include <unistd.h>
 
 #include <algorithm>
+#include <bit>
 
 #include "engine/error.h"
 #include "engine/vk/context.h"
@@ -82,6 +83,10 @@ int Allocator::add_block(bool host, VkDeviceSize size, const std::string& what) 
   b.host = host;
   VkBufferCreateInfo bi{VK_STRUCTURE_TYPE_BUFFER_CREATE_INFO};
   bi.size = size + kViewSlack;
+  // lavapipe also keys a kernel's compiled code by whether each texel view's buffer
+  // has a power-of-two size: no block's does, so one compile serves every block (and
+  // Prewarmer's stand-in buffer, which is not a power of two either, matches it).
+  if (std::has_single_bit(bi.size)) bi.size += kAlignment;
   bi.usage = VK_BUFFER_USAGE_STORAGE_BUFFER_BIT | VK_BUFFER_USAGE_UNIFORM_TEXEL_BUFFER_BIT |
              VK_BUFFER_USAGE_STORAGE_TEXEL_BUFFER_BIT | VK_BUFFER_USAGE_TRANSFER_SRC_BIT |
              VK_BUFFER_USAGE_TRANSFER_DST_BIT;

@@ -213,7 +213,9 @@ const Pipeline& PipelineCache::get(const std::string& shader, Output output, int
 
   auto p = std::make_unique<Pipeline>();
   p->name = shader;
+  p->output = output;
   p->inputs = inputs;
+  p->spec.assign(spec.begin(), spec.end());
   p->set_layout = set_layout(inputs, is_storage(output));
   p->layout = layouts_.at({inputs, is_storage(output)});
 

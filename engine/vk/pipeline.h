@@ -27,20 +27,22 @@ namespace diffcalib::vk {
 
 class Context;
 
+// The output binding a shader variant writes: its SPIR-V variant in the registry.
+enum class Output { texel_f32, texel_f16, storage_f32, storage_f16 };
+const char* variant_name(Output o);  // "f32", "f16", "f32s", "f16s"
+inline bool is_storage(Output o) { return o == Output::storage_f32 || o == Output::storage_f16; }
+
 struct Pipeline {
-  std::string name;
+  std::string name;  // the shader
+  Output output = Output::texel_f32;
   int inputs = 0;
+  std::vector<uint32_t> spec;  // specialization constants 0, 1, ...
   VkPipelineLayout layout = VK_NULL_HANDLE;
   VkDescriptorSetLayout set_layout = VK_NULL_HANDLE;
   // Waits until the driver has compiled the pipeline; rethrows the compile's error.
   VkPipeline handle() const { return compiled.get(); }
   std::shared_future<VkPipeline> compiled;
 };
-
-// The output binding a shader variant writes: its SPIR-V variant in the registry.
-enum class Output { texel_f32, texel_f16, storage_f32, storage_f16 };
-const char* variant_name(Output o);  // "f32", "f16", "f32s", "f16s"
-inline bool is_storage(Output o) { return o == Output::storage_f32 || o == Output::storage_f16; }
 
 class PipelineCache {
  public:

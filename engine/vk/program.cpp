@@ -19,6 +19,12 @@ bool overlaps(VkBuffer b, VkDeviceSize lo, VkDeviceSize hi, VkBuffer b2, VkDevic
 }
 }  // namespace
 
+VkFormat texel_format(const TensorBinding& b) {
+  return b.packed8 ? VK_FORMAT_R32G32B32A32_UINT
+         : b.vec4  ? (b.f16 ? VK_FORMAT_R16G16B16A16_SFLOAT : VK_FORMAT_R32G32B32A32_SFLOAT)
+                   : (b.f16 ? VK_FORMAT_R16_SFLOAT : VK_FORMAT_R32_SFLOAT);
+}
+
 Program::Program(Context& ctx) : ctx_(ctx) {
   VkCommandPoolCreateInfo pi{VK_STRUCTURE_TYPE_COMMAND_POOL_CREATE_INFO};
   pi.queueFamilyIndex = ctx_.queue_family();
@@ -32,6 +38,7 @@ Program::Program(Context& ctx) : ctx_(ctx) {
 
 Program::~Program() {
   VkDevice d = ctx_.device();
+  for (VkEvent e : use_events_) vkDestroyEvent(d, e, nullptr);
   for (auto& [key, v] : views_) vkDestroyBufferView(d, v.view, nullptr);
   for (auto p : descriptor_pools_) vkDestroyDescriptorPool(d, p, nullptr);
   if (queries_) vkDestroyQueryPool(d, queries_, nullptr);
@@ -84,9 +91,7 @@ Program::View Program::view(const TensorBinding& b, bool input) {
   if (auto it = views_.find(key); it != views_.end()) return it->second;
   VkBufferViewCreateInfo ci{VK_STRUCTURE_TYPE_BUFFER_VIEW_CREATE_INFO};
   ci.buffer = b.buffer;
-  ci.format = b.packed8 ? VK_FORMAT_R32G32B32A32_UINT
-              : b.vec4  ? (b.f16 ? VK_FORMAT_R16G16B16A16_SFLOAT : VK_FORMAT_R32G32B32A32_SFLOAT)
-                        : (b.f16 ? VK_FORMAT_R16_SFLOAT : VK_FORMAT_R32_SFLOAT);
+  ci.format = texel_format(b);
   ci.offset = b.offset;
   ci.range = b.bytes();
   // lavapipe compiles a kernel anew for each combination of its views' sizes having
@@ -138,15 +143,25 @@ void Program::dispatch(const Pipeline& p, std::span<const TensorBinding> inputs,
 
   std::vector<Range> reads;
   std::vector<VkBufferView> views;
+  KernelUse use{p.name, p.output, p.spec, {}};
   for (const auto& in : inputs) {
     const View v = view(in, true);
     views.push_back(v.view);
     reads.push_back({in.buffer, in.offset, in.offset + v.range});
+    use.bindings.push_back({texel_format(in), ((v.range >> 8) & 0xff) == 0});
   }
   check(!output.storage || (output.offset % ctx_.limits().min_storage_offset_alignment == 0 &&
                             output.bytes() <= ctx_.limits().max_storage_buffer_range),
         p.name, ": storage-buffer output outside the device's offset alignment or range");
-  if (!output.storage) views.push_back(view(output, false).view);
+  if (output.storage) {
+    use.bindings.push_back({VK_FORMAT_UNDEFINED, false});
+  } else {
+    const View v = view(output, false);
+    views.push_back(v.view);
+    use.bindings.push_back({texel_format(output), (v.range & 0xff) == 0});
+  }
+  const bool first_use = std::find(uses_.begin(), uses_.end(), use) == uses_.end();
+  if (first_use) uses_.push_back(std::move(use));
   const VkDescriptorBufferInfo out_buffer{output.buffer, output.offset, output.bytes()};
   hazard_barrier(reads, {output.buffer, output.offset, output.offset + output.bytes()});
 
@@ -190,7 +205,21 @@ void Program::dispatch(const Pipeline& p, std::span<const TensorBinding> inputs,
   }
   commands_.emplace_back(cmd);
   ++dispatches_;
+  if (first_use && track_progress_) {
+    VkEventCreateInfo ei{VK_STRUCTURE_TYPE_EVENT_CREATE_INFO};
+    VkEvent e;
+    check_vk(vkCreateEvent(ctx_.device(), &ei, nullptr, &e), "vkCreateEvent");
+    use_events_.push_back(e);
+    commands_.emplace_back(SetEvent{e});
+  }
 }
+
+void Program::track_progress() {
+  check(recording_ && uses_.empty(), "Program::track_progress before the first dispatch");
+  track_progress_ = true;
+}
+
+void Program::write(const SetEvent& e) { vkCmdSetEvent(cb_, e.event, VK_PIPELINE_STAGE_COMPUTE_SHADER_BIT); }
 
 void Program::write(const Barrier&) {
   VkMemoryBarrier mb{VK_STRUCTURE_TYPE_MEMORY_BARRIER};

@@ -1,0 +1,342 @@
+#include "engine/vk/prewarm.h"
+
+#include <algorithm>
+#include <array>
+#include <cstdio>
+#include <cstdlib>
+#include <filesystem>
+#include <fstream>
+#include <utility>
+
+#include "engine/error.h"
+#include "engine/vk/context.h"
+#include "engine/vk/pipeline.h"
+#include "engine/vk/shader_registry.h"
+
+namespace diffcalib::vk {
+
+namespace {
+
+// The stand-in buffer's layout: views start at 0 and end within kSpan + 512 bytes;
+// its size is not a power of two, like every allocator block's (Allocator::add_block).
+constexpr VkDeviceSize kSpan = 65536;
+constexpr VkDeviceSize kBufferBytes = kSpan + 1024;
+
+uint64_t fnv1a(uint64_t h, const void* data, size_t n) {
+  const auto* p = static_cast<const uint8_t*>(data);
+  for (size_t i = 0; i < n; ++i) h = (h ^ p[i]) * 0x100000001b3ull;
+  return h;
+}
+
+// A view range with the bits lavapipe keys by as in `b` (Program::view): for an input,
+// bits 8-15 zero or not; for an output texel view, bits 0-7.
+VkDeviceSize stand_in_range(const KernelBinding& b, bool input) {
+  if (input) return b.range_bits_zero ? kSpan : 256;
+  return b.range_bits_zero ? 256 : 272;
+}
+
+}  // namespace
+
+// What the thread works with: the second device and a few objects on it.
+struct Prewarmer::Helper {
+  Context ctx;
+  PipelineCache pipelines;
+  VkBuffer buffer = VK_NULL_HANDLE;
+  VkDeviceMemory memory = VK_NULL_HANDLE;
+  VkDescriptorPool descriptors = VK_NULL_HANDLE;
+  VkCommandPool commands = VK_NULL_HANDLE;
+  VkCommandBuffer cb = VK_NULL_HANDLE;
+
+  explicit Helper(const ContextOptions& o) : ctx(o), pipelines(ctx) {
+    VkDevice d = ctx.device();
+    VkBufferCreateInfo bi{VK_STRUCTURE_TYPE_BUFFER_CREATE_INFO};
+    bi.size = kBufferBytes;
+    bi.usage = VK_BUFFER_USAGE_STORAGE_BUFFER_BIT | VK_BUFFER_USAGE_UNIFORM_TEXEL_BUFFER_BIT |
+               VK_BUFFER_USAGE_STORAGE_TEXEL_BUFFER_BIT;
+    check_vk(vkCreateBuffer(d, &bi, nullptr, &buffer), "vkCreateBuffer");
+    VkMemoryRequirements req;
+    vkGetBufferMemoryRequirements(d, buffer, &req);
+    VkMemoryAllocateInfo ai{VK_STRUCTURE_TYPE_MEMORY_ALLOCATE_INFO};
+    ai.allocationSize = req.size;
+    ai.memoryTypeIndex = UINT32_MAX;
+    for (uint32_t i = 0; i < ctx.memory_properties().memoryTypeCount; ++i)
+      if (req.memoryTypeBits & (1u << i)) {
+        ai.memoryTypeIndex = i;
+        break;
+      }
+    check(ai.memoryTypeIndex != UINT32_MAX, "no memory type for a buffer");
+    check_vk(vkAllocateMemory(d, &ai, nullptr, &memory), "vkAllocateMemory");
+    check_vk(vkBindBufferMemory(d, buffer, memory, 0), "vkBindBufferMemory");
+
+    const VkDescriptorPoolSize sizes[] = {{VK_DESCRIPTOR_TYPE_UNIFORM_TEXEL_BUFFER, 16},
+                                          {VK_DESCRIPTOR_TYPE_STORAGE_TEXEL_BUFFER, 1},
+                                          {VK_DESCRIPTOR_TYPE_STORAGE_BUFFER, 1}};
+    VkDescriptorPoolCreateInfo pi{VK_STRUCTURE_TYPE_DESCRIPTOR_POOL_CREATE_INFO};
+    pi.maxSets = 1;
+    pi.poolSizeCount = 3;
+    pi.pPoolSizes = sizes;
+    check_vk(vkCreateDescriptorPool(d, &pi, nullptr, &descriptors), "vkCreateDescriptorPool");
+    VkCommandPoolCreateInfo ci{VK_STRUCTURE_TYPE_COMMAND_POOL_CREATE_INFO};
+    ci.flags = VK_COMMAND_POOL_CREATE_RESET_COMMAND_BUFFER_BIT;
+    ci.queueFamilyIndex = ctx.queue_family();
+    check_vk(vkCreateCommandPool(d, &ci, nullptr, &commands), "vkCreateCommandPool");
+    VkCommandBufferAllocateInfo cai{VK_STRUCTURE_TYPE_COMMAND_BUFFER_ALLOCATE_INFO};
+    cai.commandPool = commands;
+    cai.level = VK_COMMAND_BUFFER_LEVEL_PRIMARY;
+    cai.commandBufferCount = 1;
+    check_vk(vkAllocateCommandBuffers(d, &cai, &cb), "vkAllocateCommandBuffers");
+  }
+
+  ~Helper() {
+    VkDevice d = ctx.device();
+    if (commands) vkDestroyCommandPool(d, commands, nullptr);
+    if (descriptors) vkDestroyDescriptorPool(d, descriptors, nullptr);
+    if (buffer) vkDestroyBuffer(d, buffer, nullptr);
+    if (memory) vkFreeMemory(d, memory, nullptr);
+  }
+
+  // Dispatches the kernel with no workgroups, which compiles it.
+  void compile(const KernelUse& u) {
+    VkDevice d = ctx.device();
+    const int inputs = static_cast<int>(u.bindings.size()) - 1;
+    const Pipeline& p = pipelines.get(u.shader, u.output, inputs, u.spec);
+    const VkPipeline handle = p.handle();
+
+    std::vector<VkBufferView> views;
+    struct ViewGuard {  // the views die with the compile, however it ends
+      VkDevice d;
+      std::vector<VkBufferView>& v;
+      ~ViewGuard() {
+        for (VkBufferView x : v) vkDestroyBufferView(d, x, nullptr);
+      }
+    } guard{d, views};
+    check_vk(vkResetDescriptorPool(d, descriptors, 0), "vkResetDescriptorPool");
+    VkDescriptorSetAllocateInfo ai{VK_STRUCTURE_TYPE_DESCRIPTOR_SET_ALLOCATE_INFO};
+    ai.descriptorPool = descriptors;
+    ai.descriptorSetCount = 1;
+    ai.pSetLayouts = &p.set_layout;
+    VkDescriptorSet set;
+    check_vk(vkAllocateDescriptorSets(d, &ai, &set), "vkAllocateDescriptorSets");
+
+    views.reserve(u.bindings.size());
+    std::vector<VkWriteDescriptorSet> writes(u.bindings.size(), {VK_STRUCTURE_TYPE_WRITE_DESCRIPTOR_SET});
+    const VkDescriptorBufferInfo storage{buffer, 0, 256};
+    for (size_t i = 0; i < u.bindings.size(); ++i) {
+      const bool input = static_cast<int>(i) < inputs;
+      writes[i].dstSet = set;
+      writes[i].dstBinding = static_cast<uint32_t>(i);
+      writes[i].descriptorCount = 1;
+      if (u.bindings[i].format == VK_FORMAT_UNDEFINED) {
+        writes[i].descriptorType = VK_DESCRIPTOR_TYPE_STORAGE_BUFFER;
+        writes[i].pBufferInfo = &storage;
+        continue;
+      }
+      VkBufferViewCreateInfo vi{VK_STRUCTURE_TYPE_BUFFER_VIEW_CREATE_INFO};
+      vi.buffer = buffer;
+      vi.format = u.bindings[i].format;
+      vi.range = stand_in_range(u.bindings[i], input);
+      VkBufferView v;
+      check_vk(vkCreateBufferView(d, &vi, nullptr, &v), "vkCreateBufferView");
+      views.push_back(v);
+      writes[i].descriptorType =
+          input ? VK_DESCRIPTOR_TYPE_UNIFORM_TEXEL_BUFFER : VK_DESCRIPTOR_TYPE_STORAGE_TEXEL_BUFFER;
+      writes[i].pTexelBufferView = &views.back();
+    }
+    vkUpdateDescriptorSets(d, static_cast<uint32_t>(writes.size()), writes.data(), 0, nullptr);
+
+    check_vk(vkResetCommandBuffer(cb, 0), "vkResetCommandBuffer");
+    VkCommandBufferBeginInfo bi{VK_STRUCTURE_TYPE_COMMAND_BUFFER_BEGIN_INFO};
+    bi.flags = VK_COMMAND_BUFFER_USAGE_ONE_TIME_SUBMIT_BIT;
+    check_vk(vkBeginCommandBuffer(cb, &bi), "vkBeginCommandBuffer");
+    vkCmdBindPipeline(cb, VK_PIPELINE_BIND_POINT_COMPUTE, handle);
+    vkCmdBindDescriptorSets(cb, VK_PIPELINE_BIND_POINT_COMPUTE, p.layout, 0, 1, &set, 0, nullptr);
+    const std::array<uint8_t, PipelineCache::kPushConstantBytes> zeros{};
+    vkCmdPushConstants(cb, p.layout, VK_SHADER_STAGE_COMPUTE_BIT, 0, zeros.size(), zeros.data());
+    vkCmdDispatch(cb, 0, 0, 0);
+    check_vk(vkEndCommandBuffer(cb), "vkEndCommandBuffer");
+    ctx.submit_and_wait(cb);
+  }
+};
+
+bool Prewarmer::wanted(const Context& ctx) {
+  if (const char* env = std::getenv("DIFFCALIB_PREWARM")) return std::string(env) != "0";
+  return ctx.info().driver_id == VK_DRIVER_ID_MESA_LLVMPIPE && !ctx.cache_dir().empty() &&
+         std::thread::hardware_concurrency() >= 2;
+}
+
+Prewarmer::Prewarmer(const Context& ctx)
+    : device_(std::to_string(ctx.info().index)), validation_(ctx.validation_enabled()), main_device_(ctx.device()) {
+  if (const char* dir = std::getenv("MESA_SHADER_CACHE_DIR")) salt_ = dir;
+  if (!ctx.cache_dir().empty()) {
+    char hex[2 * VK_UUID_SIZE + 1];
+    for (unsigned i = 0; i < VK_UUID_SIZE; ++i) std::snprintf(hex + 2 * i, 3, "%02x", ctx.pipeline_cache_uuid()[i]);
+    list_path_ = ctx.cache_dir() + "/compiled-kernels-" + hex + ".txt";
+    std::ifstream f(list_path_);
+    std::string line;
+    while (std::getline(f, line))
+      if (line.size() == 16) compiled_set_.insert(std::strtoull(line.c_str(), nullptr, 16));
+  }
+  thread_ = std::thread([this] { loop(); });
+}
+
+Prewarmer::~Prewarmer() { stop(); }
+
+void Prewarmer::stop() {
+  {
+    std::lock_guard lock(mutex_);
+    stopping_ = true;
+    queue_.clear();
+  }
+  wake_.notify_all();
+  if (thread_.joinable()) thread_.join();
+  helper_.reset();
+  idle_.notify_all();
+}
+
+uint64_t Prewarmer::hash(const KernelUse& u) {
+  auto [it, added] = spirv_hashes_.try_emplace({u.shader, u.output}, 0);
+  if (added) {
+    uint64_t h = 0xcbf29ce484222325ull;
+    for (const auto& s : embedded_shaders())
+      if (u.shader == s.name && std::string(variant_name(u.output)) == s.variant)
+        h = fnv1a(h, s.code, s.words * sizeof(uint32_t));
+    it->second = h;
+  }
+  uint64_t h = fnv1a(it->second, salt_.data(), salt_.size());
+  h = fnv1a(h, u.shader.data(), u.shader.size() + 1);
+  h = fnv1a(h, u.spec.data(), u.spec.size() * sizeof(uint32_t));
+  for (const KernelBinding& b : u.bindings) {
+    const uint32_t v[2] = {static_cast<uint32_t>(b.format), b.range_bits_zero ? 1u : 0u};
+    h = fnv1a(h, v, sizeof v);
+  }
+  return h;
+}
+
+void Prewarmer::remember(uint64_t h) {
+  if (!compiled_set_.insert(h).second || list_path_.empty()) return;
+  // Appends of one short line: processes sharing the folder do not interleave them.
+  std::error_code ec;
+  std::filesystem::create_directories(std::filesystem::path(list_path_).parent_path(), ec);
+  if (std::FILE* f = std::fopen(list_path_.c_str(), "a")) {
+    std::fprintf(f, "%016llx\n", static_cast<unsigned long long>(h));
+    std::fclose(f);
+  }
+}
+
+void Prewarmer::warm(const std::vector<KernelUse>& uses, const std::vector<VkEvent>& progress) {
+  {
+    std::lock_guard lock(mutex_);
+    if (!failure_.empty() || stopping_) return;
+    for (size_t i = 0; i < uses.size(); ++i) {
+      const uint64_t h = hash(uses[i]);
+      if (compiled_set_.count(h)) continue;
+      bool queued = false;
+      for (const Job& q : queue_) queued |= q.hash == h;
+      if (!queued) queue_.push_back({h, uses[i], i > 0 && i <= progress.size() ? progress[i - 1] : VK_NULL_HANDLE});
+    }
+  }
+  wake_.notify_all();
+}
+
+void Prewarmer::forget(const std::vector<VkEvent>& progress) {
+  std::lock_guard lock(mutex_);
+  std::erase_if(queue_, [&](const Job& q) {
+    return q.reached && std::find(progress.begin(), progress.end(), q.reached) != progress.end();
+  });
+  if (queue_.empty() && !busy_) idle_.notify_all();
+}
+
+void Prewarmer::ran(const std::vector<KernelUse>& uses) {
+  std::lock_guard lock(mutex_);
+  for (const KernelUse& u : uses) {
+    const uint64_t h = hash(u);
+    remember(h);
+    std::erase_if(queue_, [h](const Job& q) { return q.hash == h; });
+  }
+  if (queue_.empty() && !busy_) idle_.notify_all();
+}
+
+void Prewarmer::wait_idle() {
+  std::unique_lock lock(mutex_);
+  idle_.wait(lock, [this] { return (queue_.empty() && !busy_) || stopping_; });
+}
+
+size_t Prewarmer::compiled() const {
+  std::lock_guard lock(mutex_);
+  return compiled_;
+}
+
+size_t Prewarmer::skipped() const {
+  std::lock_guard lock(mutex_);
+  return skipped_;
+}
+
+std::vector<std::string> Prewarmer::take_validation_messages() {
+  std::lock_guard lock(mutex_);
+  return std::exchange(validation_messages_, {});
+}
+
+std::string Prewarmer::failure() const {
+  std::lock_guard lock(mutex_);
+  return failure_;
+}
+
+void Prewarmer::loop() {
+  std::unique_lock lock(mutex_);
+  for (;;) {
+    wake_.wait(lock, [this] { return stopping_ || !queue_.empty(); });
+    if (stopping_) return;
+    Job job = std::move(queue_.back());
+    queue_.pop_back();
+    // The run got here first: it compiles this one itself.
+    if (job.reached && vkGetEventStatus(main_device_, job.reached) == VK_EVENT_SET) {
+      ++skipped_;
+      if (queue_.empty()) idle_.notify_all();
+      continue;
+    }
+    const uint64_t h = job.hash;
+    const KernelUse& use = job.use;
+    busy_ = true;
+    lock.unlock();
+    std::string error;
+    std::vector<std::string> messages;
+    try {
+      if (!helper_) {
+        ContextOptions o;
+        o.device = device_;
+        o.validation = validation_;
+        o.cache_dir.assign(1, '-');  // its pipelines are never wanted again ("-": GCC 12 warns on = "-")
+        helper_ = std::make_unique<Helper>(o);
+      }
+      helper_->compile(use);
+      messages = helper_->ctx.take_validation_messages();
+    } catch (const std::exception& e) {
+      error = e.what();
+    } catch (...) {
+      error = "unknown error";
+    }
+    lock.lock();
+    for (std::string& m : messages) validation_messages_.push_back(std::move(m));
+    if (error.empty()) {
+      ++compiled_;
+      remember(h);
+    } else if (!helper_) {
+      // No second device: nothing more can be warmed. The main device compiles
+      // everything itself, as without a Prewarmer.
+      failure_ = error;
+      queue_.clear();
+    }
+    if (queue_.empty() && helper_) {
+      // Idle: the second device goes (the next program opens another), so that none
+      // outlives the work it was opened for.
+      std::unique_ptr<Helper> done = std::move(helper_);
+      lock.unlock();
+      done.reset();
+      lock.lock();
+    }
+    busy_ = false;
+    if (queue_.empty()) idle_.notify_all();
+  }
+}
+
+}  // namespace diffcalib::vk

@@ -1,0 +1,104 @@
+// Kernel compiles on a second device, for drivers that compile a kernel at its first
+// dispatch. lavapipe (llvmpipe) does: vkCreateComputePipelines only translates the
+// SPIR-V, and the LLVM compile, seconds for a large kernel, runs on the queue's one
+// thread when the kernel is first dispatched. So a cold start compiles a U-Net's 30-40
+// kernels one after another while the other cores wait, and the pipeline workers
+// (PipelineCache) cannot help.
+//
+// A Prewarmer opens a second device on the same physical device, on a thread of its
+// own. For each kernel a recorded program will dispatch (Program::kernel_uses) it
+// creates the same pipeline there, binds views of the same formats over a small buffer
+// and dispatches it with no workgroups: lavapipe compiles it and writes the code to
+// Mesa's shader cache, where the main device finds it when it gets there. It takes the
+// kernels from the last one dispatched, so it meets the program's own compiles halfway.
+// Nothing it does reaches the main device but that cache: results are the same bits.
+//
+// Kernels known to be compiled (run once, or warmed) are listed by a hash in the
+// pipeline cache folder (Context::cache_dir), so a warm start does no work twice.
+#pragma once
+#include <condition_variable>
+#include <cstdint>
+#include <deque>
+#include <map>
+#include <memory>
+#include <mutex>
+#include <set>
+#include <string>
+#include <thread>
+#include <vector>
+
+#include "engine/vk/program.h"
+
+namespace diffcalib::vk {
+
+class Context;
+
+class Prewarmer {
+ public:
+  // Whether a runtime on `ctx` keeps one: on lavapipe with a pipeline cache folder
+  // and at least 2 cores. DIFFCALIB_PREWARM=0 turns it off, =1 on for any device.
+  static bool wanted(const Context& ctx);
+
+  explicit Prewarmer(const Context& ctx);
+  ~Prewarmer();  // stop()
+  Prewarmer(const Prewarmer&) = delete;
+  Prewarmer& operator=(const Prewarmer&) = delete;
+
+  // Queues the kernels of a recorded program (in the order it dispatches them)
+  // that are not known to be compiled. `progress`, where given, holds per kernel the
+  // event its first dispatch sets (Program::track_progress): a kernel whose
+  // predecessor's is set has been reached by the run, which compiles it itself, so
+  // the second device skips it.
+  void warm(const std::vector<KernelUse>& uses, const std::vector<VkEvent>& progress = {});
+  // Drops the queued kernels that look at these events (their program is going).
+  void forget(const std::vector<VkEvent>& progress);
+  // The program ran, so its kernels are compiled and in the driver's cache: they
+  // leave the queue and are remembered.
+  void ran(const std::vector<KernelUse>& uses);
+
+  // Drops what is queued, waits for the compile under way and closes the second
+  // device; warm() then does nothing. A runtime that lives until the process's exit
+  // handlers (a static one) must be stopped before exit() runs them: they may
+  // destroy the compiler's state under a compile still under way.
+  void stop();
+
+  // For tests: waits until the queue is empty and no compile is under way.
+  void wait_idle();
+  size_t compiled() const;  // kernels compiled on the second device
+  size_t skipped() const;   // kernels left to the run, which had reached them
+  // Why the second device could not work (it then warms nothing); empty while it can.
+  std::string failure() const;
+  // The second device's validation messages, where the main device validates
+  // (Context::validation_enabled); clears them.
+  std::vector<std::string> take_validation_messages();
+
+ private:
+  struct Helper;
+  uint64_t hash(const KernelUse& u);  // with mutex_ held
+  void remember(uint64_t h);          // with mutex_ held
+  void loop();
+
+  std::string device_;     // the main device's index, for the second one
+  bool validation_ = false;
+  std::string list_path_;  // the file of compiled kernels' hashes; empty: kept in memory only
+  std::string salt_;       // what else the driver's cache depends on (MESA_SHADER_CACHE_DIR)
+  std::map<std::pair<std::string, Output>, uint64_t> spirv_hashes_;
+  std::set<uint64_t> compiled_set_;
+  struct Job {
+    uint64_t hash;
+    KernelUse use;
+    VkEvent reached;  // set once the run has reached this kernel; null: not known
+  };
+  std::deque<Job> queue_;
+  VkDevice main_device_ = VK_NULL_HANDLE;  // where the events live
+  mutable std::mutex mutex_;
+  std::condition_variable wake_, idle_;
+  bool stopping_ = false, busy_ = false;
+  size_t compiled_ = 0, skipped_ = 0;
+  std::string failure_;
+  std::vector<std::string> validation_messages_;
+  std::unique_ptr<Helper> helper_;  // the thread's own
+  std::thread thread_;
+};
+
+}  // namespace diffcalib::vk

@@ -1,0 +1,217 @@
+// Kernel compiles on a second device (vk::Prewarmer): a program lists each kernel and
+// view format it dispatches once, the second device compiles every one of them with
+// valid Vulkan usage, the results are the same bits, and what was compiled (there or by
+// a run) is remembered in the cache folder so no later runtime compiles it again.
+#include <gtest/gtest.h>
+
+#include <algorithm>
+#include <chrono>
+#include <cstdlib>
+#include <cstring>
+#include <optional>
+#include <random>
+#include <set>
+#include <thread>
+
+#include "engine/ops/ops.h"
+#include "engine/vk/prewarm.h"
+#include "tests/testing.h"
+
+using namespace diffcalib;
+using namespace diffcalib::testing;
+
+namespace {
+
+// A few kernels of different kinds, formats and binding counts.
+std::unique_ptr<Graph> small_graph(int linears, DType dt = DType::f32, bool conv = true) {
+  std::mt19937 rng(3);
+  auto g = std::make_unique<Graph>(dt);
+  g->set_cpu_kernels(runtime().context().cpu_kernels());
+  Value x = g->input("x", {1, 32, 8, 8}, dt);
+  Value h = ops::group_norm(x, 32, g->param("gn.w", random_tensor({32}, rng), DType::f32),
+                            g->param("gn.b", random_tensor({32}, rng), DType::f32), 1e-5f, true);
+  if (conv)
+    h = ops::conv2d(h, g->param("conv.w", random_tensor({32, 32, 3, 3}, rng, -0.1f, 0.1f), dt),
+                    g->param("conv.b", random_tensor({32}, rng), dt), ops::Conv2dParams::same(3));
+  Value t = g->reshape(h, {1, 32, 64});
+  for (int i = 0; i < linears; ++i) t = ops::linear(t, g->param("lin" + std::to_string(i), random_tensor({64, 64}, rng, -0.1f, 0.1f), dt));
+  g->mark_output(t, "out");
+  return g;
+}
+
+HostTensor input_x() {
+  std::mt19937 rng(5);
+  return random_tensor({1, 32, 8, 8}, rng);
+}
+
+// The bytes under `dir` once they stop changing (the driver writes its cache on a
+// thread of its own).
+uint64_t settled_bytes(const std::filesystem::path& dir) {
+  auto bytes = [&] {
+    uint64_t n = 0;
+    std::error_code ec;
+    for (auto it = std::filesystem::recursive_directory_iterator(dir, ec); !ec && it != decltype(it)(); it.increment(ec))
+      if (it->is_regular_file(ec)) n += it->file_size(ec);
+    return n;
+  };
+  uint64_t last = bytes();
+  for (int i = 0; i < 50; ++i) {
+    std::this_thread::sleep_for(std::chrono::milliseconds(200));
+    const uint64_t now = bytes();
+    if (now == last) return now;
+    last = now;
+  }
+  return last;
+}
+
+std::unique_ptr<Runtime> runtime_with_cache(const std::filesystem::path& dir) {
+  RuntimeOptions o;
+  o.context.validation = runtime().context().validation_enabled();
+  o.context.cache_dir = dir.string();
+  return std::make_unique<Runtime>(o);
+}
+
+class PrewarmTest : public TempDirTest {
+ protected:
+  // The runtimes below get no Prewarmer of their own: each test makes its own.
+  void SetUp() override {
+    TempDirTest::SetUp();
+    setenv("DIFFCALIB_PREWARM", "0", 1);
+    if (const char* m = std::getenv("MESA_SHADER_CACHE_DIR")) mesa_dir_ = m;
+  }
+  void TearDown() override {
+    unsetenv("DIFFCALIB_PREWARM");
+    if (mesa_dir_) setenv("MESA_SHADER_CACHE_DIR", mesa_dir_->c_str(), 1);
+    else unsetenv("MESA_SHADER_CACHE_DIR");
+    TempDirTest::TearDown();
+  }
+  std::optional<std::string> mesa_dir_;
+};
+
+}  // namespace
+
+TEST(KernelUses, EachKernelAndViewFormatOnceInOrderOfFirstUse) {
+  auto one = small_graph(1), three = small_graph(3);
+  Executor a(runtime(), *one), b(runtime(), *three);
+  const auto uses = a.kernel_uses();
+  ASSERT_GE(uses.size(), 3u);  // group norm's passes, the convolution, the linear layer
+  EXPECT_EQ(uses, b.kernel_uses()) << "the same linear layer twice more adds no kernel";
+  std::set<vk::KernelUse> distinct(uses.begin(), uses.end());
+  EXPECT_EQ(distinct.size(), uses.size());
+  EXPECT_GT(b.program().dispatches(), uses.size());
+  for (const auto& u : uses) {
+    ASSERT_GE(u.bindings.size(), 2u) << u.shader;
+    for (size_t i = 0; i + 1 < u.bindings.size(); ++i)
+      EXPECT_NE(u.bindings[i].format, VK_FORMAT_UNDEFINED) << u.shader << ": inputs are texel views";
+  }
+  // fp16 activations are other views, so other kernels (the norm's fp32 statistics are not)
+  auto half = small_graph(1, DType::f16);
+  Executor c(runtime(), *half);
+  const auto half_uses = c.kernel_uses();
+  const auto new_ones = std::count_if(half_uses.begin(), half_uses.end(),
+                                      [&](const vk::KernelUse& u) { return std::count(uses.begin(), uses.end(), u) == 0; });
+  EXPECT_GE(new_ones, 2) << "the convolution and the linear layer read fp16 views";
+}
+
+TEST_F(PrewarmTest, ASecondDeviceCompilesEveryKernelAndTheResultsAreTheSameBits) {
+  // A driver cache of its own, empty, so that every kernel compiles here (Mesa reads
+  // MESA_SHADER_CACHE_DIR when a Vulkan instance opens the device).
+  const std::filesystem::path mesa = dir_ / "mesa";
+  setenv("MESA_SHADER_CACHE_DIR", mesa.c_str(), 1);  // TearDown restores it
+  auto rt = runtime_with_cache(dir_ / "pipelines");
+  auto g = small_graph(2, DType::f32, false);
+  ASSERT_EQ(rt->prewarmer(), nullptr);
+  vk::Prewarmer w(rt->context());
+  Executor ex(*rt, *g);
+  const auto uses = ex.kernel_uses();
+  const uint64_t before = settled_bytes(mesa);
+  w.warm(uses);
+  w.wait_idle();
+  EXPECT_EQ(w.failure(), "");
+  EXPECT_EQ(w.compiled(), uses.size());
+  for (const auto& m : w.take_validation_messages()) ADD_FAILURE() << "second device: " << m;
+  const uint64_t warmed = settled_bytes(mesa);
+
+  ex.set_input("x", input_x().data);
+  ex.run();
+  w.ran(uses);
+  const uint64_t ran = settled_bytes(mesa);
+  if (rt->context().info().driver_id == VK_DRIVER_ID_MESA_LLVMPIPE) {
+    EXPECT_GT(warmed, before) << "the second device wrote its compiles to the driver's cache";
+    EXPECT_EQ(ran, warmed) << "the run found every kernel there (its views keyed alike) and compiled none";
+  }
+  const HostTensor got = ex.read("out");
+  Executor plain(runtime(), *g);
+  plain.set_input("x", input_x().data);
+  plain.run();
+  const HostTensor want = plain.read("out");
+  ASSERT_EQ(got.data.size(), want.data.size());
+  EXPECT_EQ(std::memcmp(got.data.data(), want.data.data(), got.data.size() * sizeof(float)), 0);
+
+  // A later runtime on the same cache folder knows them all: nothing to compile.
+  vk::Prewarmer again(rt->context());
+  again.warm(uses);
+  again.wait_idle();
+  EXPECT_EQ(again.compiled(), 0u);
+}
+
+TEST_F(PrewarmTest, KernelsThatRanAreNotCompiledAgainAndNewOnesAre) {
+  auto rt = runtime_with_cache(dir_);
+  auto g = small_graph(1);
+  Executor ex(*rt, *g);
+  const auto uses = ex.kernel_uses();
+  {
+    vk::Prewarmer w(rt->context());
+    w.ran({uses.begin(), uses.end() - 1});  // all but the last ran
+  }
+  vk::Prewarmer w(rt->context());
+  w.warm(uses);
+  w.wait_idle();
+  EXPECT_EQ(w.compiled(), 1u);
+  EXPECT_EQ(w.failure(), "");
+  for (const auto& m : w.take_validation_messages()) ADD_FAILURE() << "second device: " << m;
+}
+
+TEST_F(PrewarmTest, KernelsTheRunHasReachedAreLeftToIt) {
+  // A runtime that tracks its programs' progress (it has a Prewarmer of its own),
+  // and a second Prewarmer that is told of the events only after the run set them.
+  setenv("DIFFCALIB_PREWARM", "1", 1);
+  auto rt = runtime_with_cache(dir_);
+  ASSERT_NE(rt->prewarmer(), nullptr);
+  auto g = small_graph(1);
+  Executor ex(*rt, *g);
+  const auto uses = ex.kernel_uses();
+  const auto progress = ex.kernel_progress();
+  ASSERT_EQ(progress.size(), uses.size());
+  ex.set_input("x", input_x().data);
+  ex.run();
+  for (VkEvent e : progress) EXPECT_EQ(vkGetEventStatus(rt->context().device(), e), VK_EVENT_SET);
+
+  // Forget that they ran, so that only the events can keep them from compiling.
+  for (const auto& f : std::filesystem::directory_iterator(dir_))
+    if (f.path().filename().string().rfind("compiled-kernels-", 0) == 0) std::filesystem::remove(f.path());
+  vk::Prewarmer w(rt->context());
+  w.warm(uses, progress);
+  w.wait_idle();
+  EXPECT_EQ(w.skipped(), uses.size() - 1) << "every kernel after the first was reached";
+  EXPECT_LE(w.compiled(), 1u) << "the first has no predecessor to tell";
+  for (const auto& m : w.take_validation_messages()) ADD_FAILURE() << "second device: " << m;
+  w.forget(progress);
+}
+
+TEST_F(PrewarmTest, OnlyWhereTheDriverCompilesAtFirstDispatchUnlessTold) {
+  auto rt = runtime_with_cache(dir_);
+  unsetenv("DIFFCALIB_PREWARM");
+  const bool lavapipe = rt->context().info().driver_id == VK_DRIVER_ID_MESA_LLVMPIPE;
+  EXPECT_EQ(vk::Prewarmer::wanted(rt->context()), lavapipe && std::thread::hardware_concurrency() >= 2);
+  setenv("DIFFCALIB_PREWARM", "1", 1);
+  EXPECT_TRUE(vk::Prewarmer::wanted(rt->context()));
+  setenv("DIFFCALIB_PREWARM", "0", 1);
+  EXPECT_FALSE(vk::Prewarmer::wanted(rt->context()));
+  unsetenv("DIFFCALIB_PREWARM");
+  RuntimeOptions o;
+  o.context.cache_dir.assign(1, '-');
+  Runtime uncached(o);
+  EXPECT_FALSE(vk::Prewarmer::wanted(uncached.context())) << "without a cache folder a warm start would redo it";
+  EXPECT_EQ(uncached.prewarmer(), nullptr);
+}
