@@ -94,6 +94,10 @@ std::vector<std::string> take_all_validation_messages() {
     auto m = rt->context().take_validation_messages();
     all.insert(all.end(), m.begin(), m.end());
   }
+  // and their second devices' (a compile still under way reports to a later test)
+  for (Runtime* rt : lasting_runtimes())
+    if (rt->prewarmer())
+      for (std::string& m : rt->prewarmer()->take_validation_messages()) all.push_back("second device: " + m);
   return all;
 }
 
