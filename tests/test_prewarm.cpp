@@ -34,7 +34,8 @@ std::unique_ptr<Graph> small_graph(int linears, DType dt = DType::f32, bool conv
     h = ops::conv2d(h, g->param("conv.w", random_tensor({32, 32, 3, 3}, rng, -0.1f, 0.1f), dt),
                     g->param("conv.b", random_tensor({32}, rng), dt), ops::Conv2dParams::same(3));
   Value t = g->reshape(h, {1, 32, 64});
-  for (int i = 0; i < linears; ++i) t = ops::linear(t, g->param("lin" + std::to_string(i), random_tensor({64, 64}, rng, -0.1f, 0.1f), dt));
+  for (int i = 0; i < linears; ++i)
+    t = ops::linear(t, g->param("lin" + std::to_string(i), random_tensor({64, 64}, rng, -0.1f, 0.1f), dt));
   g->mark_output(t, "out");
   return g;
 }
@@ -50,7 +51,8 @@ uint64_t settled_bytes(const std::filesystem::path& dir) {
   auto bytes = [&] {
     uint64_t n = 0;
     std::error_code ec;
-    for (auto it = std::filesystem::recursive_directory_iterator(dir, ec); !ec && it != decltype(it)(); it.increment(ec))
+    for (auto it = std::filesystem::recursive_directory_iterator(dir, ec); !ec && it != decltype(it)();
+         it.increment(ec))
       if (it->is_regular_file(ec)) n += it->file_size(ec);
     return n;
   };
@@ -108,8 +110,8 @@ TEST(KernelUses, EachKernelAndViewFormatOnceInOrderOfFirstUse) {
   auto half = small_graph(1, DType::f16);
   Executor c(runtime(), *half);
   const auto half_uses = c.kernel_uses();
-  const auto new_ones = std::count_if(half_uses.begin(), half_uses.end(),
-                                      [&](const vk::KernelUse& u) { return std::count(uses.begin(), uses.end(), u) == 0; });
+  const auto is_new = [&](const vk::KernelUse& u) { return std::count(uses.begin(), uses.end(), u) == 0; };
+  const auto new_ones = std::count_if(half_uses.begin(), half_uses.end(), is_new);
   EXPECT_GE(new_ones, 2) << "the convolution and the linear layer read fp16 views";
 }
 

@@ -38,7 +38,7 @@ VkDeviceSize stand_in_range(const KernelBinding& b, bool input) {
 }  // namespace
 
 // What the thread works with: the second device and a few objects on it.
-struct Prewarmer::Helper {
+struct Prewarmer::SecondDevice {
   Context ctx;
   PipelineCache pipelines;
   VkBuffer buffer = VK_NULL_HANDLE;
@@ -47,7 +47,7 @@ struct Prewarmer::Helper {
   VkCommandPool commands = VK_NULL_HANDLE;
   VkCommandBuffer cb = VK_NULL_HANDLE;
 
-  explicit Helper(const ContextOptions& o) : ctx(o), pipelines(ctx) {
+  explicit SecondDevice(const ContextOptions& o) : ctx(o), pipelines(ctx) {
     VkDevice d = ctx.device();
     VkBufferCreateInfo bi{VK_STRUCTURE_TYPE_BUFFER_CREATE_INFO};
     bi.size = kBufferBytes;
@@ -87,7 +87,7 @@ struct Prewarmer::Helper {
     check_vk(vkAllocateCommandBuffers(d, &cai, &cb), "vkAllocateCommandBuffers");
   }
 
-  ~Helper() {
+  ~SecondDevice() {
     VkDevice d = ctx.device();
     if (commands) vkDestroyCommandPool(d, commands, nullptr);
     if (descriptors) vkDestroyDescriptorPool(d, descriptors, nullptr);
@@ -189,7 +189,7 @@ void Prewarmer::stop() {
   }
   wake_.notify_all();
   if (thread_.joinable()) thread_.join();
-  helper_.reset();
+  second_.reset();
   idle_.notify_all();
 }
 
@@ -301,15 +301,15 @@ void Prewarmer::loop() {
     std::string error;
     std::vector<std::string> messages;
     try {
-      if (!helper_) {
+      if (!second_) {
         ContextOptions o;
         o.device = device_;
         o.validation = validation_;
         o.cache_dir.assign(1, '-');  // its pipelines are never wanted again ("-": GCC 12 warns on = "-")
-        helper_ = std::make_unique<Helper>(o);
+        second_ = std::make_unique<SecondDevice>(o);
       }
-      helper_->compile(use);
-      messages = helper_->ctx.take_validation_messages();
+      second_->compile(use);
+      messages = second_->ctx.take_validation_messages();
     } catch (const std::exception& e) {
       error = e.what();
     } catch (...) {
@@ -320,16 +320,16 @@ void Prewarmer::loop() {
     if (error.empty()) {
       ++compiled_;
       remember(h);
-    } else if (!helper_) {
+    } else if (!second_) {
       // No second device: nothing more can be warmed. The main device compiles
       // everything itself, as without a Prewarmer.
       failure_ = error;
       queue_.clear();
     }
-    if (queue_.empty() && helper_) {
+    if (queue_.empty() && second_) {
       // Idle: the second device goes (the next program opens another), so that none
       // outlives the work it was opened for.
-      std::unique_ptr<Helper> done = std::move(helper_);
+      std::unique_ptr<SecondDevice> done = std::move(second_);
       lock.unlock();
       done.reset();
       lock.lock();

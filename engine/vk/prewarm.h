@@ -10,8 +10,11 @@
 // creates the same pipeline there, binds views of the same formats over a small buffer
 // and dispatches it with no workgroups: lavapipe compiles it and writes the code to
 // Mesa's shader cache, where the main device finds it when it gets there. It takes the
-// kernels from the last one dispatched, so it meets the program's own compiles halfway.
-// Nothing it does reaches the main device but that cache: results are the same bits.
+// kernels from the last one dispatched, so it meets the program's own compiles halfway,
+// and leaves to the run the kernels it has reached (events the program sets after each
+// kernel's first dispatch, Program::track_progress). The second device closes whenever
+// nothing is queued. Nothing it does reaches the main device but that cache: results
+// are the same bits.
 //
 // Kernels known to be compiled (run once, or warmed) are listed by a hash in the
 // pipeline cache folder (Context::cache_dir), so a warm start does no work twice.
@@ -73,7 +76,7 @@ class Prewarmer {
   std::vector<std::string> take_validation_messages();
 
  private:
-  struct Helper;
+  struct SecondDevice;
   uint64_t hash(const KernelUse& u);  // with mutex_ held
   void remember(uint64_t h);          // with mutex_ held
   void loop();
@@ -97,7 +100,7 @@ class Prewarmer {
   size_t compiled_ = 0, skipped_ = 0;
   std::string failure_;
   std::vector<std::string> validation_messages_;
-  std::unique_ptr<Helper> helper_;  // the thread's own
+  std::unique_ptr<SecondDevice> second_;  // the thread's own
   std::thread thread_;
 };
 
