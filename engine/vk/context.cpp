@@ -3,6 +3,7 @@
 #include <algorithm>
 #include <bit>
 #include <cctype>
+#include <cstdio>
 #include <cstdlib>
 #include <cstring>
 
@@ -364,6 +365,12 @@ void Context::submit_and_wait(VkCommandBuffer cb) {
   check_vk(vkQueueSubmit(queue_, 1, &si, fence_), "vkQueueSubmit");
   check_vk(vkWaitForFences(device_, 1, &fence_, VK_TRUE, UINT64_MAX), "vkWaitForFences");
   check_vk(vkResetFences(device_, 1, &fence_), "vkResetFences");
+}
+
+std::string Context::pipeline_cache_uuid_hex() const {
+  char hex[2 * VK_UUID_SIZE + 1];
+  for (unsigned i = 0; i < VK_UUID_SIZE; ++i) std::snprintf(hex + 2 * i, 3, "%02x", cache_uuid_[i]);
+  return hex;
 }
 
 std::vector<std::string> Context::take_validation_messages() {

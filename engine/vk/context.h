@@ -100,6 +100,8 @@ class Context {
   bool row_loops() const { return row_loops_; }
   const std::string& cache_dir() const { return cache_dir_; }
   const uint8_t* pipeline_cache_uuid() const { return cache_uuid_; }
+  // The same in hex, for names of files in cache_dir() that only this driver build may read.
+  std::string pipeline_cache_uuid_hex() const;
 
   // Submits one command buffer and waits for it. Thread-safe (queue access is serialised).
   void submit_and_wait(VkCommandBuffer cb);

@@ -75,9 +75,7 @@ PipelineCache::~PipelineCache() {
 }
 
 std::string PipelineCache::cache_path() const {
-  char hex[2 * VK_UUID_SIZE + 1];
-  for (unsigned i = 0; i < VK_UUID_SIZE; ++i) std::snprintf(hex + 2 * i, 3, "%02x", ctx_.pipeline_cache_uuid()[i]);
-  return ctx_.cache_dir() + "/pipelines-" + hex + ".bin";
+  return ctx_.cache_dir() + "/pipelines-" + ctx_.pipeline_cache_uuid_hex() + ".bin";
 }
 
 void PipelineCache::compile_later(std::packaged_task<VkPipeline()> job) {

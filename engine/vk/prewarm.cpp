@@ -168,9 +168,7 @@ Prewarmer::Prewarmer(const Context& ctx)
     : device_(std::to_string(ctx.info().index)), validation_(ctx.validation_enabled()), main_device_(ctx.device()) {
   if (const char* dir = std::getenv("MESA_SHADER_CACHE_DIR")) salt_ = dir;
   if (!ctx.cache_dir().empty()) {
-    char hex[2 * VK_UUID_SIZE + 1];
-    for (unsigned i = 0; i < VK_UUID_SIZE; ++i) std::snprintf(hex + 2 * i, 3, "%02x", ctx.pipeline_cache_uuid()[i]);
-    list_path_ = ctx.cache_dir() + "/compiled-kernels-" + hex + ".txt";
+    list_path_ = ctx.cache_dir() + "/compiled-kernels-" + ctx.pipeline_cache_uuid_hex() + ".txt";
     std::ifstream f(list_path_);
     std::string line;
     while (std::getline(f, line))
