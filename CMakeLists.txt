@@ -53,9 +53,19 @@ set_source_files_properties(calib/calibrator.cpp PROPERTIES COMPILE_DEFINITIONS
 set_source_files_properties(calib/c_api.cpp PROPERTIES COMPILE_DEFINITIONS DIFFCALIB_VERSION="${PROJECT_VERSION}")
 target_link_libraries(diffcalib_engine PUBLIC Vulkan::Vulkan Threads::Threads PRIVATE diffcalib_shaders PkgConfig::OIIO PkgConfig::HDF5 Eigen3::Eigen)
 
+# The compile process of vk::Prewarmer (engine/vk/prewarm.h), found where prewarm.cpp
+# says: beside the executable or library, in libexec/diffcalib, or in this build tree.
+add_executable(diffcalib-prewarm apps/prewarm.cpp)
+target_link_libraries(diffcalib-prewarm PRIVATE diffcalib_engine)
+target_link_options(diffcalib-prewarm PRIVATE -Wl,--as-needed)
+install(TARGETS diffcalib-prewarm RUNTIME DESTINATION ${CMAKE_INSTALL_LIBEXECDIR}/diffcalib)
+set_source_files_properties(engine/vk/prewarm.cpp PROPERTIES COMPILE_DEFINITIONS
+  "DIFFCALIB_PREWARM_INSTALLED=\"${CMAKE_INSTALL_FULL_LIBEXECDIR}/diffcalib/diffcalib-prewarm\";DIFFCALIB_PREWARM_BUILT=\"${CMAKE_BINARY_DIR}/diffcalib-prewarm\"")
+
 find_package(BLAS)
 add_executable(diffcalib apps/diffcalib.cpp apps/run_app.cpp apps/bench.cpp apps/info.cpp apps/device_check.cpp apps/calibrate.cpp apps/eval.cpp)
 target_link_libraries(diffcalib PRIVATE diffcalib_engine Eigen3::Eigen)
+add_dependencies(diffcalib diffcalib-prewarm)
 if(BLAS_FOUND)
   target_link_libraries(diffcalib PRIVATE ${BLAS_LIBRARIES})
   target_compile_definitions(diffcalib PRIVATE DIFFCALIB_HAVE_BLAS=1)
@@ -82,6 +92,7 @@ install(DIRECTORY models/diffcalib-default DESTINATION ${CMAKE_INSTALL_DATADIR}/
 # diffcalib_* functions are exported.
 add_library(diffcalib_c SHARED calib/c_api.cpp)
 target_link_libraries(diffcalib_c PRIVATE diffcalib_engine)
+add_dependencies(diffcalib_c diffcalib-prewarm)
 target_link_options(diffcalib_c PRIVATE -Wl,--version-script=${CMAKE_CURRENT_SOURCE_DIR}/cmake/c_api.map)
 set_target_properties(diffcalib_c PROPERTIES OUTPUT_NAME diffcalib VERSION ${PROJECT_VERSION}
                       SOVERSION ${PROJECT_VERSION_MAJOR}.${PROJECT_VERSION_MINOR} EXPORT_NAME c

@@ -26,7 +26,7 @@ class Runtime {
   vk::Context& context() { return ctx_; }
   vk::Allocator& allocator() { return alloc_; }
   vk::PipelineCache& pipelines() { return pipelines_; }
-  // Compiles kernels on a second device where the driver compiles at first dispatch
+  // Compiles kernels in a second process where the driver compiles at first dispatch
   // (vk/prewarm.h); null elsewhere.
   vk::Prewarmer* prewarmer() { return prewarmer_.get(); }
 

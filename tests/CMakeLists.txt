@@ -3,6 +3,7 @@ include(GoogleTest)
 
 add_library(diffcalib_testing STATIC testing.cpp)
 target_link_libraries(diffcalib_testing PUBLIC diffcalib_engine GTest::gtest)
+add_dependencies(diffcalib_testing diffcalib-prewarm)  # the Prewarmer's compile process
 
 function(diffcalib_test name)
   add_executable(${name} ${name}.cpp)

@@ -1,13 +1,15 @@
-// Kernel compiles on a second device (vk::Prewarmer): a program lists each kernel and
-// view format it dispatches once, the second device compiles every one of them with
-// valid Vulkan usage, the results are the same bits, and what was compiled (there or by
-// a run) is remembered in the cache folder so no later runtime compiles it again.
+// Kernel compiles in a compile process (vk::Prewarmer): a program lists each kernel and
+// view format it dispatches once, the process's device compiles every one of them with
+// valid Vulkan usage, the results are the same bits, what was compiled (there or by a
+// run) is remembered in the cache folder so no later runtime compiles it again, and the
+// caller's process may exit while a compile is under way.
 #include <gtest/gtest.h>
 
 #include <algorithm>
 #include <chrono>
 #include <cstdlib>
 #include <cstring>
+#include <fstream>
 #include <optional>
 #include <random>
 #include <set>
@@ -83,6 +85,7 @@ class PrewarmTest : public TempDirTest {
   }
   void TearDown() override {
     unsetenv("DIFFCALIB_PREWARM");
+    unsetenv("DIFFCALIB_PREWARM_PROGRAM");
     if (mesa_dir_) setenv("MESA_SHADER_CACHE_DIR", mesa_dir_->c_str(), 1);
     else unsetenv("MESA_SHADER_CACHE_DIR");
     TempDirTest::TearDown();
@@ -115,7 +118,7 @@ TEST(KernelUses, EachKernelAndViewFormatOnceInOrderOfFirstUse) {
   EXPECT_GE(new_ones, 2) << "the convolution and the linear layer read fp16 views";
 }
 
-TEST_F(PrewarmTest, ASecondDeviceCompilesEveryKernelAndTheResultsAreTheSameBits) {
+TEST_F(PrewarmTest, TheCompileProcessCompilesEveryKernelAndTheResultsAreTheSameBits) {
   // A driver cache of its own, empty, so that every kernel compiles here (Mesa reads
   // MESA_SHADER_CACHE_DIR when a Vulkan instance opens the device).
   const std::filesystem::path mesa = dir_ / "mesa";
@@ -131,7 +134,7 @@ TEST_F(PrewarmTest, ASecondDeviceCompilesEveryKernelAndTheResultsAreTheSameBits)
   w.wait_idle();
   EXPECT_EQ(w.failure(), "");
   EXPECT_EQ(w.compiled(), uses.size());
-  for (const auto& m : w.take_validation_messages()) ADD_FAILURE() << "second device: " << m;
+  for (const auto& m : w.take_validation_messages()) ADD_FAILURE() << "compile process: " << m;
   const uint64_t warmed = settled_bytes(mesa);
 
   ex.set_input("x", input_x().data);
@@ -139,7 +142,7 @@ TEST_F(PrewarmTest, ASecondDeviceCompilesEveryKernelAndTheResultsAreTheSameBits)
   w.ran(uses);
   const uint64_t ran = settled_bytes(mesa);
   if (rt->context().info().driver_id == VK_DRIVER_ID_MESA_LLVMPIPE) {
-    EXPECT_GT(warmed, before) << "the second device wrote its compiles to the driver's cache";
+    EXPECT_GT(warmed, before) << "the compile process wrote its compiles to the driver's cache";
     EXPECT_EQ(ran, warmed) << "the run found every kernel there (its views keyed alike) and compiled none";
   }
   const HostTensor got = ex.read("out");
@@ -171,7 +174,7 @@ TEST_F(PrewarmTest, KernelsThatRanAreNotCompiledAgainAndNewOnesAre) {
   w.wait_idle();
   EXPECT_EQ(w.compiled(), 1u);
   EXPECT_EQ(w.failure(), "");
-  for (const auto& m : w.take_validation_messages()) ADD_FAILURE() << "second device: " << m;
+  for (const auto& m : w.take_validation_messages()) ADD_FAILURE() << "compile process: " << m;
 }
 
 TEST_F(PrewarmTest, KernelsTheRunHasReachedAreLeftToIt) {
@@ -197,8 +200,66 @@ TEST_F(PrewarmTest, KernelsTheRunHasReachedAreLeftToIt) {
   w.wait_idle();
   EXPECT_EQ(w.skipped(), uses.size() - 1) << "every kernel after the first was reached";
   EXPECT_LE(w.compiled(), 1u) << "the first has no predecessor to tell";
-  for (const auto& m : w.take_validation_messages()) ADD_FAILURE() << "second device: " << m;
+  for (const auto& m : w.take_validation_messages()) ADD_FAILURE() << "compile process: " << m;
   w.forget(progress);
+}
+
+TEST_F(PrewarmTest, TheProcessMayExitWhileAKernelCompiles) {
+  // A caller that never destroys its runtime (a C caller that does not close its
+  // calibrator) and exits while kernels compile cold: the compiles are another
+  // process's, so exit() destroys nothing under them. When they ran on a second device
+  // in this process, this crashed (SIGSEGV in LLVM, or "LLVM ERROR: Cannot select").
+  GTEST_FLAG_SET(death_test_style, "threadsafe");
+  for (const int ms : {300, 700, 1200}) {
+    EXPECT_EXIT(
+        {
+          setenv("MESA_SHADER_CACHE_DIR", (dir_ / "mesa").c_str(), 1);
+          Runtime* rt = runtime_with_cache(dir_ / "pipelines").release();
+          Graph* g = small_graph(3).release();
+          Executor* ex = new Executor(*rt, *g);
+          vk::Prewarmer* w = new vk::Prewarmer(rt->context());
+          w->warm(ex->kernel_uses());
+          std::this_thread::sleep_for(std::chrono::milliseconds(ms));
+          std::exit(w->compiled() < ex->kernel_uses().size() ? 0 : 3);  // 3: nothing was left under way
+        },
+        ::testing::ExitedWithCode(0), "")
+        << "exit " << ms << " ms into the compiles";
+  }
+}
+
+TEST_F(PrewarmTest, WithoutAWorkingCompileProgramItWarmsNothingAndSaysWhy) {
+  auto rt = runtime_with_cache(dir_);
+  auto g = small_graph(1);
+  Executor ex(*rt, *g);
+  const auto uses = ex.kernel_uses();
+  // one that answers like the program, from another build's shaders
+  const std::string other = (dir_ / "other-build").string();
+  {
+    std::ofstream f(other);
+    f << "#!/bin/sh\necho ready 0\nexec cat >/dev/null\n";
+  }
+  std::filesystem::permissions(other, std::filesystem::perms::owner_all);
+  struct Case {
+    std::string program;
+    const char* says;
+  };
+  for (const Case& c : {Case{"/nonexistent/diffcalib-prewarm", "no diffcalib-prewarm program found"},
+                        Case{"/bin/false", "ended without an answer"}, Case{other, "holds other shaders"}}) {
+    setenv("DIFFCALIB_PREWARM_PROGRAM", c.program.c_str(), 1);
+    vk::Prewarmer w(rt->context());
+    w.warm(uses);
+    w.wait_idle();
+    EXPECT_EQ(w.compiled(), 0u) << c.program;
+    EXPECT_NE(w.failure().find(c.says), std::string::npos) << c.program << ": " << w.failure();
+    w.warm(uses);  // once failed, it takes no more work
+    w.wait_idle();
+    EXPECT_EQ(w.compiled(), 0u) << c.program;
+  }
+  setenv("DIFFCALIB_PREWARM_PROGRAM", "/nonexistent/diffcalib-prewarm", 1);
+  EXPECT_EQ(vk::Prewarmer::program_path(), "");
+  EXPECT_FALSE(vk::Prewarmer::wanted(rt->context())) << "no program, no Prewarmer";
+  unsetenv("DIFFCALIB_PREWARM_PROGRAM");
+  EXPECT_NE(vk::Prewarmer::program_path(), "") << "the build tree's";
 }
 
 TEST_F(PrewarmTest, OnlyWhereTheDriverCompilesAtFirstDispatchUnlessTold) {

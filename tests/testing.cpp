@@ -30,8 +30,8 @@ vk::ContextOptions test_context() {
 }  // namespace
 
 namespace {
-// The runtimes below live until the exit handlers; their second devices (Prewarmer)
-// are stopped before those run, when the tests end.
+// The runtimes below live until the exit handlers (their compile processes, Prewarmer,
+// are killed then).
 std::vector<Runtime*>& lasting_runtimes() {
   static std::vector<Runtime*> all;
   return all;
@@ -41,13 +41,6 @@ std::unique_ptr<Runtime> lasting_runtime(const RuntimeOptions& o) {
   lasting_runtimes().push_back(rt.get());
   return rt;
 }
-class StopPrewarmers : public ::testing::Environment {
-  void TearDown() override {
-    for (Runtime* rt : lasting_runtimes())
-      if (rt->prewarmer()) rt->prewarmer()->stop();
-  }
-};
-const auto* const stop_prewarmers = ::testing::AddGlobalTestEnvironment(new StopPrewarmers);
 }  // namespace
 
 Runtime& runtime() {
@@ -94,10 +87,10 @@ std::vector<std::string> take_all_validation_messages() {
     auto m = rt->context().take_validation_messages();
     all.insert(all.end(), m.begin(), m.end());
   }
-  // and their second devices' (a compile still under way reports to a later test)
+  // and their compile processes' (a compile still under way reports to a later test)
   for (Runtime* rt : lasting_runtimes())
     if (rt->prewarmer())
-      for (std::string& m : rt->prewarmer()->take_validation_messages()) all.push_back("second device: " + m);
+      for (std::string& m : rt->prewarmer()->take_validation_messages()) all.push_back("compile process: " + m);
   return all;
 }
 

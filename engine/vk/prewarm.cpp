@@ -1,11 +1,24 @@
 #include "engine/vk/prewarm.h"
 
+#include <dlfcn.h>
+#include <fcntl.h>
+#include <signal.h>
+#include <spawn.h>
+#include <sys/prctl.h>
+#include <sys/socket.h>
+#include <sys/wait.h>
+#include <unistd.h>
+
 #include <algorithm>
 #include <array>
+#include <cerrno>
 #include <cstdio>
 #include <cstdlib>
+#include <cstring>
 #include <filesystem>
 #include <fstream>
+#include <iostream>
+#include <sstream>
 #include <utility>
 
 #include "engine/error.h"
@@ -13,9 +26,13 @@
 #include "engine/vk/pipeline.h"
 #include "engine/vk/shader_registry.h"
 
+extern char** environ;
+
 namespace diffcalib::vk {
 
 namespace {
+
+constexpr const char* kProgram = "diffcalib-prewarm";
 
 // The stand-in buffer's layout: views start at 0 and end within kSpan + 512 bytes;
 // its size is not a power of two, like every allocator block's (Allocator::add_block).
@@ -35,10 +52,63 @@ VkDeviceSize stand_in_range(const KernelBinding& b, bool input) {
   return b.range_bits_zero ? 256 : 272;
 }
 
-}  // namespace
+// A hash of every embedded shader: the compile program must hold the same SPIR-V as
+// the library that starts it.
+uint64_t shaders_hash() {
+  static const uint64_t hash = [] {
+    uint64_t h = 0xcbf29ce484222325ull;
+    for (const auto& s : embedded_shaders()) {
+      h = fnv1a(h, s.name, std::strlen(s.name) + 1);
+      h = fnv1a(h, s.variant, std::strlen(s.variant) + 1);
+      h = fnv1a(h, s.code, s.words * sizeof(uint32_t));
+    }
+    return h;
+  }();
+  return hash;
+}
 
-// What the thread works with: the second device and a few objects on it.
-struct Prewarmer::SecondDevice {
+// One kernel a line, between the two processes: shader, output variant, the
+// specialization constants, then per binding its format and range flag.
+std::string encode(const KernelUse& u) {
+  std::ostringstream o;
+  o << u.shader << ' ' << static_cast<int>(u.output) << ' ' << u.spec.size();
+  for (uint32_t v : u.spec) o << ' ' << v;
+  o << ' ' << u.bindings.size();
+  for (const KernelBinding& b : u.bindings) o << ' ' << static_cast<int64_t>(b.format) << ' ' << b.range_bits_zero;
+  o << '\n';
+  return o.str();
+}
+
+KernelUse decode(const std::string& line) {
+  std::istringstream in(line);
+  KernelUse u;
+  int output = -1;
+  size_t spec = 0, bindings = 0;
+  in >> u.shader >> output >> spec;
+  check(in && output >= 0 && output <= static_cast<int>(Output::storage_f16) && spec <= 64, "bad kernel line '",
+        line, "'");
+  u.output = static_cast<Output>(output);
+  u.spec.resize(spec);
+  for (uint32_t& v : u.spec) in >> v;
+  in >> bindings;
+  check(in && bindings <= 64, "bad kernel line '", line, "'");
+  u.bindings.resize(bindings);
+  for (KernelBinding& b : u.bindings) {
+    int64_t format = 0;
+    in >> format >> b.range_bits_zero;
+    b.format = static_cast<VkFormat>(format);
+  }
+  check(static_cast<bool>(in), "bad kernel line '", line, "'");
+  return u;
+}
+
+std::string one_line(std::string s) {
+  std::replace_if(s.begin(), s.end(), [](char c) { return c == '\n' || c == '\r'; }, ' ');
+  return s;
+}
+
+// The compile process's device and a few objects on it.
+struct SecondDevice {
   Context ctx;
   PipelineCache pipelines;
   VkBuffer buffer = VK_NULL_HANDLE;
@@ -158,10 +228,143 @@ struct Prewarmer::SecondDevice {
   }
 };
 
+}  // namespace
+
+// The parent's side of one compile process: a socket to its stdin and stdout.
+class Prewarmer::CompileProcess {
+ public:
+  // Starts the program (quick: it opens its device on its own time, before its
+  // first answer).
+  CompileProcess(const std::string& program, const std::string& device, bool validation) {
+    int sv[2];
+    check(socketpair(AF_UNIX, SOCK_STREAM | SOCK_CLOEXEC, 0, sv) == 0, "socketpair: ", std::strerror(errno));
+    posix_spawn_file_actions_t files;
+    posix_spawn_file_actions_init(&files);
+    posix_spawn_file_actions_adddup2(&files, sv[1], 0);
+    posix_spawn_file_actions_adddup2(&files, sv[1], 1);
+    posix_spawn_file_actions_addopen(&files, 2, "/dev/null", O_WRONLY, 0);  // the driver's banner, not ours
+    posix_spawn_file_actions_addclosefrom_np(&files, 3);
+    posix_spawnattr_t attr;
+    posix_spawnattr_init(&attr);
+    sigset_t none, defaults;
+    sigemptyset(&none);
+    sigemptyset(&defaults);
+    sigaddset(&defaults, SIGPIPE);
+    posix_spawnattr_setsigmask(&attr, &none);
+    posix_spawnattr_setsigdefault(&attr, &defaults);
+    posix_spawnattr_setflags(&attr, POSIX_SPAWN_SETSIGMASK | POSIX_SPAWN_SETSIGDEF);
+    std::string validate = validation ? "1" : "0", parent = std::to_string(getpid());
+    std::string name = program, index = device;
+    char* argv[] = {name.data(), index.data(), validate.data(), parent.data(), nullptr};
+    const int rc = posix_spawn(&pid_, program.c_str(), &files, &attr, argv, environ);
+    posix_spawn_file_actions_destroy(&files);
+    posix_spawnattr_destroy(&attr);
+    close(sv[1]);
+    if (rc != 0) {
+      close(sv[0]);
+      pid_ = 0;
+      fail("cannot start ", program, ": ", std::strerror(rc));
+    }
+    fd_ = sv[0];
+  }
+
+  // Closes its stdin, which ends it, and reaps it.
+  ~CompileProcess() {
+    if (fd_ >= 0) close(fd_);
+    int status = 0;
+    while (pid_ > 0 && waitpid(pid_, &status, 0) < 0 && errno == EINTR) {
+    }
+  }
+  CompileProcess(const CompileProcess&) = delete;
+  CompileProcess& operator=(const CompileProcess&) = delete;
+
+  pid_t pid() const { return pid_; }
+  // It ended, or cannot work: no more kernels go to it.
+  bool ended() const { return ended_; }
+
+  // Compiles one kernel there and returns its validation messages. Throws where the
+  // kernel failed (ended() then says whether the process can go on).
+  std::vector<std::string> compile(const KernelUse& u) {
+    if (!ready_) {
+      const std::string hello = read_line();
+      if (hello.rfind("failed ", 0) == 0) ended_ = true, fail(hello.substr(7));
+      std::ostringstream want;
+      want << "ready " << std::hex << shaders_hash();
+      if (hello != want.str()) ended_ = true, fail(kProgram, " holds other shaders than this library");
+      ready_ = true;
+    }
+    send_all(encode(u));
+    const std::string reply = read_line();
+    if (reply.rfind("error ", 0) == 0) fail(reply.substr(6));
+    check(reply.rfind("ok ", 0) == 0, "unexpected answer from ", kProgram, ": '", reply, "'");
+    std::vector<std::string> messages(std::stoul(reply.substr(3)));
+    for (std::string& m : messages) m = read_line();
+    return messages;
+  }
+
+ private:
+  void send_all(const std::string& text) {
+    for (size_t done = 0; done < text.size();) {
+      const ssize_t n = send(fd_, text.data() + done, text.size() - done, MSG_NOSIGNAL);  // no SIGPIPE here
+      if (n < 0 && errno == EINTR) continue;
+      if (n <= 0) ended_ = true, fail(kProgram, " ended");
+      done += static_cast<size_t>(n);
+    }
+  }
+
+  std::string read_line() {
+    for (;;) {
+      if (const size_t end = buffer_.find('\n'); end != std::string::npos) {
+        std::string line = buffer_.substr(0, end);
+        buffer_.erase(0, end + 1);
+        return line;
+      }
+      char chunk[4096];
+      const ssize_t n = recv(fd_, chunk, sizeof chunk, 0);
+      if (n < 0 && errno == EINTR) continue;
+      if (n <= 0) ended_ = true, fail(kProgram, " ended without an answer");
+      buffer_.append(chunk, static_cast<size_t>(n));
+    }
+  }
+
+  pid_t pid_ = 0;
+  int fd_ = -1;
+  std::string buffer_;
+  bool ready_ = false, ended_ = false;
+};
+
 bool Prewarmer::wanted(const Context& ctx) {
   if (const char* env = std::getenv("DIFFCALIB_PREWARM")) return std::string(env) != "0";
   return ctx.info().driver_id == VK_DRIVER_ID_MESA_LLVMPIPE && !ctx.cache_dir().empty() &&
-         std::thread::hardware_concurrency() >= 2;
+         std::thread::hardware_concurrency() >= 2 && !program_path().empty();
+}
+
+std::string Prewarmer::program_path() {
+  namespace fs = std::filesystem;
+  const auto runnable = [](const fs::path& p) {
+    std::error_code ec;
+    return fs::is_regular_file(p, ec) && access(p.c_str(), X_OK) == 0;
+  };
+  if (const char* env = std::getenv("DIFFCALIB_PREWARM_PROGRAM")) return runnable(env) ? env : "";
+  std::vector<fs::path> places;
+  std::error_code ec;
+  if (const fs::path exe = fs::read_symlink("/proc/self/exe", ec); !ec) places.push_back(exe.parent_path() / kProgram);
+  static const int anchor = 0;  // an object of this module, to ask which file holds it
+  Dl_info info{};
+  if (dladdr(&anchor, &info) && info.dli_fname && *info.dli_fname) {
+    const fs::path module = fs::absolute(info.dli_fname, ec).parent_path();
+    places.push_back(module / kProgram);
+    places.push_back(module / ".." / "libexec" / "diffcalib" / kProgram);
+  }
+#ifdef DIFFCALIB_PREWARM_INSTALLED
+  places.push_back(DIFFCALIB_PREWARM_INSTALLED);
+#endif
+#ifdef DIFFCALIB_PREWARM_BUILT
+  places.push_back(DIFFCALIB_PREWARM_BUILT);
+#endif
+  for (const fs::path& p : places)
+    if (runnable(p)) return p.lexically_normal().string();
+  return "";
 }
 
 Prewarmer::Prewarmer(const Context& ctx)
@@ -184,10 +387,13 @@ void Prewarmer::stop() {
     std::lock_guard lock(mutex_);
     stopping_ = true;
     queue_.clear();
+    // not yet reaped (that waits for process_id_ to be cleared), so the pid is still ours
+    if (process_id_ > 0) kill(process_id_, SIGKILL);
   }
   wake_.notify_all();
   if (thread_.joinable()) thread_.join();
-  second_.reset();
+  process_.reset();
+  process_id_ = 0;
   idle_.notify_all();
 }
 
@@ -293,41 +499,47 @@ void Prewarmer::loop() {
       continue;
     }
     const uint64_t h = job.hash;
-    const KernelUse& use = job.use;
     busy_ = true;
-    lock.unlock();
     std::string error;
-    std::vector<std::string> messages;
-    try {
-      if (!second_) {
-        ContextOptions o;
-        o.device = device_;
-        o.validation = validation_;
-        o.cache_dir.assign(1, '-');  // its pipelines are never wanted again ("-": GCC 12 warns on = "-")
-        second_ = std::make_unique<SecondDevice>(o);
+    if (!process_) {
+      try {
+        const std::string program = program_path();
+        check(!program.empty(), "no ", kProgram, " program found (DIFFCALIB_PREWARM_PROGRAM names one)");
+        process_ = std::make_unique<CompileProcess>(program, device_, validation_);
+        process_id_ = process_->pid();
+      } catch (const std::exception& e) {
+        error = e.what();
       }
-      second_->compile(use);
-      messages = second_->ctx.take_validation_messages();
-    } catch (const std::exception& e) {
-      error = e.what();
-    } catch (...) {
-      error = "unknown error";
     }
-    lock.lock();
+    std::vector<std::string> messages;
+    if (process_) {
+      lock.unlock();
+      try {
+        messages = process_->compile(job.use);
+      } catch (const std::exception& e) {
+        error = e.what();
+      }
+      lock.lock();
+    }
+    if (stopping_) {  // stop() killed it
+      busy_ = false;
+      return;
+    }
     for (std::string& m : messages) validation_messages_.push_back(std::move(m));
     if (error.empty()) {
       ++compiled_;
       remember(h);
-    } else if (!second_) {
-      // No second device: nothing more can be warmed. The main device compiles
+    } else if (!process_ || process_->ended()) {
+      // No compile process: nothing more can be warmed. The main device compiles
       // everything itself, as without a Prewarmer.
       failure_ = error;
       queue_.clear();
     }
-    if (queue_.empty() && second_) {
-      // Idle: the second device goes (the next program opens another), so that none
-      // outlives the work it was opened for.
-      std::unique_ptr<SecondDevice> done = std::move(second_);
+    if (queue_.empty() && process_) {
+      // Idle: the process ends (the next program starts another), so that none
+      // outlives the work it was started for.
+      std::unique_ptr<CompileProcess> done = std::move(process_);
+      process_id_ = 0;
       lock.unlock();
       done.reset();
       lock.lock();
@@ -335,6 +547,43 @@ void Prewarmer::loop() {
     busy_ = false;
     if (queue_.empty()) idle_.notify_all();
   }
+}
+
+int serve_compiles(int argc, char** argv) {
+  if (argc < 3) {
+    std::fprintf(stderr, "usage: %s DEVICE VALIDATE [PARENT_PID]: compiles kernels for a diffcalib library\n",
+                 kProgram);
+    return 2;
+  }
+  if (argc >= 4) {
+    prctl(PR_SET_PDEATHSIG, SIGKILL);  // ends with the thread that started it
+    if (getppid() != std::atoi(argv[3])) return 0;  // which is gone already
+  }
+  std::unique_ptr<SecondDevice> device;
+  try {
+    ContextOptions o;
+    o.device = argv[1];
+    o.validation = std::string(argv[2]) == "1";
+    o.cache_dir.assign(1, '-');  // its pipelines are never wanted again ("-": GCC 12 warns on = "-")
+    device = std::make_unique<SecondDevice>(o);
+  } catch (const std::exception& e) {
+    std::cout << "failed " << one_line(e.what()) << std::endl;
+    return 1;
+  }
+  std::cout << "ready " << std::hex << shaders_hash() << std::dec << std::endl;
+  std::string line;
+  while (std::getline(std::cin, line)) {
+    try {
+      device->compile(decode(line));
+      const std::vector<std::string> messages = device->ctx.take_validation_messages();
+      std::cout << "ok " << messages.size() << '\n';
+      for (const std::string& m : messages) std::cout << one_line(m) << '\n';
+      std::cout.flush();
+    } catch (const std::exception& e) {
+      std::cout << "error " << one_line(e.what()) << std::endl;
+    }
+  }
+  return 0;
 }
 
 }  // namespace diffcalib::vk

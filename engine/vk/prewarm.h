@@ -1,20 +1,26 @@
-// Kernel compiles on a second device, for drivers that compile a kernel at its first
+// Kernel compiles in a second process, for drivers that compile a kernel at its first
 // dispatch. lavapipe (llvmpipe) does: vkCreateComputePipelines only translates the
 // SPIR-V, and the LLVM compile, seconds for a large kernel, runs on the queue's one
 // thread when the kernel is first dispatched. So a cold start compiles a U-Net's 30-40
 // kernels one after another while the other cores wait, and the pipeline workers
 // (PipelineCache) cannot help.
 //
-// A Prewarmer opens a second device on the same physical device, on a thread of its
-// own. For each kernel a recorded program will dispatch (Program::kernel_uses) it
-// creates the same pipeline there, binds views of the same formats over a small buffer
-// and dispatches it with no workgroups: lavapipe compiles it and writes the code to
-// Mesa's shader cache, where the main device finds it when it gets there. It takes the
-// kernels from the last one dispatched, so it meets the program's own compiles halfway,
-// and leaves to the run the kernels it has reached (events the program sets after each
-// kernel's first dispatch, Program::track_progress). The second device closes whenever
-// nothing is queued. Nothing it does reaches the main device but that cache: results
-// are the same bits.
+// A Prewarmer starts a compile process (the diffcalib-prewarm program, which calls
+// serve_compiles) that opens the same physical device. For each kernel a recorded
+// program will dispatch (Program::kernel_uses) that process creates the same pipeline,
+// binds views of the same formats over a small buffer and dispatches it with no
+// workgroups: lavapipe compiles it and writes the code to Mesa's shader cache, where
+// the main device finds it when it gets there. A thread of the Prewarmer's own sends
+// the kernels from the last one dispatched, so it meets the program's own compiles
+// halfway, and leaves to the run the kernels it has reached (events the program sets
+// after each kernel's first dispatch, Program::track_progress). The process ends
+// whenever nothing is queued. Nothing it does reaches the main device but that cache:
+// results are the same bits.
+//
+// Why a process and not a second device here: a compile cannot be interrupted, and
+// one still under way in this process when exit() runs its handlers (a caller that
+// never closes its calibrator) would have LLVM's static state destroyed under it. A
+// process of its own is killed instead; at worst a cache entry is not written.
 //
 // Kernels known to be compiled (run once, or warmed) are listed by a hash in the
 // pipeline cache folder (Context::cache_dir), so a warm start does no work twice.
@@ -38,9 +44,15 @@ class Context;
 
 class Prewarmer {
  public:
-  // Whether a runtime on `ctx` keeps one: on lavapipe with a pipeline cache folder
-  // and at least 2 cores. DIFFCALIB_PREWARM=0 turns it off, =1 on for any device.
+  // Whether a runtime on `ctx` keeps one: on lavapipe with a pipeline cache folder,
+  // at least 2 cores and the compile program (program_path). DIFFCALIB_PREWARM=0
+  // turns it off, =1 on for any device.
   static bool wanted(const Context& ctx);
+  // The diffcalib-prewarm program: $DIFFCALIB_PREWARM_PROGRAM, else the first found
+  // beside this process's executable, beside the library or executable that holds
+  // this code (and in its ../libexec/diffcalib), in the install's libexec folder, in
+  // the build tree. Empty where there is none.
+  static std::string program_path();
 
   explicit Prewarmer(const Context& ctx);
   ~Prewarmer();  // stop()
@@ -51,7 +63,7 @@ class Prewarmer {
   // that are not known to be compiled. `progress`, where given, holds per kernel the
   // event its first dispatch sets (Program::track_progress): a kernel whose
   // predecessor's is set has been reached by the run, which compiles it itself, so
-  // the second device skips it.
+  // the compile process is not asked for it.
   void warm(const std::vector<KernelUse>& uses, const std::vector<VkEvent>& progress = {});
   // Drops the queued kernels that look at these events (their program is going).
   void forget(const std::vector<VkEvent>& progress);
@@ -59,29 +71,27 @@ class Prewarmer {
   // leave the queue and are remembered.
   void ran(const std::vector<KernelUse>& uses);
 
-  // Drops what is queued, waits for the compile under way and closes the second
-  // device; warm() then does nothing. A runtime that lives until the process's exit
-  // handlers (a static one) must be stopped before exit() runs them: they may
-  // destroy the compiler's state under a compile still under way.
+  // Drops what is queued, ends the compile process (a compile under way is killed)
+  // and the thread; warm() then does nothing.
   void stop();
 
   // For tests: waits until the queue is empty and no compile is under way.
   void wait_idle();
-  size_t compiled() const;  // kernels compiled on the second device
+  size_t compiled() const;  // kernels compiled in the compile process
   size_t skipped() const;   // kernels left to the run, which had reached them
-  // Why the second device could not work (it then warms nothing); empty while it can.
+  // Why the compile process could not work (it then warms nothing); empty while it can.
   std::string failure() const;
-  // The second device's validation messages, where the main device validates
+  // The compile process's validation messages, where the main device validates
   // (Context::validation_enabled); clears them.
   std::vector<std::string> take_validation_messages();
 
  private:
-  struct SecondDevice;
+  class CompileProcess;
   uint64_t hash(const KernelUse& u);  // with mutex_ held
   void remember(uint64_t h);          // with mutex_ held
   void loop();
 
-  std::string device_;     // the main device's index, for the second one
+  std::string device_;     // the main device's index, for the compile process
   bool validation_ = false;
   std::string list_path_;  // the file of compiled kernels' hashes; empty: kept in memory only
   std::string salt_;       // what else the driver's cache depends on (MESA_SHADER_CACHE_DIR)
@@ -100,8 +110,15 @@ class Prewarmer {
   size_t compiled_ = 0, skipped_ = 0;
   std::string failure_;
   std::vector<std::string> validation_messages_;
-  std::unique_ptr<SecondDevice> second_;  // the thread's own
+  std::unique_ptr<CompileProcess> process_;  // the thread's own
+  int process_id_ = 0;                      // its pid while it may be killed (stop), with mutex_
   std::thread thread_;
 };
+
+// The compile process's side (the diffcalib-prewarm program's main): opens device
+// argv[1] (validated where argv[2] is "1"), then compiles each kernel read from stdin
+// and answers on stdout, until stdin ends. argv[3], where given, is the parent's pid:
+// the process ends with it. Returns the exit status.
+int serve_compiles(int argc, char** argv);
 
 }  // namespace diffcalib::vk

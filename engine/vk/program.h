@@ -44,7 +44,7 @@ VkFormat texel_format(const TensorBinding& b);
 // by besides the pipeline: each binding's view format and whether some bits of the
 // view's byte range are zero: bits 8-15 for an input (a sampler view's "last level",
 // Program::view), bits 0-7 for an output (an image view's "level"). Prewarmer compiles
-// these on a second device while the first runs.
+// these on a device of its own, in another process, while the run goes on.
 struct KernelBinding {
   VkFormat format = VK_FORMAT_UNDEFINED;  // VK_FORMAT_UNDEFINED: an output bound as a storage buffer
   bool range_bits_zero = false;
