@@ -198,8 +198,8 @@ TEST_F(PrewarmTest, KernelsTheRunHasReachedAreLeftToIt) {
   vk::Prewarmer w(rt->context());
   w.warm(uses, progress);
   w.wait_idle();
-  EXPECT_EQ(w.skipped(), uses.size() - 1) << "every kernel after the first was reached";
-  EXPECT_LE(w.compiled(), 1u) << "the first has no predecessor to tell";
+  EXPECT_EQ(w.skipped(), uses.size()) << "every kernel was reached, the first included";
+  EXPECT_EQ(w.compiled(), 0u);
   for (const auto& m : w.take_validation_messages()) ADD_FAILURE() << "compile process: " << m;
   w.forget(progress);
 }

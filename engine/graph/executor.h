@@ -41,7 +41,7 @@ class Executor {
   // The kernels the prologue and then the program dispatch (vk::Program::kernel_uses).
   std::vector<vk::KernelUse> kernel_uses() const;
   // Where the Runtime has a Prewarmer: per kernel use, the event set when its first
-  // dispatch is done (vk::Program::track_progress); empty otherwise.
+  // dispatch is reached (vk::Program::track_progress); empty otherwise.
   std::vector<VkEvent> kernel_progress() const;
   uint64_t parameter_bytes() const { return parameter_bytes_; }
   // Bytes this executor holds on the device: parameters, inputs, outputs and arenas.

@@ -436,7 +436,7 @@ void Prewarmer::warm(const std::vector<KernelUse>& uses, const std::vector<VkEve
       if (compiled_set_.count(h)) continue;
       bool queued = false;
       for (const Job& q : queue_) queued |= q.hash == h;
-      if (!queued) queue_.push_back({h, uses[i], i > 0 && i <= progress.size() ? progress[i - 1] : VK_NULL_HANDLE});
+      if (!queued) queue_.push_back({h, uses[i], i < progress.size() ? progress[i] : VK_NULL_HANDLE});
     }
   }
   wake_.notify_all();

@@ -13,7 +13,7 @@
 // the main device finds it when it gets there. A thread of the Prewarmer's own sends
 // the kernels from the last one dispatched, so it meets the program's own compiles
 // halfway, and leaves to the run the kernels it has reached (events the program sets
-// after each kernel's first dispatch, Program::track_progress). The process ends
+// before each kernel's first dispatch, Program::track_progress). The process ends
 // whenever nothing is queued. Nothing it does reaches the main device but that cache:
 // results are the same bits.
 //
@@ -61,9 +61,9 @@ class Prewarmer {
 
   // Queues the kernels of a recorded program (in the order it dispatches them)
   // that are not known to be compiled. `progress`, where given, holds per kernel the
-  // event its first dispatch sets (Program::track_progress): a kernel whose
-  // predecessor's is set has been reached by the run, which compiles it itself, so
-  // the compile process is not asked for it.
+  // event set just before its first dispatch (Program::track_progress): a kernel whose
+  // event is set has been reached by the run, which compiles it itself, so the
+  // compile process is not asked for it.
   void warm(const std::vector<KernelUse>& uses, const std::vector<VkEvent>& progress = {});
   // Drops the queued kernels that look at these events (their program is going).
   void forget(const std::vector<VkEvent>& progress);

@@ -203,15 +203,16 @@ void Program::dispatch(const Pipeline& p, std::span<const TensorBinding> inputs,
     queries_used_ += 2;
     labels_.push_back(label);
   }
-  commands_.emplace_back(cmd);
-  ++dispatches_;
   if (first_use && track_progress_) {
+    // set where the queue gets to this kernel, just before lavapipe compiles it
     VkEventCreateInfo ei{VK_STRUCTURE_TYPE_EVENT_CREATE_INFO};
     VkEvent e;
     check_vk(vkCreateEvent(ctx_.device(), &ei, nullptr, &e), "vkCreateEvent");
     use_events_.push_back(e);
     commands_.emplace_back(SetEvent{e});
   }
+  commands_.emplace_back(cmd);
+  ++dispatches_;
 }
 
 void Program::track_progress() {

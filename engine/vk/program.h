@@ -75,9 +75,9 @@ class Program {
 
   // Records GPU timestamps around every dispatch when `timing` is true.
   void begin(bool timing = false);
-  // After begin, before the first dispatch: each kernel's first dispatch is followed
-  // by an event that the device sets when it is done, so that the host can tell how
-  // far a run has come (kernel_progress).
+  // After begin, before the first dispatch: each kernel's first dispatch is preceded
+  // by an event that the device sets when it gets there (the dispatches before it
+  // done), so that the host can tell how far a run has come (kernel_progress).
   void track_progress();
   void dispatch(const Pipeline& p, std::span<const TensorBinding> inputs, const TensorBinding& output,
                 const void* push, uint32_t push_bytes, std::array<uint32_t, 3> groups, const std::string& label);
@@ -89,7 +89,7 @@ class Program {
   size_t dispatches() const { return dispatches_; }
   // Each kernel and binding formats the program dispatches, once, in order of first use.
   const std::vector<KernelUse>& kernel_uses() const { return uses_; }
-  // With track_progress: per kernel use, the event set once its first dispatch is done.
+  // With track_progress: per kernel use, the event set when its first dispatch is reached.
   const std::vector<VkEvent>& kernel_progress() const { return use_events_; }
   size_t barriers() const { return barriers_; }
   // After run() with timing: (label, milliseconds) per dispatch, in order.
