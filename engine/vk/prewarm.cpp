@@ -238,6 +238,19 @@ class Prewarmer::CompileProcess {
   CompileProcess(const std::string& program, const std::string& device, bool validation) {
     int sv[2];
     check(socketpair(AF_UNIX, SOCK_STREAM | SOCK_CLOEXEC, 0, sv) == 0, "socketpair: ", std::strerror(errno));
+    // Above 2, so that the dup2s below are real ones (a caller may have closed its
+    // stdin or stdout, and a dup2 onto itself would keep close-on-exec).
+    for (int& fd : sv) {
+      if (fd > 2) continue;
+      const int moved = fcntl(fd, F_DUPFD_CLOEXEC, 3);
+      close(fd);
+      fd = moved;
+    }
+    if (sv[0] < 0 || sv[1] < 0) {
+      for (int fd : sv)
+        if (fd >= 0) close(fd);
+      fail("cannot open a socket to ", kProgram, ": ", std::strerror(errno));
+    }
     posix_spawn_file_actions_t files;
     posix_spawn_file_actions_init(&files);
     posix_spawn_file_actions_adddup2(&files, sv[1], 0);
