@@ -300,10 +300,10 @@ class Prewarmer::CompileProcess {
   std::vector<std::string> compile(const KernelUse& u) {
     if (!ready_) {
       const std::string hello = read_line();
-      if (hello.rfind("failed ", 0) == 0) ended_ = true, fail(hello.substr(7));
+      if (hello.rfind("failed ", 0) == 0) end_with(hello.substr(7));
       std::ostringstream want;
       want << "ready " << std::hex << shaders_hash();
-      if (hello != want.str()) ended_ = true, fail(kProgram, " holds other shaders than this library");
+      if (hello != want.str()) end_with(std::string(kProgram) + " holds other shaders than this library");
       ready_ = true;
     }
     send_all(encode(u));
@@ -316,11 +316,16 @@ class Prewarmer::CompileProcess {
   }
 
  private:
+  [[noreturn]] void end_with(const std::string& why) {
+    ended_ = true;
+    fail(why);
+  }
+
   void send_all(const std::string& text) {
     for (size_t done = 0; done < text.size();) {
       const ssize_t n = send(fd_, text.data() + done, text.size() - done, MSG_NOSIGNAL);  // no SIGPIPE here
       if (n < 0 && errno == EINTR) continue;
-      if (n <= 0) ended_ = true, fail(kProgram, " ended");
+      if (n <= 0) end_with(std::string(kProgram) + " ended");
       done += static_cast<size_t>(n);
     }
   }
@@ -335,7 +340,7 @@ class Prewarmer::CompileProcess {
       char chunk[4096];
       const ssize_t n = recv(fd_, chunk, sizeof chunk, 0);
       if (n < 0 && errno == EINTR) continue;
-      if (n <= 0) ended_ = true, fail(kProgram, " ended without an answer");
+      if (n <= 0) end_with(std::string(kProgram) + " ended without an answer");
       buffer_.append(chunk, static_cast<size_t>(n));
     }
   }
