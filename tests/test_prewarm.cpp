@@ -209,8 +209,15 @@ TEST_F(PrewarmTest, TheProcessMayExitWhileAKernelCompiles) {
   // calibrator) and exits while kernels compile cold: the compiles are another
   // process's, so exit() destroys nothing under them. When they ran on a second device
   // in this process, this crashed (SIGSEGV in LLVM, or "LLVM ERROR: Cannot select").
+  // Exits 300-900 ms in (with the compiles in this process, the first compile
+  // under way at exit was what crashed), and 30 ms after the first kernel is done
+  // (the next one then under way, however fast the machine).
   GTEST_FLAG_SET(death_test_style, "threadsafe");
-  for (const int ms : {300, 700, 1200}) {
+  struct Exit {
+    int ms;
+    size_t done;
+  };
+  for (const Exit e : {Exit{300, 0}, Exit{500, 0}, Exit{700, 0}, Exit{900, 0}, Exit{30, 1}}) {
     EXPECT_EXIT(
         {
           setenv("MESA_SHADER_CACHE_DIR", (dir_ / "mesa").c_str(), 1);
@@ -219,11 +226,13 @@ TEST_F(PrewarmTest, TheProcessMayExitWhileAKernelCompiles) {
           Executor* ex = new Executor(*rt, *g);
           vk::Prewarmer* w = new vk::Prewarmer(rt->context());
           w->warm(ex->kernel_uses());
-          std::this_thread::sleep_for(std::chrono::milliseconds(ms));
+          for (int i = 0; i < 60000 && w->compiled() < e.done; ++i)
+            std::this_thread::sleep_for(std::chrono::milliseconds(1));
+          std::this_thread::sleep_for(std::chrono::milliseconds(e.ms));
           std::exit(w->compiled() < ex->kernel_uses().size() ? 0 : 3);  // 3: nothing was left under way
         },
         ::testing::ExitedWithCode(0), "")
-        << "exit " << ms << " ms into the compiles";
+        << "exit " << e.ms << " ms after " << e.done << " kernels compiled";
   }
 }
 
