@@ -197,9 +197,7 @@ const Pipeline& PipelineCache::get(const std::string& shader, Output output, int
   if (auto it = module_by_name_.find({shader, output}); it != module_by_name_.end()) {
     module = it->second;
   } else {
-    const EmbeddedShader* found = nullptr;
-    for (const auto& s : embedded_shaders())
-      if (shader == s.name && std::string(variant_name(output)) == s.variant) found = &s;
+    const EmbeddedShader* found = find_embedded_shader(shader, variant_name(output));
     check(found != nullptr, "no embedded shader named '", shader, "'");
     VkShaderModuleCreateInfo mi{VK_STRUCTURE_TYPE_SHADER_MODULE_CREATE_INFO};
     mi.codeSize = found->words * sizeof(uint32_t);

@@ -419,9 +419,8 @@ uint64_t Prewarmer::hash(const KernelUse& u) {
   auto [it, added] = spirv_hashes_.try_emplace({u.shader, u.output}, 0);
   if (added) {
     uint64_t h = 0xcbf29ce484222325ull;
-    for (const auto& s : embedded_shaders())
-      if (u.shader == s.name && std::string(variant_name(u.output)) == s.variant)
-        h = fnv1a(h, s.code, s.words * sizeof(uint32_t));
+    if (const EmbeddedShader* s = find_embedded_shader(u.shader, variant_name(u.output)))
+      h = fnv1a(h, s->code, s->words * sizeof(uint32_t));
     it->second = h;
   }
   uint64_t h = fnv1a(it->second, salt_.data(), salt_.size());

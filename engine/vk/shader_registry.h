@@ -4,6 +4,7 @@
 #include <cstddef>
 #include <cstdint>
 #include <span>
+#include <string_view>
 
 namespace diffcalib::vk {
 
@@ -15,5 +16,12 @@ struct EmbeddedShader {
 };
 
 std::span<const EmbeddedShader> embedded_shaders();
+
+// The shader `name` in `variant` (see EmbeddedShader), or null.
+inline const EmbeddedShader* find_embedded_shader(std::string_view name, std::string_view variant) {
+  for (const auto& s : embedded_shaders())
+    if (name == s.name && variant == s.variant) return &s;
+  return nullptr;
+}
 
 }  // namespace diffcalib::vk
