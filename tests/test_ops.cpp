@@ -230,18 +230,26 @@ TEST_P(OpTest, Conv2dAnyKernelStridePadding) {
       {{1, 140, 8, 16}, 20, 3, {1, 1, 1, 1}, true, true},
       {{1, 4, 16, 16}, 6, 3, {2, 2, 0, 0, 1, 1}, true, false},
       // outputs 4, 8 or 12 wide on CPU devices (conv3x3_small; the cases above of 4x4 and 8x8
-      // outputs take it there too): tiles of 4 rows of 8, 5 rows of 4, 2 of 4 (7 rows: 1
-      // row a tile), 3 of 8 over 2 workgroups of lanes (72 channels), stride 2 with
-      // either padding, 24 channels (3 lanes of 8)
+      // outputs take it there too). Light weights (up to 2^19), tiles of 16 pixels: 2 rows
+      // of 8, 4 rows of 4 (5 rows: 1 row a tile), 1 of 8 (7 rows), 2 of 8 over 2
+      // workgroups of lanes (72 channels), stride 2 with either padding, 24 channels (3
+      // lanes of 8)
       {{1, 6, 12, 8}, 8, 3, {1, 1, 1, 1}, true, true},
+      {{2, 9, 8, 4}, 16, 3, {1, 1, 1, 1}, true, false},
       {{3, 9, 5, 4}, 16, 3, {1, 1, 1, 1}, false, true},
       {{1, 3, 7, 8}, 8, 3, {1, 1, 1, 1}, true, false},
       {{2, 70, 4, 8}, 72, 3, {1, 1, 1, 1}, true, true},
       {{1, 4, 8, 8}, 16, 3, {2, 2, 1, 1}, true, true},
       {{2, 20, 16, 16}, 24, 3, {2, 2, 0, 0, 1, 1}, false, true},
-      {{2, 5, 6, 12}, 8, 3, {1, 1, 1, 1}, true, true},       // 12 wide: tiles of 2 rows
-      {{1, 3, 3, 12}, 16, 3, {1, 1, 1, 1}, true, false},     // of 1 row (3 rows)
+      {{2, 5, 6, 12}, 8, 3, {1, 1, 1, 1}, true, true},       // 12 wide: tiles of 1 row
       {{1, 4, 24, 24}, 8, 3, {2, 2, 1, 1}, true, true},      // stride 2 to 12 wide
+      // heavier weights, tiles of 32 pixels: 4 rows of 8 (each channel's sums over 2
+      // input channels a step), stride 2; 5 rows of 4; 12 wide: 2 rows, 1 row (3 rows)
+      {{1, 256, 12, 8}, 264, 3, {1, 1, 1, 1}, true, true},
+      {{1, 232, 16, 16}, 264, 3, {2, 2, 0, 0, 1, 1}, false, true},
+      {{1, 243, 5, 4}, 240, 3, {1, 1, 1, 1}, true, false},
+      {{1, 240, 6, 12}, 248, 3, {1, 1, 1, 1}, true, true},
+      {{1, 240, 3, 12}, 248, 3, {1, 1, 1, 1}, true, false},
   };
   for (const C& c : cases) {
     reset();
@@ -254,7 +262,10 @@ TEST_P(OpTest, Conv2dAnyKernelStridePadding) {
     HostTensor got = run_one(ops::conv2d(x, param("w", w), bias, c.p, r, c.residual ? 2.0f : 1.0f));
     HostTensor want = ops::ref::conv2d(host("x"), host("w"), c.bias ? &host("b") : nullptr, c.p,
                                        c.residual ? &host("r") : nullptr, c.residual ? 2.0f : 1.0f);
-    Tol t = tol({2e-6, 1e-6}, {2e-3, 1e-5});
+    // fp32 rounding grows as the square root of the sums' length past 1,024 terms (the
+    // kernels and the reference add in different orders)
+    const double terms = static_cast<double>(c.x[1] * c.k * c.k);
+    Tol t = tol({2e-6 * std::sqrt(std::max(1.0, terms / 1024)), 1e-6}, {2e-3, 1e-5});
     expect_close(got, want, t.rtol, t.atol, "conv2d " + to_string(c.x) + " k" + std::to_string(c.k));
   }
 }

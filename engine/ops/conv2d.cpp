@@ -122,14 +122,31 @@ std::optional<Value> blocked_weight(Value w) {
   });
 }
 
+// Weights (Ci x Co x 9) up to which conv3x3_small takes tiles of 16 pixels, not 32.
+// Lavapipe compiles its unrolled body at the first dispatch, and LLVM's time grows
+// faster than the body: 8 wide, 2 channels a step, a fresh shader cache (Mesa 22.3.6,
+// one compile at a time through diffcalib-prewarm), 4 rows 8.5 s at stride 1 and 6.5 s
+// at stride 2, 2 rows 2.3 and 2.2 s. The shipped model's two took 17.3 of its 37.6 s of
+// compiles at 4 rows, and its first calibration (`calibrate examples/street.png` on empty
+// caches, 3 interleaved rounds) took 22.1-29.3 s with 16-pixel tiles against
+// 29.8-40.5 s, with the same outputs (each sum keeps its order). Its U-Net ran as fast
+// (`bench --model models/diffcalib-default --unet-only --ensemble 10 --profile`, 4
+// rounds: 596-756 ms of GPU time for 4 calls against 604-780). Larger weights lose:
+// each lane fetches its channels' weights once a tile, and with 16 pixels twice as
+// often (`bench --op conv`, 3 rounds, ms: one 8x8 image of 320 channels 4.2-4.5 -> 5.0-6.3,
+// 10 of them 39-47 -> 52-58, of 1280 68-85 -> 78-110), so SD-2.1's keep 32.
+constexpr int64_t kSmallConvLightWeights = int64_t{1} << 19;
+
 // Output rows per tile of conv3x3_small (lanes on output channels, the pixels shared)
-// for a stride-`stride` 3x3 convolution from H x W to Ho x Wo on a CPU device, or 0
-// where the tiled kernel runs instead: a tile is up to 32 pixels, whole rows.
-int64_t small_conv_tile_rows(int stride, int64_t H, int64_t W, int64_t Ho, int64_t Wo) {
+// for a stride-`stride` 3x3 convolution from Ci x H x W to Co x Ho x Wo on a CPU
+// device, or 0 where the tiled kernel runs instead: a tile is up to 32 pixels (16
+// where the weights are light, above), whole rows.
+int64_t small_conv_tile_rows(int stride, int64_t Ci, int64_t H, int64_t W, int64_t Co, int64_t Ho, int64_t Wo) {
   if ((Wo != 4 && Wo != 8 && Wo != 12) || W != stride * Wo || H != stride * Ho) return 0;
   static const bool enabled = env_switch_on("DIFFCALIB_SMALLCONV");  // 0: the tiled kernel
   if (!enabled) return 0;
-  int64_t tr = std::min<int64_t>(Ho, 32 / Wo);
+  const int64_t pixels = Ci * Co * 9 <= kSmallConvLightWeights ? 16 : 32;
+  int64_t tr = std::max<int64_t>(1, std::min<int64_t>(Ho, pixels / Wo));
   while (Ho % tr != 0) --tr;
   return tr;
 }
@@ -196,7 +213,7 @@ class Conv3x3Vec4Node : public Op {
     // 1735-1747 -> 1311-1405 (fp32 about the same). 16 and 24 wide gained nothing (one
     // image of 640 channels at 16x16: 43 against 31-46; 10 samples at 16x16 and one
     // at 24x24 within 5 %), so they keep this kernel.
-    const int64_t small_rows = cpu ? small_conv_tile_rows(stride_, H, W, Ho, Wo) : 0;
+    const int64_t small_rows = cpu ? small_conv_tile_rows(stride_, Ci, H, W, Co, Ho, Wo) : 0;
     // CPU devices: each output pixel's sums in registers over an input channel's taps
     // (conv3x3_vec4.glsl). Lavapipe, `bench --op conv`, DIFFCALIB_PIXELMAJOR=0 against
     // it, minima of 2-3 interleaved rounds (ms): fp32 direct (DIFFCALIB_WINOGRAD=0) one
@@ -379,7 +396,7 @@ Value conv2d(Value x, Value weight, Value bias, const Conv2dParams& p, Value res
     // Not where CPU devices take conv3x3_small, which never slices (without a workspace
     // the tiled kernel takes every channel at once, so a graph run elsewhere is right).
     const bool ws = g.activation_dtype() == DType::f16 && x.dim(1) >= 4 * kCpuChannelSlice &&
-                    !(g.cpu_kernels() && small_conv_tile_rows(s, x.dim(2), x.dim(3), OH, OW) > 0);
+                    !(g.cpu_kernels() && small_conv_tile_rows(s, x.dim(1), x.dim(2), x.dim(3), weight.dim(0), OH, OW) > 0);
     if (ws) inputs.push_back(workspace(g, out, DType::f32));
     return add_node<Conv3x3Vec4Node>(g, inputs, out, s, pad, static_cast<bool>(bias), static_cast<bool>(residual), ws,
                                      output_scale);
