@@ -6,7 +6,7 @@
 // 8 or 4, W_out % TN == 0) x 4 * CO4 output channels. Per input channel it fetches
 // each input row the tile touches as S * TN / 4 + 2 vec4 texels (one either side)
 // and reuses them for the 3 kernel columns and every output row they feed; the
-// weights come blocked as [Cp / (4 * BW4), Ci * 9, 4 * BW4] (conv2d.cpp; Cp: Co rounded
+// weights come blocked as [Cp / (4 * bw4), Ci * 9, 4 * bw4] (conv2d.cpp; Cp: Co rounded
 // up to eights, the extra channels zero and never stored), so 4
 // output channels of one tap are one vec4 fetch and the weights an invocation
 // reads are one contiguous run. S = 1, TN = 8, CO4 = 2, per input channel:
@@ -31,10 +31,9 @@ layout(constant_id = 3) const int ROWS = 1; // output rows per tile
 layout(constant_id = 4) const int CO4 = 2;  // output channels per invocation, in fours
 layout(constant_id = 5) const int S = 1;    // stride, both axes: 1 or 2
 layout(constant_id = 6) const int PAD = 1;  // top and left padding: 1, or 0 (S = 2)
-layout(constant_id = 7) const int BW4 = 4;  // texels across a block of the weights (CO4 <= BW4)
-layout(constant_id = 8) const int PIXEL_MAJOR = 0;  // CPU devices: 1, the sums' order below
-layout(constant_id = 9) const int R4 = 0;   // VEC4_OUT only: 1, R bound as vec4 texels
-layout(constant_id = 10) const int ROW_LOOP = 0;  // 1: the tile's output rows in a loop (common.glsl)
+layout(constant_id = 7) const int PIXEL_MAJOR = 0;  // CPU devices: 1, the sums' order below
+layout(constant_id = 8) const int R4 = 0;   // VEC4_OUT only: 1, R bound as vec4 texels
+layout(constant_id = 9) const int ROW_LOOP = 0;  // 1: the tile's output rows in a loop (common.glsl)
 INPUT(0, X4);
 #if H8
 layout(set = 0, binding = 1) uniform utextureBuffer W4;
@@ -68,6 +67,7 @@ layout(push_constant) uniform P {
   int samples;
   int Ho, Wo;
   int bias_on, residual_on;  // 1: add the bias / R
+  int bw4;  // texels across a block of the weights (CO4 <= bw4)
 } p;
 
 const int MID = S * TN / 4;  // input texels under a tile row
@@ -145,8 +145,8 @@ void main() {
       [[unroll]] for (int c = 0; c < CO4; ++c) acc[r][j][c] = vec4(0.0);
 
   int xbase = p.x_off4 + b * p.x_sb4 + (ix0 >> 2);
-  // in texels of the weights: a block is BW4 / WT of them a tap
-  const int wbase = p.w_off4 + co0 / (4 * BW4) * p.w_blk4 + (co0 >> 2) % BW4 / WT;
+  // in texels of the weights: a block is bw4 / WT of them a tap
+  const int wbase = p.w_off4 + co0 / (4 * p.bw4) * p.w_blk4 + (co0 >> 2) % p.bw4 / WT;
   if (PIXEL_MAJOR == 1) {
     // Per input channel: its input rows and 9 taps, then one output pixel at a time,
     // its 4 * CO4 sums in registers over the taps. Lavapipe keeps the tile's sums on
@@ -156,7 +156,7 @@ void main() {
     for (int ci = 0; ci < p.Ci; ++ci, xbase += plane4) {
       vec4 wts[9][CO4];
       [[unroll]] for (int tap = 0; tap < 9; ++tap)
-        [[unroll]] for (int c = 0; c < CO4; ++c) { FETCH_W(wts[tap], wbase + ((ci * 9 + tap) * BW4 + c) / WT, c); }
+        [[unroll]] for (int c = 0; c < CO4; ++c) { FETCH_W(wts[tap], wbase + ((ci * 9 + tap) * p.bw4 + c) / WT, c); }
       float seg[S * (ROWS - 1) + 3][4 * MID + 8];  // seg[r]: input row S * oy0 + r - PAD
       [[unroll]] for (int r = 0; r < S * (ROWS - 1) + 3; ++r) INPUT_ROW(seg[r], S * oy0 + r - PAD)
       [[unroll]] for (int r = 0; r < ROWS; ++r)
@@ -177,7 +177,7 @@ void main() {
       vec4 wts[9][CO4];
       if (ROWS > 1) {
         [[unroll]] for (int tap = 0; tap < 9; ++tap)
-          [[unroll]] for (int c = 0; c < CO4; ++c) { FETCH_W(wts[tap], wbase + ((ci * 9 + tap) * BW4 + c) / WT, c); }
+          [[unroll]] for (int c = 0; c < CO4; ++c) { FETCH_W(wts[tap], wbase + ((ci * 9 + tap) * p.bw4 + c) / WT, c); }
       }
       [[unroll]] for (int r = 0; r < S * (ROWS - 1) + 3; ++r) {
         float seg[4 * MID + 8];
@@ -190,7 +190,7 @@ void main() {
             vec4 w[CO4];
             [[unroll]] for (int c = 0; c < CO4; ++c) {
               if (ROWS > 1) w[c] = wts[ky * 3 + kx][c];
-              else { FETCH_W(w, wbase + (((ci * 3 + ky) * 3 + kx) * BW4 + c) / WT, c); }
+              else { FETCH_W(w, wbase + (((ci * 3 + ky) * 3 + kx) * p.bw4 + c) / WT, c); }
             }
             [[unroll]] for (int j = 0; j < TN; ++j) {
               float xv = seg[4 + S * j + kx - PAD];

@@ -263,9 +263,11 @@ class Conv3x3Vec4Node : public Op {
         float div;
         int32_t samples, Ho, Wo;
         int32_t bias_on, residual_on;
+        int32_t bw4;
       } push{i32(Ci), i32(H), i32(W), i32(Co), i32(wx->shift / 4), i32(x_per / 4), i32(ww->shift / wper),
              i32(Ci * 9 * bw / wper), i32(wb.shift),
-             i32(wr.shift), i32(wy.shift), i32(y_per), output_scale_, i32(nb), i32(Ho), i32(Wo), 0, 0};
+             i32(wr.shift), i32(wy.shift), i32(y_per), output_scale_, i32(nb), i32(Ho), i32(Wo), 0, 0,
+             i32(bw / 4)};
       std::array<uint32_t, 3> groups{ceil_div(tiles, wg_x), ceil_div(Cp / (4 * co4), wg_y), 1};
       // CPU devices: input channels in slices of kCpuChannelSlice, each dispatch adding
       // to the partial sums, so the slice's weights and input rows stay in cache
@@ -301,7 +303,7 @@ class Conv3x3Vec4Node : public Op {
         const char* shader = packed ? (o4 ? "conv3x3_h8_o4" : "conv3x3_h8") : (o4 ? "conv3x3_vec4_o4" : "conv3x3_vec4");
         d.dispatch(shader,
                    {wg_x, wg_y, tn, rows, co4, static_cast<uint32_t>(stride_), static_cast<uint32_t>(pad_),
-                    static_cast<uint32_t>(bw / 4), pixel_major ? 1u : 0u, r4 ? 1u : 0u, d.row_loop()},
+                    pixel_major ? 1u : 0u, r4 ? 1u : 0u, d.row_loop()},
                    {*wx, *ww, wb, r4 ? *r4 : r}, target, p, groups, name());
       }
     }
