@@ -86,6 +86,7 @@ class PrewarmTest : public TempDirTest {
   void TearDown() override {
     unsetenv("DIFFCALIB_PREWARM");
     unsetenv("DIFFCALIB_PREWARM_PROGRAM");
+    unsetenv("DIFFCALIB_PREWARM_LOG");
     if (mesa_dir_) setenv("MESA_SHADER_CACHE_DIR", mesa_dir_->c_str(), 1);
     else unsetenv("MESA_SHADER_CACHE_DIR");
     TempDirTest::TearDown();
@@ -175,6 +176,33 @@ TEST_F(PrewarmTest, KernelsThatRanAreNotCompiledAgainAndNewOnesAre) {
   EXPECT_EQ(w.compiled(), 1u);
   EXPECT_EQ(w.failure(), "");
   for (const auto& m : w.take_validation_messages()) ADD_FAILURE() << "compile process: " << m;
+}
+
+TEST_F(PrewarmTest, TheLogListsEveryKernelOfAProgramCompiledOrNot) {
+  auto rt = runtime_with_cache(dir_);
+  auto g = small_graph(1);
+  Executor ex(*rt, *g);
+  const auto uses = ex.kernel_uses();
+  {
+    vk::Prewarmer w(rt->context());
+    w.ran({uses.begin(), uses.end() - 1});
+  }
+  const auto log = dir_ / "kernels.txt";
+  setenv("DIFFCALIB_PREWARM_LOG", log.c_str(), 1);
+  vk::Prewarmer w(rt->context());
+  w.warm(uses);
+  w.warm(uses);  // appended again
+  w.wait_idle();
+  EXPECT_EQ(w.compiled(), 1u);
+  std::ifstream f(log);
+  std::vector<std::string> lines;
+  for (std::string line; std::getline(f, line);) lines.push_back(line);
+  ASSERT_EQ(lines.size(), 2 * uses.size());
+  for (size_t i = 0; i < lines.size(); ++i) {
+    const vk::KernelUse& u = uses[i % uses.size()];
+    EXPECT_EQ(lines[i].rfind(u.shader + " ", 0), 0u) << lines[i];
+    EXPECT_EQ(lines[i], lines[i % uses.size()]);
+  }
 }
 
 TEST_F(PrewarmTest, KernelsTheRunHasReachedAreLeftToIt) {

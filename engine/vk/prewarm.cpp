@@ -445,6 +445,14 @@ void Prewarmer::remember(uint64_t h) {
 }
 
 void Prewarmer::warm(const std::vector<KernelUse>& uses, const std::vector<VkEvent>& progress) {
+  // For tools/bench/compile_times.py: every kernel a program uses, as the compile
+  // process would get it, whether or not it is compiled already.
+  if (const char* log = std::getenv("DIFFCALIB_PREWARM_LOG"); log && *log) {
+    if (std::FILE* f = std::fopen(log, "a")) {
+      for (const KernelUse& u : uses) std::fputs(encode(u).c_str(), f);
+      std::fclose(f);
+    }
+  }
   {
     std::lock_guard lock(mutex_);
     if (!failure_.empty() || stopping_) return;
