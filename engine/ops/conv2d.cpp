@@ -122,19 +122,22 @@ std::optional<Value> blocked_weight(Value w) {
   });
 }
 
-// Weights (Ci x Co x 9) up to which conv3x3_small takes tiles of 16 pixels, not 32.
-// Lavapipe compiles its unrolled body at the first dispatch, and LLVM's time grows
-// faster than the body: 8 wide, 2 channels a step, a fresh shader cache (Mesa 22.3.6,
-// one compile at a time through diffcalib-prewarm), 4 rows 8.5 s at stride 1 and 6.5 s
-// at stride 2, 2 rows 2.3 and 2.2 s. The shipped model's two took 17.3 of its 37.6 s of
-// compiles at 4 rows, and its first calibration (`calibrate examples/street.png` on empty
-// caches, 3 interleaved rounds) took 22.1-29.3 s with 16-pixel tiles against
-// 29.8-40.5 s, with the same outputs (each sum keeps its order). Its U-Net ran as fast
-// (`bench --model models/diffcalib-default --unet-only --ensemble 10 --profile`, 4
-// rounds: 596-756 ms of GPU time for 4 calls against 604-780). Larger weights lose:
-// each lane fetches its channels' weights once a tile, and with 16 pixels twice as
-// often (`bench --op conv`, 3 rounds, ms: one 8x8 image of 320 channels 4.2-4.5 -> 5.0-6.3,
-// 10 of them 39-47 -> 52-58, of 1280 68-85 -> 78-110), so SD-2.1's keep 32.
+// Weights (Ci x Co x 9) up to which conv3x3_small takes tiles of 16 pixels, not 32: a
+// first run's compile time against a little run time. Lavapipe compiles the unrolled
+// body at the first dispatch, and LLVM's time grows faster than the body: 8 wide, 2
+// channels a step, a fresh shader cache (Mesa 22.3.6, one compile at a time through
+// diffcalib-prewarm), 4 rows 8.5 s at stride 1 and 6.5 s at stride 2, 2 rows 2.3 and
+// 2.2 s. The shipped model's two took 17.3 of its 37.6 s of compiles at 4 rows; its
+// first calibration (`calibrate examples/street.png`, empty caches, 3 interleaved
+// rounds) took 22.1-29.3 s with 16-pixel tiles against 29.8-40.5 s (Mesa 25.0.7, 2
+// rounds: 49.4-49.5 against 65.0-75.2 s), with the same outputs (each sum keeps its
+// order). Each lane fetches its channels' weights once a tile, so with 16 pixels twice
+// as often: alone, those kernels ran 10-15 % slower (`bench --op conv --reps 21`, 3
+// interleaved rounds a Mesa, ms: 10 x 128 channels at 8x8 11.4-14.5 -> 12.5-17.8 on
+// 22.3.6, 10 x 320 -> 128 24.0-26.2 -> 26.7-31.5), which for the 8 such convolutions
+// of the shipped model's U-Net is about 1 % of a warm calibration, within its noise.
+// Heavier weights lose more (one 8x8 image of 320 channels 4.2-4.5 -> 5.0-6.3, 10 of
+// them 39-47 -> 52-58, of 1280 68-85 -> 78-110) in longer runs, so SD-2.1's keep 32.
 constexpr int64_t kSmallConvLightWeights = int64_t{1} << 19;
 
 // Output rows per tile of conv3x3_small (lanes on output channels, the pixels shared)
