@@ -458,7 +458,7 @@ void Prewarmer::warm(const std::vector<KernelUse>& uses, const std::vector<VkEve
     if (!failure_.empty() || stopping_) return;
     for (size_t i = 0; i < uses.size(); ++i) {
       const uint64_t h = hash(uses[i]);
-      if (compiled_set_.count(h)) continue;
+      if (compiled_set_.count(h) || (busy_ && compiling_ == h)) continue;  // known, or under way
       bool queued = false;
       for (const Job& q : queue_) queued |= q.hash == h;
       if (!queued) queue_.push_back({h, uses[i], i < progress.size() ? progress[i] : VK_NULL_HANDLE});
@@ -525,6 +525,7 @@ void Prewarmer::loop() {
     }
     const uint64_t h = job.hash;
     busy_ = true;
+    compiling_ = h;
     std::string error;
     if (!process_) {
       try {

@@ -107,6 +107,7 @@ class Prewarmer {
   mutable std::mutex mutex_;
   std::condition_variable wake_, idle_;
   bool stopping_ = false, busy_ = false;
+  uint64_t compiling_ = 0;  // the hash of the kernel under way while busy_
   size_t compiled_ = 0, skipped_ = 0;
   std::string failure_;
   std::vector<std::string> validation_messages_;
