@@ -92,6 +92,17 @@ class PrewarmTest : public TempDirTest {
     TempDirTest::TearDown();
   }
   std::optional<std::string> mesa_dir_;
+
+  // The kernels of small_graph(1) on `rt`, all but the last listed as ran in its
+  // cache folder (a Prewarmer told so).
+  std::vector<vk::KernelUse> uses_all_but_the_last_ran(Runtime& rt) {
+    auto g = small_graph(1);
+    Executor ex(rt, *g);
+    const auto uses = ex.kernel_uses();
+    vk::Prewarmer w(rt.context());
+    w.ran({uses.begin(), uses.end() - 1});
+    return uses;
+  }
 };
 
 }  // namespace
@@ -163,13 +174,7 @@ TEST_F(PrewarmTest, TheCompileProcessCompilesEveryKernelAndTheResultsAreTheSameB
 
 TEST_F(PrewarmTest, KernelsThatRanAreNotCompiledAgainAndNewOnesAre) {
   auto rt = runtime_with_cache(dir_);
-  auto g = small_graph(1);
-  Executor ex(*rt, *g);
-  const auto uses = ex.kernel_uses();
-  {
-    vk::Prewarmer w(rt->context());
-    w.ran({uses.begin(), uses.end() - 1});  // all but the last ran
-  }
+  const auto uses = uses_all_but_the_last_ran(*rt);
   vk::Prewarmer w(rt->context());
   w.warm(uses);
   w.wait_idle();
@@ -180,13 +185,7 @@ TEST_F(PrewarmTest, KernelsThatRanAreNotCompiledAgainAndNewOnesAre) {
 
 TEST_F(PrewarmTest, TheLogListsEveryKernelOfAProgramCompiledOrNot) {
   auto rt = runtime_with_cache(dir_);
-  auto g = small_graph(1);
-  Executor ex(*rt, *g);
-  const auto uses = ex.kernel_uses();
-  {
-    vk::Prewarmer w(rt->context());
-    w.ran({uses.begin(), uses.end() - 1});
-  }
+  const auto uses = uses_all_but_the_last_ran(*rt);
   const auto log = dir_ / "kernels.txt";
   setenv("DIFFCALIB_PREWARM_LOG", log.c_str(), 1);
   vk::Prewarmer w(rt->context());
