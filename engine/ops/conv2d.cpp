@@ -129,10 +129,10 @@ std::optional<Value> blocked_weight(Value w) {
 // diffcalib-prewarm), 4 rows 8.5 s at stride 1 and 6.5 s at stride 2, 2 rows 2.3 and
 // 2.2 s. The shipped model's two took 17.3 of its 37.6 s of compiles at 4 rows; its
 // first calibration (`calibrate examples/street.png`, empty caches, 3 interleaved
-// rounds) took 22.1-29.3 s with 16-pixel tiles against 29.8-40.5 s (Mesa 25.0.7, 2
-// rounds: 49.4-49.5 against 65.0-75.2 s), with the same outputs (each sum keeps its
-// order). Each lane fetches its channels' weights once a tile, so with 16 pixels twice
-// as often: alone, those kernels ran 10-15 % slower (`bench --op conv --reps 21`, 3
+// rounds) took 22.1-29.3 s with 16-pixel tiles against 29.8-40.5 s, with the same
+// outputs (each sum keeps its order; README, "Lighter compiles of small
+// convolutions", has both Mesas). Each lane fetches its channels' weights once a
+// tile, so with 16 pixels twice as often: alone, those kernels ran 10-15 % slower (`bench --op conv --reps 21`, 3
 // interleaved rounds a Mesa, ms: 10 x 128 channels at 8x8 11.4-14.5 -> 12.5-17.8 on
 // 22.3.6, 10 x 320 -> 128 24.0-26.2 -> 26.7-31.5), which for the 8 such convolutions
 // of the shipped model's U-Net is about 1 % of a warm calibration, within its noise.
@@ -400,8 +400,8 @@ Value conv2d(Value x, Value weight, Value bias, const Conv2dParams& p, Value res
     // plans of `diffcalib info` do not move). Fewer channels gain little from slices.
     // Not where CPU devices take conv3x3_small, which never slices (without a workspace
     // the tiled kernel takes every channel at once, so a graph run elsewhere is right).
-    const bool ws = g.activation_dtype() == DType::f16 && x.dim(1) >= 4 * kCpuChannelSlice &&
-                    !(g.cpu_kernels() && small_conv_tile_rows(s, x.dim(1), x.dim(2), x.dim(3), weight.dim(0), OH, OW) > 0);
+    const bool small = g.cpu_kernels() && small_conv_tile_rows(s, x.dim(1), x.dim(2), x.dim(3), weight.dim(0), OH, OW) > 0;
+    const bool ws = g.activation_dtype() == DType::f16 && x.dim(1) >= 4 * kCpuChannelSlice && !small;
     if (ws) inputs.push_back(workspace(g, out, DType::f32));
     return add_node<Conv3x3Vec4Node>(g, inputs, out, s, pad, static_cast<bool>(bias), static_cast<bool>(residual), ws,
                                      output_scale);

@@ -33,7 +33,11 @@ def main():
     ap.add_argument("--device", default="", help="Vulkan device index or name substring (default: the engine's)")
     args = ap.parse_args()
 
-    kernels = list(dict.fromkeys(line for line in open(args.log) if line.strip()))
+    try:
+        with open(args.log) as f:
+            kernels = list(dict.fromkeys(line for line in f if line.strip()))
+    except OSError as e:
+        sys.exit(f"compile_times: cannot read {args.log}: {e.strerror}")
     if not kernels:
         sys.exit(f"compile_times: {args.log} holds no kernels (was DIFFCALIB_PREWARM=1 set for the run?)")
     if not os.access(args.program, os.X_OK):
