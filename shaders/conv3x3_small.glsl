@@ -23,16 +23,16 @@
 // specialization constants: each constant value would be a pipeline of its own, and
 // lavapipe compiles this unrolled body for every one at its first dispatch (seconds
 // each). Where one is off, its binding holds some other tensor of the same format and
-// the (uniform) branch below skips it.
+// the (uniform) branch below skips it. So is the weights' block width (p.bw: 8 or 16
+// output channels, by how Co pads), which only sets where a lane's weights start.
 layout(local_size_x_id = 0) in;
 layout(constant_id = 1) const int WO = 4;   // the output's width: 4, 8 or 12
 layout(constant_id = 2) const int TR = 4;   // output rows per tile; Ho % TR == 0
-layout(constant_id = 3) const int BW = 16;  // output channels per block of the weights: 8 or 16
-layout(constant_id = 4) const int S = 1;    // stride, both axes: 1 or 2
-layout(constant_id = 5) const int PAD = 1;  // top and left padding: 1, or 0 (S = 2)
-layout(constant_id = 6) const int CB = 1;   // input channels a step: Ci % CB == 0
-layout(constant_id = 7) const int R4 = 1;   // 1: R bound as vec4 texels (r_off a multiple of 4)
-layout(constant_id = 8) const int ROW_LOOP = 0;  // 1: the output rows in a loop (common.glsl)
+layout(constant_id = 3) const int S = 1;    // stride, both axes: 1 or 2
+layout(constant_id = 4) const int PAD = 1;  // top and left padding: 1, or 0 (S = 2)
+layout(constant_id = 5) const int CB = 1;   // input channels a step: Ci % CB == 0
+layout(constant_id = 6) const int R4 = 1;   // 1: R bound as vec4 texels (r_off a multiple of 4)
+layout(constant_id = 7) const int ROW_LOOP = 0;  // 1: the output rows in a loop (common.glsl)
 INPUT(0, X4);
 #if H8
 layout(set = 0, binding = 1) uniform utextureBuffer W4;
@@ -50,6 +50,7 @@ layout(push_constant) uniform P {
   int bias_off, r_off, y_off, y_sb;
   float div;
   int bias_on, residual_on;  // 1: add the bias / the residual
+  int bw;  // output channels per block of the weights: 8 or 16
 } p;
 
 // The epilogue, one output row at a time: sums holds acc, and store_row reads it with
@@ -88,7 +89,8 @@ void main() {
     [[unroll]] for (int j = 0; j < WO; ++j) acc[r][j][0] = acc[r][j][1] = vec4(0.0);
 
   int xbase = p.x_off4 + b * p.x_sb4;
-  int wi = p.w_off4 + co0 / BW * p.w_blk4 + co0 % BW / WPT;  // the lane's first tap, in texels
+  int wi = p.w_off4 + co0 / p.bw * p.w_blk4 + co0 % p.bw / WPT;  // the lane's first tap, in texels
+  const int tap_step = p.bw / WPT;  // texels from one tap's weights to the next
   for (int ci = 0; ci < p.Ci; ci += CB, xbase += CB * plane4) {
     // seg[c][r][PAD + x]: channel ci + c, input row S * oy0 + r - PAD, column x; the
     // columns past the input are the padding
@@ -107,7 +109,7 @@ void main() {
       }
     vec4 w[CB][9][2];
     [[unroll]] for (int c = 0; c < CB; ++c)
-      [[unroll]] for (int tap = 0; tap < 9; ++tap, wi += BW / WPT) {
+      [[unroll]] for (int tap = 0; tap < 9; ++tap, wi += tap_step) {
 #if H8
         const uvec4 h = texelFetch(W4, wi);
         w[c][tap][0] = vec4(unpackHalf2x16(h.x), unpackHalf2x16(h.y));

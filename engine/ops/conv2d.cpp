@@ -339,15 +339,16 @@ class Conv3x3Vec4Node : public Op {
       int32_t bias_off, r_off, y_off, y_sb;
       float div;
       int32_t bias_on, residual_on;
+      int32_t bw;
     } push{i32(Ci), i32(H), i32(Co), i32(Cp), i32(wx.shift / 4), i32(x_per / 4), i32(ww->shift / wper),
            i32(Ci * 9 * bw / wper), i32(wb.shift), i32(wr.shift), i32(wy.shift), i32(y_per), output_scale_,
-           bias_ ? 1 : 0, residual_ ? 1 : 0};
+           bias_ ? 1 : 0, residual_ ? 1 : 0, i32(bw)};
     constexpr uint32_t kLanes = 8;
-    // bias and residual as push constants: one pipeline (one compile) for all four
-    // combinations (conv3x3_small.glsl)
+    // bias, residual and the weights' block width as push constants: one pipeline (one
+    // compile) for all their combinations (conv3x3_small.glsl)
     d.dispatch(packed ? "conv3x3_small_h8" : "conv3x3_small",
-               {kLanes, static_cast<uint32_t>(Wo), static_cast<uint32_t>(tr),
-                static_cast<uint32_t>(bw), static_cast<uint32_t>(stride_), static_cast<uint32_t>(pad_),
+               {kLanes, static_cast<uint32_t>(Wo), static_cast<uint32_t>(tr), static_cast<uint32_t>(stride_),
+                static_cast<uint32_t>(pad_),
                 small_channels_per_step(Ci, Wo), wr4 ? 1u : 0u, d.row_loop()},
                {wx, *ww, wb, wr}, wy, push,
                {ceil_div(static_cast<uint64_t>(Cp / 8), kLanes), static_cast<uint32_t>(Ho / tr), static_cast<uint32_t>(nb)},
