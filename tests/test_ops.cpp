@@ -109,11 +109,11 @@ TEST_P(OpTest, LinearWithBiasAndResidual) {
   };
   // (129, 40) -> 200 and (3, 37, 64) -> 36 take the vec4 kernel (K, N multiples of 4), with ragged M;
   // (9, 1600) -> 24 also splits K into slices (CPU devices, fp32): bias and residual once.
-  // N x K over 2^16, the vec4 kernel's blocks of 32 rows x 16 columns (fp32 operands, K
-  // not a multiple of 8 in fp16): (40, 260) -> 300 with ragged rows and columns, and
-  // (2, 20, 1600) -> 44 in 3 slices of K
+  // N and K of 320 or more, the vec4 kernel's blocks of 32 rows x 16 columns (fp32
+  // operands; in fp16 where K is not a multiple of 8): (40, 324) -> 332 with ragged rows
+  // and columns, and (2, 20, 1600) -> 332 in 3 slices of K
   for (const C& c : {C{{1, 1}, 1}, C{{5, 3}, 7}, C{{2, 77, 64}, 65}, C{{3, 37, 130}, 19}, C{{129, 40}, 200}, C{{3, 37, 64}, 36},
-                     C{{9, 1600}, 24}, C{{40, 260}, 300}, C{{2, 20, 1600}, 44}}) {
+                     C{{9, 1600}, 24}, C{{40, 324}, 332}, C{{2, 20, 1600}, 332}}) {
     reset();
     HostTensor w = random_tensor({c.n, c.x.back()}, rng), b = random_tensor({c.n}, rng);
     Shape ys = c.x;
@@ -135,11 +135,11 @@ TEST_P(OpTest, LinearGegluMatchesGegluOfLinear) {
   // (3, 37, 64) -> 36 and (2, 20, 128) -> 512: the vec4 kernel (packed fp16 too), 16-row
   // and ragged M, vec4 stores; (5, 40) -> 6: vec4 reads, scalar stores (N % 4 != 0);
   // (2, 9, 30) -> 11: the generic kernel (K % 4 != 0); (4, 1600) -> 8: K longer than a
-  // slice (not sliced: the epilogue needs the whole sums); (2, 20, 260) -> 264: N x K
-  // over 2^16, blocks of 32 rows x 8 columns of h and g, ragged columns (fp32 operands)
+  // slice (not sliced: the epilogue needs the whole sums); (2, 20, 324) -> 328: N and K
+  // of 320 or more, blocks of 32 rows x 8 columns of h and g, ragged columns
   for (const C& c : {C{{3, 37, 64}, 36, true}, C{{2, 20, 128}, 512, true}, C{{5, 40}, 6, true},
                      C{{2, 9, 30}, 11, true}, C{{2, 9, 32}, 12, false}, C{{4, 1600}, 8, true}, C{{1, 1}, 1, true},
-                     C{{2, 20, 260}, 264, true}}) {
+                     C{{2, 20, 324}, 328, true}}) {
     reset();
     HostTensor w = random_tensor({2 * c.n, c.x.back()}, rng), b = random_tensor({2 * c.n}, rng);
     Value y = ops::linear_geglu(in("x", random_tensor(c.x, rng)), param("w", w), c.bias ? param("b", b) : Value{});
@@ -178,9 +178,9 @@ TEST_P(OpTest, LinearOverChannelsBothWays) {
 
 TEST_P(OpTest, BatchedMatmul) {
   // {2, 20, 1700, 12}: K in 3 slices on CPU devices (fp32), each adding to C; {2, 40,
-  // 260, 260}: N x K over 2^16, B along N in blocks of 32 rows x 16 columns, ragged
+  // 324, 332}: N and K of 320 or more, B along N in blocks of 32 rows x 16 columns, ragged
   for (auto [B, M, K, N] : std::vector<std::array<int64_t, 4>>{
-           {1, 1, 1, 1}, {3, 17, 9, 33}, {2, 64, 64, 64}, {1, 65, 127, 3}, {2, 20, 1700, 12}, {2, 40, 260, 260}}) {
+           {1, 1, 1, 1}, {3, 17, 9, 33}, {2, 64, 64, 64}, {1, 65, 127, 3}, {2, 20, 1700, 12}, {2, 40, 324, 332}}) {
     reset();
     HostTensor got = run_one(ops::matmul(in("a", random_tensor({B, M, K}, rng)), in("b", random_tensor({B, K, N}, rng)), 0.5f));
     Tol t = tol({2e-6, 1e-6}, {2e-3, 1e-5});

@@ -18,15 +18,16 @@ struct Tiles {
 
 constexpr int64_t kCpuKSlice = 768;
 
-// C's columns x K above which fp32 operands take the vec4 kernel's large blocks, 32 rows
-// x 16 columns an invocation instead of 16 x 8: 2.5x the FMAs per texel fetch. That
-// took the SD-2.1 U-Net's GEMMs about 11 % less time on lavapipe (fp32 at 256x256,
-// `bench --unet-only --profile`, 5 interleaved rounds: the GEMMs' time over the rest's
-// 2.76-3.00 against 3.09-3.41), but each such pipeline compiles in 3-9 s instead of
-// 1-2 (Mesa 22.3.6), so light GEMMs, whose run is short, keep the small blocks: all
-// of the shipped model's (N x K up to 2^16; SD-2.1's are 320 x 320 and more). fp16
+// C's columns and K from which fp32 operands take the vec4 kernel's large blocks, 32 rows
+// x 16 columns an invocation instead of 16 x 8: 2.5x the FMAs per texel fetch. That took
+// the SD-2.1 U-Net's GEMMs about 11 % less time on lavapipe (fp32 at 256x256, `bench
+// --unet-only --profile`, 5 interleaved rounds: the GEMMs' time over the rest's
+// 2.76-3.00 against 3.09-3.41). But each such pipeline compiles in 3-9 s instead of 1-2
+// (Mesa 22.3.6), which a model as small as the shipped one would not win back in many
+// calibrations, so the large blocks are for wide layers: SD-2.1's channels are 320 and
+// more, and each of the shipped model's products has N or K at 256 or less. fp16
 // operands read 8 values a fetch and gained nothing from the large blocks.
-constexpr int64_t kCpuLightGemm = int64_t{1} << 16;
+constexpr int64_t kCpuLargeBlockWidth = 320;
 
 Tiles gemm_tiles(const Dispatcher& d) {
   // CPU devices: 8x8 register blocks (see PERF-NOTES.md); GPUs: smaller blocks, more threads.
@@ -138,8 +139,8 @@ void record_gemm(Dispatcher& d, const std::string& label, const GemmSpec& s, con
       if (wa4 && wb4) {
         // 16 rows of C an invocation where M has them: on lavapipe about 10 % faster
         // at the SD-2.1 shapes than 8 (`bench --op gemm`, 40 -> 44 GFLOP/s typical);
-        // heavy fp32 products take 32 rows and 16 columns (kCpuLightGemm)
-        const bool large = !packed && s.N * s.K > kCpuLightGemm;
+        // wide fp32 products take 32 rows and 16 columns (kCpuLargeBlockWidth)
+        const bool large = !packed && std::min(s.N, s.K) >= kCpuLargeBlockWidth;
         const uint32_t tm = large && rows >= 32 ? 32 : rows >= 16 ? 16 : 8;
         const uint32_t nc4 = large ? 4 : 2;  // columns of C an invocation computes, in fours
         const int64_t cols = s.geglu ? 2 * nc4 : 4 * nc4;  // columns of C an invocation writes
