@@ -199,9 +199,9 @@ void main() {
     const int last4 = (p.N >> 2) - 1;
     int bcol[NC4];
     [[unroll]] for (int h = 0; h < NC4; ++h) {
-      // GEGLU: h's columns, then g's, N columns on
-      const int q = GEGLU == 1 ? (h % HALF) + (h / HALF) * (p.N >> 2) : h;
-      bcol[h] = ((p.b_off + b * p.b_sb) >> 2) + (GEGLU == 1 ? (n0 >> 2) + q : min((n0 >> 2) + q, last4));
+      // GEGLU: h's columns, then the same ones of g, N columns on
+      const int q = min((n0 >> 2) + (GEGLU == 1 ? h % HALF : h), last4);
+      bcol[h] = ((p.b_off + b * p.b_sb) >> 2) + q + (GEGLU == 1 ? (h / HALF) * (p.N >> 2) : 0);
     }
     const int bstep = p.b_sk >> 2;
     for (int k = 0; k < p.K; k += 4) {

@@ -20,7 +20,7 @@ constexpr int64_t kCpuKSlice = 768;
 
 // C's columns and K from which fp32 operands take the vec4 kernel's large blocks, 32 rows
 // x 16 columns an invocation instead of 16 x 8: 2.5x the FMAs per texel fetch. That took
-// the SD-2.1 U-Net's GEMMs about 11 % less time on lavapipe (fp32 at 256x256, `bench
+// the SD-2.1 U-Net's GEMMs about 10 % less time on lavapipe (fp32 at 256x256, `bench
 // --unet-only --profile`, 5 interleaved rounds: the GEMMs' time over the rest's
 // 2.76-3.00 against 3.09-3.41). But each such pipeline compiles in 3-9 s instead of 1-2
 // (Mesa 22.3.6), which a model as small as the shipped one would not win back in many
