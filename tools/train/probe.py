@@ -10,6 +10,11 @@ of fx and fy), e_f of the geometric-mean focal (1-DoF) and e_b over the
 held-out and the first 2000 training variants, beside the mean-focal baseline.
 
     python tools/train/probe.py --data data/train --work WORK [--pixels] [--steps 3000]
+    python tools/train/probe.py --data DATA --pixels --res 256 [--pool 2] --held 6500:8000
+
+Without --work (pixels only) it reads the rendered samples once each, with no
+augmentation, onto a --res canvas; --pool P then averages P x P blocks of that
+canvas, so one set of renders can be probed at several resolutions.
 
 If this probe cannot get far below the baseline, neither can a U-Net trained on
 the same inputs: the limit is then the data or the resolution, not the recipe.
@@ -30,14 +35,15 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import train as T  # noqa: E402
 
 
-def canvas_intrinsics(data, n, fit):
+def canvas_intrinsics(data, n, fit, res):
     """K on the canvas of each of the n cached variants, drawn as encode_latents draws them."""
     ks = []
     for k in range(n):
         cam = data.cameras[k % len(data)]
         w, h = cam["width"], cam["height"]
         image, depth = np.zeros((h, w, 3), np.float32), np.ones((h, w), np.float32)
-        *_, K = T.augment(image, depth, cam, np.random.default_rng([7, k]), 0.0 if k < len(data) else 1.0, fit=fit)
+        *_, K = T.augment(image, depth, cam, np.random.default_rng([7, k]), 0.0 if k < len(data) else 1.0, res=res,
+                           fit=fit)
         ks.append(K)
     return torch.tensor(ks, dtype=torch.float32)
 
@@ -69,30 +75,43 @@ class Probe(nn.Module):
 def main():
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--data", required=True, help="the diffcalib-synth training folder the latents came from")
-    p.add_argument("--work", required=True, help="train.py --work holding latents.pt and latents.json")
+    p.add_argument("--work", help="train.py --work holding latents.pt and latents.json (required without --pixels)")
     p.add_argument("--pixels", action="store_true", help="regress from the letterboxed images, not their latents")
     p.add_argument("--steps", type=int, default=3000)
+    p.add_argument("--res", type=int, default=T.PROCESSING_RES, help="--pixels: the canvas the images are resampled to")
+    p.add_argument("--pool", type=int, default=1, help="--pixels: average P x P blocks of the canvas")
+    p.add_argument("--fit", default="letterbox", help="without --work: squash or letterbox")
+    p.add_argument("--held", default="8000:12000", help="held-out variants A:B")
+    p.add_argument("--batch", type=int, default=64)
     p.add_argument("--threads", type=int, default=os.cpu_count())
     a = p.parse_args()
     torch.set_num_threads(a.threads)
     torch.manual_seed(0)
-    fit = json.load(open(os.path.join(a.work, "latents.json")))["fit"]
+    if a.work is None and not a.pixels:
+        sys.exit("probe.py: --work is required without --pixels")
+    fit = json.load(open(os.path.join(a.work, "latents.json")))["fit"] if a.work else a.fit
     data = T.Dataset(a.data)
-    latents = torch.load(os.path.join(a.work, "latents.pt"))
-    n = latents.shape[0]
-    K = canvas_intrinsics(data, n, fit)
+    latents = torch.load(os.path.join(a.work, "latents.pt")) if a.work else None
+    n = latents.shape[0] if a.work else len(data)
+    K = canvas_intrinsics(data, n, fit, a.res if a.pixels else T.PROCESSING_RES)
+    res = a.res if a.pixels else T.PROCESSING_RES
     if a.pixels:
-        x = torch.empty(n, 3, T.PROCESSING_RES, T.PROCESSING_RES, dtype=torch.float16)
+        start = time.time()
+        x = torch.empty(n, 3, res // a.pool, res // a.pool, dtype=torch.float16)
         for k in range(n):
             image, depth, cam = data.load(k % len(data))
-            x[k] = T.augment(image, depth, cam, np.random.default_rng([7, k]), 0.0 if k < len(data) else 1.0,
-                             fit=fit)[0].half()
+            img = T.augment(image, depth, cam, np.random.default_rng([7, k]), 0.0 if k < len(data) else 1.0,
+                            res=res, fit=fit)[0]
+            x[k] = F.avg_pool2d(img[None], a.pool)[0].half() if a.pool > 1 else img.half()
+        # K on the pooled canvas: pixel edges scale by 1 / pool
+        K, res = K / a.pool, res // a.pool
+        print(f"{n} images on a {res} x {res} canvas ({time.time() - start:.0f} s)", flush=True)
     else:
         x = latents[:, 0]
-    res = T.PROCESSING_RES
     y = torch.stack([torch.log(K[:, 0] / res), torch.log(K[:, 1] / res), K[:, 2] / res - 0.5, K[:, 3] / res - 0.5], 1)
-    held = torch.arange(8000, min(12000, len(data)))
-    train = torch.tensor([i for i in range(n) if not 8000 <= i < 12000])
+    h0, h1 = (int(v) for v in a.held.split(":"))
+    held = torch.arange(h0, min(h1, len(data)))
+    train = torch.tensor([i for i in range(n) if not h0 <= i < h1])
     mean, std = y[train].mean(0), y[train].std(0)
 
     def errors(idx, pred):
@@ -118,7 +137,7 @@ def main():
     for step in range(a.steps):
         for g in opt.param_groups:
             g["lr"] = 1e-3 * 0.5 * (1 + math.cos(math.pi * step / a.steps))
-        idx = train[torch.randint(0, len(train), (64,))]
+        idx = train[torch.randint(0, len(train), (a.batch,))]
         loss = F.smooth_l1_loss(net(x[idx].float()), (y[idx] - mean) / std, beta=0.5)
         opt.zero_grad()
         loss.backward()
