@@ -35,15 +35,14 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import train as T  # noqa: E402
 
 
-def canvas_intrinsics(data, n, fit, res):
+def canvas_intrinsics(data, n, fit):
     """K on the canvas of each of the n cached variants, drawn as encode_latents draws them."""
     ks = []
     for k in range(n):
         cam = data.cameras[k % len(data)]
         w, h = cam["width"], cam["height"]
         image, depth = np.zeros((h, w, 3), np.float32), np.ones((h, w), np.float32)
-        *_, K = T.augment(image, depth, cam, np.random.default_rng([7, k]), 0.0 if k < len(data) else 1.0, res=res,
-                           fit=fit)
+        *_, K = T.augment(image, depth, cam, np.random.default_rng([7, k]), 0.0 if k < len(data) else 1.0, fit=fit)
         ks.append(K)
     return torch.tensor(ks, dtype=torch.float32)
 
@@ -93,20 +92,23 @@ def main():
     data = T.Dataset(a.data)
     latents = torch.load(os.path.join(a.work, "latents.pt")) if a.work else None
     n = latents.shape[0] if a.work else len(data)
-    K = canvas_intrinsics(data, n, fit, a.res if a.pixels else T.PROCESSING_RES)
     res = a.res if a.pixels else T.PROCESSING_RES
     if a.pixels:
+        # K comes with each image from the same augment call
         start = time.time()
         x = torch.empty(n, 3, res // a.pool, res // a.pool, dtype=torch.float16)
+        ks = []
         for k in range(n):
             image, depth, cam = data.load(k % len(data))
-            img = T.augment(image, depth, cam, np.random.default_rng([7, k]), 0.0 if k < len(data) else 1.0,
-                            res=res, fit=fit)[0]
+            img, _, _, Kk = T.augment(image, depth, cam, np.random.default_rng([7, k]), 0.0 if k < len(data) else 1.0,
+                                      res=res, fit=fit)
             x[k] = F.avg_pool2d(img[None], a.pool)[0].half() if a.pool > 1 else img.half()
+            ks.append(Kk)
         # K on the pooled canvas: pixel edges scale by 1 / pool
-        K, res = K / a.pool, res // a.pool
+        K, res = torch.tensor(ks, dtype=torch.float32) / a.pool, res // a.pool
         print(f"{n} images on a {res} x {res} canvas ({time.time() - start:.0f} s)", flush=True)
     else:
+        K = canvas_intrinsics(data, n, fit)
         x = latents[:, 0]
     y = torch.stack([torch.log(K[:, 0] / res), torch.log(K[:, 1] / res), K[:, 2] / res - 0.5, K[:, 3] / res - 0.5], 1)
     h0, h1 = (int(v) for v in a.held.split(":"))
