@@ -6,7 +6,6 @@ if(NOT CMAKE_BUILD_TYPE AND NOT CMAKE_CONFIGURATION_TYPES)
 endif()
 
 option(DIFFCALIB_BUILD_TESTS "Build the GoogleTest suites" ON)
-option(DIFFCALIB_BUILD_BENCH "Build the Google Benchmark programs" ON)
 option(DIFFCALIB_SANITIZE "Build with AddressSanitizer and UndefinedBehaviorSanitizer" OFF)
 option(DIFFCALIB_FUZZ "Build the libFuzzer targets in tests/fuzz (clang)" OFF)
 
@@ -65,6 +64,7 @@ set_source_files_properties(engine/vk/prewarm.cpp PROPERTIES COMPILE_DEFINITIONS
 find_package(BLAS)
 add_executable(diffcalib apps/diffcalib.cpp apps/run_app.cpp apps/bench.cpp apps/info.cpp apps/device_check.cpp apps/calibrate.cpp apps/eval.cpp)
 target_link_libraries(diffcalib PRIVATE diffcalib_engine Eigen3::Eigen)
+target_compile_definitions(diffcalib PRIVATE DIFFCALIB_VERSION="${PROJECT_VERSION}")
 add_dependencies(diffcalib diffcalib-prewarm)
 if(BLAS_FOUND)
   target_link_libraries(diffcalib PRIVATE ${BLAS_LIBRARIES})
@@ -86,7 +86,7 @@ install(TARGETS diffcalib-synth RUNTIME DESTINATION ${CMAKE_INSTALL_BINDIR})
 # The shipped model, where `diffcalib calibrate` finds it without --model.
 install(DIRECTORY models/diffcalib-default DESTINATION ${CMAKE_INSTALL_DATADIR}/diffcalib/models OPTIONAL)
 
-# The library for embedding (README "Embedding"): find_package(diffcalib) gives
+# The library for embedding (docs/embedding.md): find_package(diffcalib) gives
 # diffcalib::engine, headers under include/diffcalib/ as they sit in the tree.
 # The C API (calib/c_api.h) as libdiffcalib.so for C and FFI users: only the
 # diffcalib_* functions are exported.

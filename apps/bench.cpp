@@ -154,7 +154,7 @@ Built build_case(Runtime& rt, const Case& c, DType dt, bool unfused) {
   Built b;
   b.g = std::make_unique<Graph>(dt);
   Graph& g = *b.g;
-  g.set_cpu_kernels(rt.context().cpu_kernels());
+  g.set_kernels(rt.context().kernels());
   std::mt19937 rng(1);
   std::uniform_real_distribution<float> u(-1, 1);
   auto rnd = [&](const Shape& s) {
@@ -231,7 +231,8 @@ Result run_case(Runtime& rt, const Case& c, DType dt, int reps) {
 
 // Each stage's last call: GPU time by op label, largest first.
 void add_profile(nlohmann::json& j, const diffusion::Pipeline& pipe) {
-  for (auto [stage, key] : {std::pair{'e', "vae_encode"}, {'u', "unet"}, {'d', "vae_decode"}}) {
+  using Stage = diffusion::Progress::Stage;
+  for (auto [stage, key] : {std::pair{Stage::encode, "vae_encode"}, {Stage::denoise, "unet"}, {Stage::decode, "vae_decode"}}) {
     std::map<std::string, std::pair<double, int>> by_label;
     double gpu = 0;
     for (auto& [label, ms] : pipe.timings(stage)) {

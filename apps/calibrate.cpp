@@ -194,7 +194,7 @@ void run_calibrate(const CalibrateOptions& o) {
       } catch (const std::exception& e) {  // also a filesystem error while writing the outputs
         if (!o.keep_going) throw;
         ++failed;
-        std::fprintf(stderr, "%s: skipped: %s\n", path.c_str(), e.what());
+        std::fprintf(stderr, "%s: skipped: %s\n", path.c_str(), error_line(e).c_str());
       }
     }
     check(failed == 0, failed, " of ", o.images.size(), " images failed (--keep-going; each is named above)");

@@ -1,6 +1,7 @@
 // One function per subcommand; each registers its options and its callback.
 #pragma once
 #include <CLI/CLI.hpp>
+#include <exception>
 #include <string>
 
 namespace diffcalib::app {
@@ -13,4 +14,7 @@ std::string default_model();
 // Parses and runs `app`; every failure ends as one line on stderr ("PROGRAM: error: ...")
 // and exit status 1.
 int run_app(CLI::App& app, int argc, char** argv, const char* program);
+// An exception's message for the command line: the engine's parameter errors
+// (ParameterError) worded as the flags that set them.
+std::string error_line(const std::exception& e);
 }  // namespace diffcalib::app

@@ -1,6 +1,6 @@
 // diffcalib-devcheck: `info` and `bench` alone, linked without the image and HDF5
 // libraries, so the binary can be carried to a machine that has only a Vulkan
-// driver (GPU checks; see tools/bench/README.md). Same failure contract as diffcalib.
+// driver (GPU checks: tools/bench/device_check.sh, docs/performance.md). Same failure contract as diffcalib.
 #include <CLI/CLI.hpp>
 
 #include "apps/commands.h"

@@ -26,8 +26,8 @@ struct Tol {
 // One case: a graph of one op over random inputs, on the device and on the CPU.
 class Case {
  public:
-  // cpu_kernels: the graph picks the kernels the pipeline would on this device (Winograd on CPU devices)
-  Case(DType dt, bool cpu_kernels) : dt_(dt), g_(dt) { g_.set_cpu_kernels(cpu_kernels); }
+  // the graph picks the kernels the pipeline would on this device (Winograd on CPU devices)
+  Case(DType dt, const KernelOptions& kernels) : dt_(dt), g_(dt) { g_.set_kernels(kernels); }
   Value in(const std::string& name, const Shape& s, float lo = -1.0f, float hi = 1.0f) {
     host_[name] = stored(random(s, lo, hi));
     feed_.push_back(name);
@@ -155,7 +155,7 @@ int check_device(Runtime& rt) {
       const char* precision = dt == DType::f16 ? "fp16" : "fp32";
       ++total;
       try {  // a kernel the driver cannot build or run fails its check, and the others still run
-        Case c(dt, rt.context().cpu_kernels());
+        Case c(dt, rt.context().kernels());
         auto [value, want] = check.build(c);
         const auto [err, tol] = c.run(rt, value, want, dt == DType::f16 ? check.fp16 : check.fp32);
         const bool ok = err <= tol;

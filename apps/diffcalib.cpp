@@ -6,7 +6,7 @@
 int main(int argc, char** argv) {
   CLI::App app{"diffcalib: single-image camera calibration (DiffCalib) on any Vulkan device"};
   app.require_subcommand(1);
-  app.set_version_flag("--version", "diffcalib 0.1.0");
+  app.set_version_flag("--version", "diffcalib " DIFFCALIB_VERSION);  // CMake's PROJECT_VERSION
   diffcalib::app::add_calibrate_command(app);
   diffcalib::app::add_eval_command(app);
   diffcalib::app::add_info_command(app);

@@ -107,7 +107,8 @@ void print_model(const InfoOptions& o) {
     co.device = o.device;
     device.emplace(co);
   }
-  const bool cpu = device ? device->cpu_kernels() : o.kernels == "cpu";
+  const KernelOptions kernels = device ? device->kernels() : kernel_options({}, o.kernels.empty() ? "gpu" : o.kernels);
+  const bool cpu = kernels.cpu;
   const DType dt = o.precision == "fp16" ? DType::f16 : DType::f32;
   auto ucfg = models::UNetConfig::parse(io::Config::load((dir / "unet" / "config.json").string()));
   auto vcfg = models::VaeConfig::parse(io::Config::load((dir / "vae" / "config.json").string()));
@@ -163,9 +164,9 @@ void print_model(const InfoOptions& o) {
   // Each stage's graph with shape-only weights at the requested size, as the pipeline
   // builds it (diffusion/memory_plan.h).
   const int64_t h = H / f, w = W / f, E = o.batch;
-  const diffusion::StageMemory u = diffusion::unet_memory(ucfg, dt, E, h, w, 2, cpu);
-  const diffusion::StageMemory enc = diffusion::encoder_memory(vcfg, dt, H, W, cpu);
-  const diffusion::StageMemory dec = diffusion::decoder_memory(vcfg, dt, h, w, cpu);
+  const diffusion::StageMemory u = diffusion::unet_memory(ucfg, dt, E, h, w, 2, kernels);
+  const diffusion::StageMemory enc = diffusion::encoder_memory(vcfg, dt, H, W, kernels);
+  const diffusion::StageMemory dec = diffusion::decoder_memory(vcfg, dt, h, w, kernels);
   const GraphMemory &mu = u.memory, &me = enc.memory, &md = dec.memory;
 
   std::printf("parameters: U-Net %s (checkpoint: %s)\n", with_commas(u.parameters).c_str(),
@@ -191,7 +192,7 @@ void print_model(const InfoOptions& o) {
   if (o.max_device_memory_gib > 0) {
     diffusion::PlanRequest req;
     req.height = H, req.width = W, req.ensemble = E, req.budget = static_cast<uint64_t>(o.max_device_memory_gib * (1ull << 30));
-    req.cpu_kernels = cpu;
+    req.kernels = kernels;
     if (device) {
       const vk::DeviceLimits& lim = device->limits();
       req.max_activation_elements = diffusion::activation_limit(lim.max_texel_buffer_elements, lim.min_texel_offset_alignment);

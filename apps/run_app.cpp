@@ -2,10 +2,31 @@
 #include <cstdio>
 #include <exception>
 #include <new>
+#include <string>
+
+#include "engine/error.h"
 
 #include "apps/commands.h"
 
 namespace diffcalib::app {
+
+namespace {
+
+// The flag that sets an engine parameter (ParameterError::parameter).
+std::string flag_of(const std::string& parameter) {
+  if (parameter == "processing_size") return "--processing-res";
+  std::string flag = "--" + parameter;
+  for (char& c : flag)
+    if (c == '_') c = '-';
+  return flag;
+}
+
+}  // namespace
+
+std::string error_line(const std::exception& e) {
+  if (const auto* p = dynamic_cast<const ParameterError*>(&e)) return flag_of(p->parameter()) + " " + p->detail();
+  return e.what();
+}
 
 int run_app(CLI::App& app, int argc, char** argv, const char* program) {
   try {
@@ -16,7 +37,7 @@ int run_app(CLI::App& app, int argc, char** argv, const char* program) {
     std::fprintf(stderr, "%s: error: out of host memory\n", program);
     return 1;
   } catch (const std::exception& e) {
-    std::fprintf(stderr, "%s: error: %s\n", program, e.what());
+    std::fprintf(stderr, "%s: error: %s\n", program, error_line(e).c_str());
     return 1;
   }
   return 0;

@@ -61,7 +61,7 @@ std::string default_model_folder() {
 #endif
   for (const fs::path& p : candidates)
     if (fs::exists(p / "unet" / "config.json")) return p.string();
-  fail("no --model given and no default model found (set DIFFCALIB_MODEL or pass --model DIR)");
+  throw ParameterError("model", "is not given and no default model was found (set DIFFCALIB_MODEL or give a model folder)");
 }
 
 namespace {
@@ -88,15 +88,17 @@ Calibrator::Calibrator(Runtime& rt, const CalibratorOptions& o) {
 Calibrator::~Calibrator() = default;
 
 std::pair<int64_t, int64_t> Calibrator::processing_size(const CalibrateOptions& o) const {
-  check((o.processing_width > 0) == (o.processing_height > 0), "processing size: give both width and height, or neither");
+  check_parameter((o.processing_width > 0) == (o.processing_height > 0), "processing_size",
+                  "needs both a width and a height, or neither");
   const int64_t n = pipe_->manifest().processing_res, f = pipe_->vae_config().downscale();
   const int64_t W = o.processing_width > 0 ? o.processing_width : n, H = o.processing_height > 0 ? o.processing_height : n;
-  check(W % f == 0 && H % f == 0, "--processing-res ", W, "x", H, " must be a multiple of ", f);
+  check_parameter(W % f == 0 && H % f == 0, "processing_size", W, "x", H, " must be a multiple of ", f);
   return {W, H};
 }
 
 void Calibrator::check_options(const CalibrateOptions& o) const {
-  check(o.steps >= 1 && o.ensemble >= 1, "--steps and --ensemble must be at least 1");
+  check_parameter(o.steps >= 1, "steps", "must be at least 1, not ", o.steps);
+  check_parameter(o.ensemble >= 1, "ensemble", "must be at least 1, not ", o.ensemble);
   pipe_->scheduler().timesteps(o.steps);
   processing_size(o);
 }
@@ -147,7 +149,7 @@ std::vector<Calibration> Calibrator::solve_shared(std::vector<Inference> inferen
   for (size_t i = 0; i < inferences.size(); ++i) {
     const Inference& r = inferences[i];
     auto name = [i](const Inference& x) { return x.source.empty() ? "image " + std::to_string(i) : x.source; };
-    check(r.image.width == first.image.width && r.image.height == first.image.height, "--shared: ", name(r), " is ",
+    check(r.image.width == first.image.width && r.image.height == first.image.height, "one-camera solve: ", name(r), " is ",
           r.image.width, "x", r.image.height, " but ", first.source.empty() ? "image 0" : first.source, " is ",
           first.image.width, "x", first.image.height, " (one camera means one image size)");
     maps.push_back(r.run.incident);
@@ -196,7 +198,7 @@ std::vector<Calibration> Calibrator::calibrate_shared(const std::vector<io::Load
                                                       const CalibrateOptions& o, const diffusion::ProgressFn& progress) {
   check(!images.empty(), "calibrate_shared: no images");
   for (const io::LoadedImage& img : images)  // before any work
-    check(img.width == images[0].width && img.height == images[0].height, "--shared: an image is ", img.width, "x",
+    check(img.width == images[0].width && img.height == images[0].height, "one-camera calibration: an image is ", img.width, "x",
           img.height, " but the first is ", images[0].width, "x", images[0].height, " (one camera means one image size)");
   std::vector<Inference> runs;
   for (const io::LoadedImage& img : images) runs.push_back(infer(img, o, progress));

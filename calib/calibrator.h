@@ -1,6 +1,6 @@
 // The engine as a library: open a model once, calibrate many images. This is
 // what `diffcalib calibrate` and `diffcalib eval` run; rendering tools embed it
-// the same way (README "Embedding"). A Calibrator is not thread-safe: use one
+// the same way (docs/embedding.md). A Calibrator is not thread-safe: use one
 // per thread, on one shared Runtime or each on its own.
 //
 //   diffcalib::calib::Calibrator cal({.model = "models/diffcalib-default"});
@@ -28,7 +28,7 @@ enum class SolverKind { four_dof, one_dof };
 const char* solver_name(SolverKind s);  // "4dof", "1dof"
 
 struct CalibratorOptions {
-  std::string model;                // model folder (DESIGN.md); empty: default_model_folder()
+  std::string model;                // model folder (docs/cli-and-model.md); empty: default_model_folder()
   DType precision = DType::f32;
   std::string device;               // Vulkan device index or name substring; empty: the best one
   uint64_t max_device_memory = 0;   // bytes; 0: the device heap (3/4 of RAM on CPU devices)
@@ -76,12 +76,12 @@ struct Calibration : Inference {
   double fx_std = 0, fy_std = 0;    // over the members, each map solved alone (input size)
   bool shared = false;              // solved together with other images of one camera
 
-  // intrinsics.json (README "Using it").
+  // intrinsics.json (docs/cli-and-model.md).
   nlohmann::json intrinsics_json() const;
   // The coloured point cloud of points.ply and scene.glb (calib/pointcloud.h).
   PointCloud points() const;
   // The depth that cloud is made from: the pcd convention's aligned, median-reduced
-  // members (REFERENCE.md step 7), else depth.npy's.
+  // members (docs/reference.md step 7), else depth.npy's.
   const HostTensor& points_depth() const { return pcd_model ? run.depth_aligned : run.depth; }
   // Every output file into dir (staged, intrinsics.json last; calib/outputs.h).
   void write(const std::string& dir) const;

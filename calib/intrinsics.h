@@ -1,4 +1,4 @@
-// Pinhole intrinsics and the incident map they imply (REFERENCE.md "Incident map"):
+// Pinhole intrinsics and the incident map they imply (docs/reference.md "Incident map"):
 // pixel column i, row j has centre (i + 0.5, j + 0.5); its ray is K^-1 [u, v, 1],
 // normalised, z > 0. Maps are [H, W, 3] float.
 #pragma once

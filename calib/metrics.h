@@ -1,5 +1,5 @@
 // Accuracy metrics of `diffcalib eval`.
-//   Calibration (WildCamera protocol, REFERENCE.md "Metrics"):
+//   Calibration (WildCamera protocol, docs/reference.md "Metrics"):
 //     e_f = max(|fx' - fx| / fx, |fy' - fy| / fy)
 //     e_b = max(2 |cx' - cx| / W, 2 |cy' - cy| / H)
 //   Reconstruction (the paper's comparison with LeReS): the predicted depth is

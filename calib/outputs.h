@@ -1,4 +1,4 @@
-// The files `diffcalib calibrate` writes (DESIGN.md "Command line"): everything
+// The files `diffcalib calibrate` writes (docs/cli-and-model.md "Command line"): everything
 // goes to a hidden staging folder first and is renamed into place at the end,
 // intrinsics.json last, so a failed run leaves no partial result.
 #pragma once

@@ -41,7 +41,7 @@ Solution solve_1dof(const HostTensor& map, const SolverOptions& o = {});
 Solution solve_4dof(const std::vector<HostTensor>& maps, const SolverOptions& o = {});
 Solution solve_1dof(const std::vector<HostTensor>& maps, const SolverOptions& o = {});
 
-// The reference's 8-bit truncation of an incident map (REFERENCE.md step 6 quirk).
+// The reference's 8-bit truncation of an incident map (docs/reference.md step 6 quirk).
 HostTensor quantize_8bit(const HostTensor& map);
 
 }  // namespace diffcalib::calib

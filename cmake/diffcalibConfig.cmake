@@ -1,4 +1,4 @@
-# find_package(diffcalib): the engine library as diffcalib::engine (README "Embedding").
+# find_package(diffcalib): the engine library as diffcalib::engine (docs/embedding.md).
 # It is static, so its private dependencies are found here too, the same way the
 # project's own build finds them (Debian 12 packages).
 include(CMakeFindDependencyMacro)

@@ -16,6 +16,20 @@ class Error : public std::runtime_error {
   explicit Error(const std::string& what) : std::runtime_error(what) {}
 };
 
+// A caller's value out of its range. The message starts with the parameter's name
+// as the C++ options spell it (steps, ensemble, noise, processing_size, max_pixels,
+// ...), so that a front end can word it as its own flag (apps/run_app.cpp).
+class ParameterError : public Error {
+ public:
+  ParameterError(std::string parameter, const std::string& detail)
+      : Error(parameter + " " + detail), parameter_(std::move(parameter)), detail_(detail) {}
+  const std::string& parameter() const { return parameter_; }
+  const std::string& detail() const { return detail_; }  // the message after the name
+
+ private:
+  std::string parameter_, detail_;
+};
+
 // A run stopped because its progress callback asked it to (diffusion::RunOptions::progress).
 class Cancelled : public Error {
  public:
@@ -42,6 +56,12 @@ template <typename... Parts>
 template <typename... Parts>
 void check(bool ok, Parts&&... parts) {
   if (!ok) fail(std::forward<Parts>(parts)...);
+}
+
+// check() for a caller's parameter: check_parameter(steps >= 1, "steps", "must be ...").
+template <typename... Parts>
+void check_parameter(bool ok, const char* parameter, Parts&&... parts) {
+  if (!ok) throw ParameterError(parameter, message(std::forward<Parts>(parts)...));
 }
 
 }  // namespace diffcalib

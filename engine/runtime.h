@@ -1,6 +1,6 @@
 // What a process needs to run graphs on one device: the Vulkan context, the
 // device-memory sub-allocator and the pipeline cache. Create one and share it;
-// see the thread-safety notes in README.md ("Embedding").
+// see the thread-safety notes in docs/embedding.md.
 #pragma once
 #include <memory>
 

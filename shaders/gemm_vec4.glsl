@@ -10,7 +10,7 @@
 // invocation accumulates a TM x 4 * NC4 block of C in NC4 * TM vec4 registers, and each
 // step of 4 k issues all its TM + 4 * NC4 fetches before its 4 * NC4 * TM vec4 FMAs. No
 // shared memory, no barriers: the kernel that reaches the texel-fetch limit on lavapipe
-// (PERF-NOTES.md). Each texel fetch there is a call of about 40 instructions (a load
+// (docs/lavapipe-kernels.md). Each texel fetch there is a call of about 40 instructions (a load
 // per lane, then a transpose), so larger blocks, more FMAs a fetch, run faster, and
 // compile slower (gemm.cpp picks).
 // Same epilogue and push constants as gemm.comp; strides are in scalars.

@@ -43,7 +43,7 @@ struct Sample {
 // Draws the camera and the scene from `seed` and renders them.
 Sample render_sample(uint64_t seed, const SampleOptions& options);
 
-// The incident map of a camera (REFERENCE.md's ground truth), [H, W, 3].
+// The incident map of a camera (docs/reference.md's ground truth), [H, W, 3].
 std::vector<float> incident_map(const PinholeCamera& camera);
 
 }  // namespace diffcalib::synth

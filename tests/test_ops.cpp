@@ -491,7 +491,7 @@ TEST_P(OpTest, AttentionBitsDoNotDependOnTheBatch) {
 }
 
 // The fused rows kernel takes 4, 8 or 16 queries an invocation by the attention's
-// length (DIFFCALIB_ATTENTION_QUERIES forces one): each query's sums run in the same
+// length (KernelOptions::attention_queries pins one): each query's sums run in the same
 // order whatever the count, so all three give the same bits, and the reference's
 // values. Query counts that leave the last invocation and SIMD vector part full,
 // key counts with a partial block, packed fp16 k and v (D = 16, 8) and vec4 ones
@@ -510,17 +510,18 @@ TEST_P(AttentionRowsTest, QueryCountChangesNoBits) {
                v = random_tensor({c.B, c.Nk, HD}, rng);
     const std::string what = "Nq=" + std::to_string(c.Nq) + " Nk=" + std::to_string(c.Nk) + " D=" + std::to_string(c.D);
     std::vector<float> first;
-    for (const char* count : {"4", "8", "16"}) {
-      ::setenv("DIFFCALIB_ATTENTION_QUERIES", count, 1);
+    for (int count : {4, 8, 16}) {
       reset();
-      g_->set_cpu_kernels(true);
+      KernelOptions pinned;
+      pinned.cpu = true;
+      pinned.attention_queries = count;
+      g_->set_kernels(pinned);
       Value a = ops::attention(in("q", q), in("k", k), in("v", v), static_cast<int>(c.heads));
       ASSERT_EQ(g_->nodes().back().op->name(), "attention_rows") << what;
       HostTensor got = run_one(a);
-      ::unsetenv("DIFFCALIB_ATTENTION_QUERIES");
       Tol t = tol({1e-5, 1e-6}, {2e-3, 1e-5});
       expect_close(got, ops::ref::attention(host("q"), host("k"), host("v"), static_cast<int>(c.heads)), t.rtol,
-                   t.atol, what + ", " + count + " queries");
+                   t.atol, what + ", " + std::to_string(count) + " queries");
       if (first.empty()) first = got.data;
       EXPECT_TRUE(got.data == first) << what << ": " << count << " queries against 4";
     }

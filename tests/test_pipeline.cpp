@@ -142,8 +142,9 @@ TEST_F(PipelineTest, BadNoiseAndSizesAreClearErrors) {
   try {
     p.run(pipeline_image(), o);
     FAIL();
-  } catch (const Error& e) {
-    EXPECT_NE(std::string(e.what()).find("--noise must be float32 [3, 4, 6, 8]"), std::string::npos) << e.what();
+  } catch (const ParameterError& e) {  // named as the options spell it, not as a flag
+    EXPECT_EQ(e.parameter(), "noise");
+    EXPECT_EQ(std::string(e.what()).find("noise must be float32 [3, 4, 6, 8]"), 0u) << e.what();
   }
   o.noise.reset();
   EXPECT_THROW(p.run(HostTensor({3, 50, 64}), o), Error);  // not a multiple of 8
@@ -281,11 +282,11 @@ TEST(MemoryPlan, WinogradYieldsToABudgetOnlyItsWeightsExceed) {
   const auto unet = models::UNetConfig::parse(io::Config::load(dir + "unet/config.json"));
   const auto vae = models::VaeConfig::parse(io::Config::load(dir + "vae/config.json"));
   auto one_call = [&](bool winograd, DType dt = DType::f32) {
-    return diffusion::with_headroom(diffusion::unet_memory(unet, dt, 1, 32, 32, 2, true, winograd).memory.total());
+    return diffusion::with_headroom(diffusion::unet_memory(unet, dt, 1, 32, 32, 2, KernelOptions{.cpu = true, .winograd = winograd}).memory.total());
   };
   ASSERT_GT(one_call(true), one_call(false));
   diffusion::PlanRequest r;
-  r.height = r.width = 256, r.ensemble = 2, r.cpu_kernels = true;
+  r.height = r.width = 256, r.ensemble = 2, r.kernels.cpu = true;
   r.budget = one_call(false);  // the direct U-Net, one member a call
   diffusion::RunPlan p = diffusion::plan_run(unet, vae, DType::f32, r);
   EXPECT_FALSE(p.winograd);
@@ -308,8 +309,8 @@ TEST(MemoryPlan, WinogradYieldsToABudgetOnlyItsWeightsExceed) {
     EXPECT_NE(std::string(e.what()).find("one U-Net call"), std::string::npos) << e.what();
   }
   // GPU kernels have no Winograd to drop
-  r.cpu_kernels = false;
-  r.budget = diffusion::with_headroom(diffusion::unet_memory(unet, DType::f32, 1, 32, 32, 2, false).memory.total());
+  r.kernels.cpu = false;
+  r.budget = diffusion::with_headroom(diffusion::unet_memory(unet, DType::f32, 1, 32, 32, 2, KernelOptions{}).memory.total());
   EXPECT_TRUE(diffusion::plan_run(unet, vae, DType::f32, r).winograd);
 }
 
@@ -323,7 +324,7 @@ TEST(MemoryPlan, DecodeTakesTheFewestTilesThatFit) {
   const auto unet = models::UNetConfig::parse(io::Config::load(dir + "unet/config.json"));
   const auto vae = models::VaeConfig::parse(io::Config::load(dir + "vae/config.json"));
   diffusion::PlanRequest r;
-  r.height = r.width = 4096, r.ensemble = 1, r.cpu_kernels = true;
+  r.height = r.width = 4096, r.ensemble = 1, r.kernels.cpu = true;
   r.max_activation_elements = diffusion::activation_limit(uint64_t{1} << 27, 16);
   const diffusion::RunPlan p = diffusion::plan_run(unet, vae, DType::f32, r);
   ASSERT_TRUE(p.decode_tiled(512, 512)) << p.describe(1, 512, 512);
@@ -345,7 +346,7 @@ TEST_F(PipelineTest, RunsWithoutWinogradWhereItsWeightsDoNotFit) {
   diffusion::Pipeline whole(*cpu, model, DType::f32);
   auto one_call = [&](bool winograd) {
     return diffusion::with_headroom(
-        diffusion::unet_memory(whole.unet_config(), DType::f32, 1, 16, 16, 2, true, winograd).memory.total());
+        diffusion::unet_memory(whole.unet_config(), DType::f32, 1, 16, 16, 2, KernelOptions{.cpu = true, .winograd = winograd}).memory.total());
   };
   ASSERT_GT(one_call(true), one_call(false));
   auto small = budget_runtime(one_call(false), "cpu");

@@ -79,7 +79,7 @@ DdimScheduler DdimScheduler::from_config(const io::Config& c) {
 
 std::vector<int> DdimScheduler::timesteps(int steps) const {
   const int n = train_timesteps();
-  check(steps >= 1 && steps <= n, "--steps must be between 1 and ", n, ", not ", steps);
+  check_parameter(steps >= 1 && steps <= n, "steps", "must be between 1 and ", n, ", not ", steps);
   std::vector<int> t(static_cast<size_t>(steps));
   if (spacing_ == "linspace") {
     for (int i = 0; i < steps; ++i) {
@@ -95,7 +95,7 @@ std::vector<int> DdimScheduler::timesteps(int steps) const {
   }
   // (leading spacing with steps_offset 1 reaches n at steps = n; diffusers then indexes past its table)
   for (int v : t)
-    check(v >= 0 && v < n, "--steps ", steps, ": this scheduler's ", spacing_, " spacing gives timestep ", v,
+    check_parameter(v >= 0 && v < n, "steps", steps, ": this scheduler's ", spacing_, " spacing gives timestep ", v,
           ", outside [0, ", n, "); use fewer steps");
   return t;
 }

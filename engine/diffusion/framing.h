@@ -1,5 +1,5 @@
 // How an image meets the processing canvas (diffcalib.json "resize"): squashed to
-// fill it, as the reference does (REFERENCE.md "Inference" step 1), or letterboxed:
+// fill it, as the reference does (docs/reference.md "Inference" step 1), or letterboxed:
 // the aspect ratio kept, the image centred, the rest 0 (grey in [-1, 1]). The
 // network sees the whole canvas; the maps that come back are cropped to the
 // image's region, so everything after the pipeline (solver, outputs, metrics)

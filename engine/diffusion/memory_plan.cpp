@@ -28,11 +28,10 @@ std::vector<int64_t> tile_starts(int64_t size, int64_t tile, int64_t overlap) {
 }
 
 StageMemory unet_memory(const models::UNetConfig& c, DType dt, int64_t batch, int64_t h, int64_t w, int64_t tokens,
-                        bool cpu, bool winograd) {
+                        const KernelOptions& kernels) {
   models::Weights weights(nullptr, dt, "unet");
   Graph g(dt);
-  g.set_cpu_kernels(cpu);
-  g.set_winograd(winograd);
+  g.set_kernels(kernels);
   // as Pipeline::unet builds it: the held context's K and V stay alive all run
   Value context = g.input("context", {1, tokens, c.cross_attention_dim}, DType::f32);
   g.hold_input(context);
@@ -42,20 +41,18 @@ StageMemory unet_memory(const models::UNetConfig& c, DType dt, int64_t batch, in
   return {graph_memory(g), weights.parameter_count()};
 }
 
-StageMemory encoder_memory(const models::VaeConfig& c, DType dt, int64_t H, int64_t W, bool cpu, bool winograd) {
+StageMemory encoder_memory(const models::VaeConfig& c, DType dt, int64_t H, int64_t W, const KernelOptions& kernels) {
   models::Weights weights(nullptr, dt, "vae");
   Graph g(dt);
-  g.set_cpu_kernels(cpu);
-  g.set_winograd(winograd);
+  g.set_kernels(kernels);
   g.mark_output(models::build_vae_encoder(g, weights, c, g.input("image", {1, c.in_channels, H, W}, DType::f32)), "mean");
   return {graph_memory(g), weights.parameter_count()};
 }
 
-StageMemory decoder_memory(const models::VaeConfig& c, DType dt, int64_t h, int64_t w, bool cpu, bool winograd) {
+StageMemory decoder_memory(const models::VaeConfig& c, DType dt, int64_t h, int64_t w, const KernelOptions& kernels) {
   models::Weights weights(nullptr, dt, "vae");
   Graph g(dt);
-  g.set_cpu_kernels(cpu);
-  g.set_winograd(winograd);
+  g.set_kernels(kernels);
   g.mark_output(models::build_vae_decoder(g, weights, c, g.input("latent", {1, c.latent_channels, h, w}, DType::f32)), "image");
   return {graph_memory(g), weights.parameter_count()};
 }
@@ -95,26 +92,27 @@ RunPlan plan_with(const models::UNetConfig& unet, const models::VaeConfig& vae, 
   const int64_t f = vae.downscale(), h = r.height / f, w = r.width / f;
   check(h > 0 && w > 0 && r.ensemble >= 1, "plan: bad processing size or ensemble");
   auto fits = [&](const GraphMemory& m) { return r.budget == 0 || with_headroom(m.total()) <= r.budget; };
-  const bool cpu = r.cpu_kernels;
+  KernelOptions kernels = r.kernels;
+  kernels.winograd = kernels.winograd && winograd;
   RunPlan p;
   p.budget = r.budget;
   p.winograd = winograd;
 
-  p.encoder = encoder_memory(vae, dt, r.height, r.width, cpu, winograd).memory;
+  p.encoder = encoder_memory(vae, dt, r.height, r.width, kernels).memory;
   check_fits(fits(p.encoder), "the VAE encoder at ", r.width, "x", r.height, " needs ", mib(with_headroom(p.encoder.total())),
-             ", more than the device-memory budget of ", mib(r.budget), " (use a smaller --processing-res or raise --max-device-memory)");
+             ", more than the device-memory budget of ", mib(r.budget), " (use a smaller processing size or a larger budget)");
 
   // the largest member batch that fits (binary search; memory grows with the batch)
   int64_t hi = r.max_batch > 0 ? std::min(r.max_batch, r.ensemble) : r.ensemble, lo = 1;
-  p.unet = unet_memory(unet, dt, hi, h, w, r.context_tokens, cpu, winograd).memory;
+  p.unet = unet_memory(unet, dt, hi, h, w, r.context_tokens, kernels).memory;
   if (!fits(p.unet)) {
-    GraphMemory one = unet_memory(unet, dt, 1, h, w, r.context_tokens, cpu, winograd).memory;
+    GraphMemory one = unet_memory(unet, dt, 1, h, w, r.context_tokens, kernels).memory;
     check_fits(fits(one), "one U-Net call at latent ", w, "x", h, " needs ", mib(with_headroom(one.total())),
-               ", more than the device-memory budget of ", mib(r.budget), " (use a smaller --processing-res, fp16, or raise --max-device-memory)");
+               ", more than the device-memory budget of ", mib(r.budget), " (use a smaller processing size, fp16, or a larger budget)");
     GraphMemory best = one;
     while (hi - lo > 1) {
       const int64_t mid = (lo + hi) / 2;
-      GraphMemory m = unet_memory(unet, dt, mid, h, w, r.context_tokens, cpu, winograd).memory;
+      GraphMemory m = unet_memory(unet, dt, mid, h, w, r.context_tokens, kernels).memory;
       if (fits(m)) lo = mid, best = m;
       else hi = mid;
     }
@@ -136,7 +134,7 @@ RunPlan plan_with(const models::UNetConfig& unet, const models::VaeConfig& vae, 
     return fits(m) && (r.max_activation_elements == 0 || m.largest_activation <= r.max_activation_elements);
   };
   p.tile_h = h, p.tile_w = w;
-  p.decoder = decoder_memory(vae, dt, h, w, cpu, winograd).memory;
+  p.decoder = decoder_memory(vae, dt, h, w, kernels).memory;
   if (!decoder_fits(p.decoder)) {
     struct Tile {
       int64_t th, tw, overlap, count, work;
@@ -162,7 +160,7 @@ RunPlan plan_with(const models::UNetConfig& unet, const models::VaeConfig& vae, 
     int64_t smallest_failed = std::numeric_limits<int64_t>::max();  // a tile at least this large does not fit
     for (const Tile& t : tiles) {
       if (t.th * t.tw >= smallest_failed) continue;
-      GraphMemory m = decoder_memory(vae, dt, t.th, t.tw, cpu, winograd).memory;
+      GraphMemory m = decoder_memory(vae, dt, t.th, t.tw, kernels).memory;
       if (!decoder_fits(m)) {
         smallest_failed = t.th * t.tw;
         continue;
@@ -171,7 +169,7 @@ RunPlan plan_with(const models::UNetConfig& unet, const models::VaeConfig& vae, 
       break;
     }
     check_fits(found || r.budget == 0, "the VAE decoder does not fit the device-memory budget of ", mib(r.budget),
-               " even in 4x4 latent tiles (raise --max-device-memory)");
+               " even in 4x4 latent tiles (use a larger budget)");
     check_fits(found, "the VAE decoder's activations exceed the device's per-binding limit of ",
                r.max_activation_elements, " elements even in 4x4 latent tiles");
   }
@@ -184,7 +182,7 @@ RunPlan plan_run(const models::UNetConfig& unet, const models::VaeConfig& vae, D
   // Winograd graphs where the budget takes them: their weights are larger, so a
   // budget they do not fit may still fit the direct convolutions (which then report
   // their own error if they do not)
-  if (r.cpu_kernels && r.budget > 0) {
+  if (r.kernels.cpu && r.kernels.winograd && r.budget > 0) {
     try {
       return plan_with(unet, vae, dt, r, true);
     } catch (const DoesNotFit&) {

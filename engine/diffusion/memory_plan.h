@@ -17,6 +17,7 @@
 
 #include "engine/graph/planner.h"
 #include "engine/graph/tensor.h"
+#include "engine/kernel_options.h"
 #include "engine/models/unet.h"
 #include "engine/models/vae.h"
 
@@ -28,7 +29,7 @@ struct RunPlan {
   int64_t overlap = 0;               // latent pixels neighbouring tiles share
   GraphMemory unet, encoder, decoder;  // one executor of each at the planned sizes
   uint64_t budget = 0;               // 0: unlimited
-  bool winograd = true;              // Graph::set_winograd for every stage's graph
+  bool winograd = true;              // KernelOptions::winograd of every stage's graph
   bool decode_tiled(int64_t h, int64_t w) const { return tile_h < h || tile_w < w; }
   // The most any stage needs, and all three side by side.
   uint64_t largest_stage() const;
@@ -45,7 +46,7 @@ struct PlanRequest {
   // the most elements one of the decoder's activations may hold (0: unlimited): the
   // device's per-binding limit, which its convolutions need a whole sample within
   uint64_t max_activation_elements = 0;
-  bool cpu_kernels = false;        // graphs for a CPU device (Graph::set_cpu_kernels)
+  KernelOptions kernels;           // the device's (vk::Context::kernels): Graph::set_kernels
 };
 
 // One stage's executor measured from a shape-only graph (no weights needed), built
@@ -55,11 +56,9 @@ struct StageMemory {
   uint64_t parameters = 0;
 };
 StageMemory unet_memory(const models::UNetConfig& c, DType dt, int64_t batch, int64_t h, int64_t w, int64_t tokens,
-                        bool cpu_kernels, bool winograd = true);
-StageMemory encoder_memory(const models::VaeConfig& c, DType dt, int64_t H, int64_t W, bool cpu_kernels,
-                           bool winograd = true);
-StageMemory decoder_memory(const models::VaeConfig& c, DType dt, int64_t h, int64_t w, bool cpu_kernels,
-                           bool winograd = true);
+                        const KernelOptions& kernels);
+StageMemory encoder_memory(const models::VaeConfig& c, DType dt, int64_t H, int64_t W, const KernelOptions& kernels);
+StageMemory decoder_memory(const models::VaeConfig& c, DType dt, int64_t h, int64_t w, const KernelOptions& kernels);
 
 // Where tiles of `tile` with `overlap` start to cover `size`, as the tiled decode
 // places them (Pipeline::decode) and the plan counts them: at steps of tile -

@@ -34,7 +34,7 @@ void report(const RunOptions& o, Progress::Stage stage, int64_t done, int64_t to
 void check_finite(const std::vector<float>& v, const char* stage) {
   for (float x : v)
     check(std::isfinite(x), "the network produced non-finite values in the ", stage,
-          " (try --precision fp32; the model or its weights may be broken)");
+          " (try fp32 precision; the model or its weights may be broken)");
 }
 
 }  // namespace
@@ -161,20 +161,19 @@ Pipeline::Pipeline(Runtime& rt, const std::string& folder, DType precision, cons
 
 Pipeline::~Pipeline() = default;
 
-void Pipeline::make_room(const std::tuple<char, int64_t, int64_t, int64_t>& keep, uint64_t need) {
+void Pipeline::make_room(const StageKey& keep, uint64_t need) {
   const uint64_t budget = rt_.allocator().budget();
   if (budget == 0 || rt_.allocator().stats().in_use + with_headroom(need) <= budget) return;
   for (auto it = cache_.begin(); it != cache_.end();) it = it->first == keep ? std::next(it) : cache_.erase(it);
 }
 
 Executor& Pipeline::encoder(int64_t H, int64_t W, DType dt) {
-  const auto key = std::make_tuple(dt == precision_ ? 'e' : 'E', int64_t{1}, H, W);
+  const StageKey key{Progress::Stage::encode, dt, 1, H, W};
   auto& b = cache_[key];
   if (!b.exec) {
     models::Weights w = weights("vae", dt);
     b.graph = std::make_unique<Graph>(dt);
-    b.graph->set_cpu_kernels(rt_.context().cpu_kernels());
-    b.graph->set_winograd(winograd_);
+    b.graph->set_kernels(graph_kernels());
     Value mean = models::build_vae_encoder(*b.graph, w, vae_cfg_, b.graph->input("image", {1, 3, H, W}, DType::f32));
     b.graph->mark_output(mean, "mean");
     make_room(key, graph_memory(*b.graph).total());
@@ -185,13 +184,12 @@ Executor& Pipeline::encoder(int64_t H, int64_t W, DType dt) {
 }
 
 Executor& Pipeline::decoder(int64_t h, int64_t w, DType dt) {
-  const auto key = std::make_tuple(dt == precision_ ? 'd' : 'D', int64_t{1}, h, w);
+  const StageKey key{Progress::Stage::decode, dt, 1, h, w};
   auto& b = cache_[key];
   if (!b.exec) {
     models::Weights wt = weights("vae", dt);
     b.graph = std::make_unique<Graph>(dt);
-    b.graph->set_cpu_kernels(rt_.context().cpu_kernels());
-    b.graph->set_winograd(winograd_);
+    b.graph->set_kernels(graph_kernels());
     Value img = models::build_vae_decoder(*b.graph, wt, vae_cfg_,
                                           b.graph->input("latent", {1, vae_cfg_.latent_channels, h, w}, DType::f32));
     b.graph->mark_output(img, "image");
@@ -203,13 +201,13 @@ Executor& Pipeline::decoder(int64_t h, int64_t w, DType dt) {
 }
 
 Executor& Pipeline::unet(int64_t batch, int64_t h, int64_t w) {
-  auto& b = cache_[{'u', batch, h, w}];
+  const StageKey key{Progress::Stage::denoise, precision_, batch, h, w};
+  auto& b = cache_[key];
   if (!b.exec) {
     models::Weights wt = weights("unet", precision_);
     b.graph = std::make_unique<Graph>(precision_);
     Graph& g = *b.graph;
-    g.set_cpu_kernels(rt_.context().cpu_kernels());
-    g.set_winograd(winograd_);
+    g.set_kernels(graph_kernels());
     // the empty-text embedding, shared by every member: the cross attentions project
     // it once a call, not once a member, and as a held input only when it changes
     // (once per executor), not once a step
@@ -218,7 +216,7 @@ Executor& Pipeline::unet(int64_t batch, int64_t h, int64_t w) {
     Value y = models::build_unet(g, wt, unet_cfg_, g.input("sample", {batch, unet_cfg_.in_channels, h, w}, DType::f32),
                                  g.input("t", {batch}), context);
     g.mark_output(y, "out");
-    make_room({'u', batch, h, w}, graph_memory(g).total());
+    make_room(key, graph_memory(g).total());
     b.exec = std::make_unique<Executor>(rt_, g, executor_options());
     g.release_parameter_values();
   }
@@ -248,16 +246,22 @@ models::Weights Pipeline::weights(const std::string& part, DType dt) const {
   return models::Weights(models::open_checkpoint(folder_ + "/" + part), dt, part);
 }
 
+KernelOptions Pipeline::graph_kernels() const {
+  KernelOptions k = rt_.context().kernels();
+  k.winograd = k.winograd && winograd_;
+  return k;
+}
+
 ExecutorOptions Pipeline::executor_options() const {
   ExecutorOptions eo;
   eo.timing = timing_;
   return eo;
 }
 
-std::vector<std::pair<std::string, double>> Pipeline::timings(char stage) const {
+std::vector<std::pair<std::string, double>> Pipeline::timings(Progress::Stage stage) const {
   const Executor* last = nullptr;  // keys sort by batch: the largest batch built
   for (const auto& [key, b] : cache_)
-    if (std::get<0>(key) == stage && b.exec) last = b.exec.get();
+    if (key.stage == stage && key.dtype == precision_ && b.exec) last = b.exec.get();
   return last ? last->timings() : std::vector<std::pair<std::string, double>>{};
 }
 
@@ -268,7 +272,7 @@ RunPlan Pipeline::plan(int64_t H, int64_t W, int64_t ensemble, int64_t max_batch
   r.height = H, r.width = W, r.ensemble = ensemble, r.max_batch = max_batch;
   r.context_tokens = empty_embed_.shape[1];
   r.budget = rt_.allocator().budget();
-  r.cpu_kernels = rt_.context().cpu_kernels();
+  r.kernels = rt_.context().kernels();
   const vk::DeviceLimits& lim = rt_.context().limits();
   r.max_activation_elements = activation_limit(lim.max_texel_buffer_elements, lim.min_texel_offset_alignment);
   return plans_[key] = plan_run(unet_cfg_, vae_cfg_, precision_, r);
@@ -344,7 +348,7 @@ std::vector<float> Pipeline::decode(const std::vector<float>& z, int64_t h, int6
 
 Pipeline::Framed Pipeline::frame(const HostTensor& rgb, int64_t W, int64_t H) const {
   const int64_t f = vae_cfg_.downscale();
-  check(W % f == 0 && H % f == 0, "--processing-res ", W, "x", H, " must be a multiple of ", f);
+  check_parameter(W % f == 0 && H % f == 0, "processing_size", W, "x", H, " must be a multiple of ", f);
   check(rgb.shape.size() == 3 && rgb.shape[0] == 3, "frame: image must be [3, H, W], not ", rgb.shape);
   Framed out;
   out.region = fit_region(rgb.shape[2], rgb.shape[1], W, H, manifest_.letterbox());
@@ -355,8 +359,8 @@ Pipeline::Framed Pipeline::frame(const HostTensor& rgb, int64_t W, int64_t H) co
 RunResult Pipeline::run(const HostTensor& image, const RunOptions& o) {
   check(image.shape.size() == 3 && image.shape[0] == 3, "pipeline: image must be [3, H, W], not ", image.shape);
   const int64_t H = image.shape[1], W = image.shape[2], f = vae_cfg_.downscale();
-  check(H % f == 0 && W % f == 0, "processing size ", W, "x", H, " must be a multiple of ", f);
-  check(o.ensemble >= 1 && o.ensemble <= 1000, "--ensemble must be between 1 and 1000");
+  check_parameter(H % f == 0 && W % f == 0, "processing_size", W, "x", H, " must be a multiple of ", f);
+  check_parameter(o.ensemble >= 1 && o.ensemble <= 1000, "ensemble", "must be between 1 and 1000, not ", o.ensemble);
   const int64_t E = o.ensemble, L = vae_cfg_.latent_channels, h = H / f, w = W / f, plane = L * h * w;
   const float scale = vae_cfg_.scaling_factor;
   const std::vector<int> timesteps = scheduler_.timesteps(o.steps);
@@ -387,7 +391,7 @@ RunResult Pipeline::run(const HostTensor& image, const RunOptions& o) {
   HostTensor noise;
   if (o.noise) {
     noise = *o.noise;
-    check(noise.shape == Shape{E, nc, h, w}, "--noise must be float32 ", to_string(Shape{E, nc, h, w}),
+    check_parameter(noise.shape == Shape{E, nc, h, w}, "noise", "must be float32 ", to_string(Shape{E, nc, h, w}),
           " (ensemble, ", nc, " channels, latent height, width), not ", noise.shape);
   } else {
     noise = HostTensor({E, nc, h, w});

@@ -1,4 +1,4 @@
-// The DiffCalib inference loop (REFERENCE.md "Inference"): VAE-encode the image,
+// The DiffCalib inference loop (docs/reference.md "Inference"): VAE-encode the image,
 // denoise the incident (and depth) latents of every ensemble member with DDIM,
 // decode each member, average. Image in, incident map and depth out; the solver
 // lives in calib/.
@@ -75,7 +75,7 @@ struct RunResult {
 
 class Pipeline {
  public:
-  // folder: unet/ vae/ scheduler/ empty_text_embed.* diffcalib.json (DESIGN.md).
+  // folder: unet/ vae/ scheduler/ empty_text_embed.* diffcalib.json (docs/cli-and-model.md).
   // manifest_path overrides folder/diffcalib.json.
   // random_weights: only the configs are read; every parameter gets random values
   // (models::Weights::random), and the empty text embedding is zeros [1, 2, D] (the official shape)
@@ -100,12 +100,12 @@ class Pipeline {
   // Floating-point operations of one U-Net call at this batch and latent size (builds it if needed).
   double unet_flops(int64_t batch, int64_t h, int64_t w) { return unet(batch, h, w).flops(); }
   // GPU timestamps around every dispatch of the stages built from now on; timings
-  // gives (op label, ms) of the last call of a stage: 'e' encoder, 'u' U-Net (of
-  // the largest batch built), 'd' decoder.
+  // gives (op label, ms) of the last call of a stage at the pipeline's precision
+  // (the U-Net: of the largest batch built).
   void set_timing(bool on) { timing_ = on; }
   // Wall milliseconds of `calls` U-Net calls on random latents (benchmarks).
   std::vector<double> time_unet(int64_t batch, int64_t h, int64_t w, int calls);
-  std::vector<std::pair<std::string, double>> timings(char stage) const;
+  std::vector<std::pair<std::string, double>> timings(Progress::Stage stage) const;
   // How a run at this processing size fits the device's memory budget.
   RunPlan plan(int64_t H, int64_t W, int64_t ensemble, int64_t max_batch = 0) const;
   // One latent [L, h, w] (already divided by the scaling factor) to an image [3, h*f, w*f], per plan.
@@ -118,12 +118,20 @@ class Pipeline {
   Executor& decoder(int64_t h, int64_t w, DType dt);
   Executor& unet(int64_t batch, int64_t h, int64_t w);
   // Frees the other stages' executors when `need` more bytes would pass the budget.
-  void make_room(const std::tuple<char, int64_t, int64_t, int64_t>& keep, uint64_t need);
+  // What an executor of cache_ was built for.
+  struct StageKey {
+    Progress::Stage stage;
+    DType dtype;
+    int64_t batch, h, w;
+    auto operator<=>(const StageKey&) const = default;
+  };
+  void make_room(const StageKey& keep, uint64_t need);
   std::vector<float> decode_window(const std::vector<float>& latent, int64_t h, int64_t w, bool* fell_back);
   void note_fp16_overflow(const char* stage);
   void use_winograd(bool on);  // as a plan says; clears cache_ when that changes
   models::Weights weights(const std::string& part, DType dt) const;
   ExecutorOptions executor_options() const;
+  KernelOptions graph_kernels() const;  // the device's, with the plan's Winograd choice
 
   Runtime& rt_;
   std::string folder_;
@@ -138,7 +146,7 @@ class Pipeline {
     std::unique_ptr<Graph> graph;
     std::unique_ptr<Executor> exec;
   };
-  std::map<std::tuple<char, int64_t, int64_t, int64_t>, Built> cache_;
+  std::map<StageKey, Built> cache_;
   bool vae_fp32_ = false;
   bool winograd_ = true;  // the graphs in cache_ take Winograd convolutions (RunPlan::winograd)
   bool timing_ = false;

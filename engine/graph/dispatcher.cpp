@@ -56,14 +56,13 @@ uint64_t Dispatcher::slices_per_binding(uint64_t elements_per_slice, const std::
   return (limit - slack) / elements_per_slice;
 }
 
-void Dispatcher::dispatch(const std::string& shader, std::initializer_list<uint32_t> spec,
+void Dispatcher::dispatch(const std::string& shader, const std::vector<uint32_t>& spec,
                           std::span<const Window> inputs, const Window& output, const void* push,
                           uint32_t push_bytes, std::array<uint32_t, 3> groups, const std::string& label) {
   const bool f16_out = output.binding.f16;
-  check(!f16_out || limits().r16f_texel_write, shader, ": device cannot write fp16 texel buffers; use --precision fp32");
+  check(!f16_out || limits().r16f_texel_write, shader, ": device cannot write fp16 texel buffers; use fp32 precision");
   // Outputs go to a storage buffer where the window allows one: lavapipe's
-  // texel-buffer stores cost several times a buffer store (GroupNorm of
-  // 1 x 256 x 256 x 256: 56 -> 25 ms; attention scores 1.8x). Windows past
+  // texel-buffer stores cost several times a buffer store. Windows past
   // maxStorageBufferRange or off its offset alignment, and fp16 outputs on devices
   // without 16-bit storage buffers, keep the storage texel buffer (the shader's
   // other variant).
@@ -73,7 +72,7 @@ void Dispatcher::dispatch(const std::string& shader, std::initializer_list<uint3
   const vk::Output kind = out.storage ? (f16_out ? vk::Output::storage_f16 : vk::Output::storage_f32)
                                       : (f16_out ? vk::Output::texel_f16 : vk::Output::texel_f32);
   const vk::Pipeline& p = pipelines_.get(shader, kind, static_cast<int>(inputs.size()),
-                                         std::span<const uint32_t>(spec.begin(), spec.size()));
+                                         std::span<const uint32_t>(spec.data(), spec.size()));
   std::vector<vk::TensorBinding> bindings;
   for (const Window& w : inputs) bindings.push_back(w.binding);
   program_.dispatch(p, bindings, out, push, push_bytes, groups, label);

@@ -60,11 +60,11 @@ class Dispatcher {
   // that fit one binding wherever they start; throws when even one does not fit.
   uint64_t slices_per_binding(uint64_t elements_per_slice, const std::string& op) const;
 
-  void dispatch(const std::string& shader, std::initializer_list<uint32_t> spec, std::span<const Window> inputs,
+  void dispatch(const std::string& shader, const std::vector<uint32_t>& spec, std::span<const Window> inputs,
                 const Window& output, const void* push, uint32_t push_bytes, std::array<uint32_t, 3> groups,
                 const std::string& label);
   template <typename Push>
-  void dispatch(const std::string& shader, std::initializer_list<uint32_t> spec, std::initializer_list<Window> inputs,
+  void dispatch(const std::string& shader, const std::vector<uint32_t>& spec, std::initializer_list<Window> inputs,
                 const Window& output, const Push& push, std::array<uint32_t, 3> groups, const std::string& label) {
     static_assert(sizeof(Push) <= 128, "push constants are limited to 128 bytes");
     dispatch(shader, spec, std::span<const Window>(inputs.begin(), inputs.size()), output, &push,

@@ -1,6 +1,5 @@
 #include "engine/graph/graph.h"
 
-#include "engine/env.h"
 #include "engine/error.h"
 
 namespace diffcalib {
@@ -40,9 +39,6 @@ void Graph::hold_input(Value v) {
 
 std::vector<bool> Graph::hoisted_nodes() const {
   std::vector<bool> constant(values_.size(), false), hoisted(nodes_.size(), false);
-  // DIFFCALIB_HOIST=0: every node runs on every run (for comparisons)
-  static const bool enabled = env_switch_on("DIFFCALIB_HOIST");
-  if (!enabled) return hoisted;
   for (size_t i = 0; i < values_.size(); ++i)
     constant[i] = values_[i].kind == ValueKind::param || (values_[i].kind == ValueKind::input && values_[i].held);
   for (size_t k = 0; k < nodes_.size(); ++k) {  // nodes are in order: producers first

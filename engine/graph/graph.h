@@ -9,6 +9,7 @@
 #include <vector>
 
 #include "engine/graph/tensor.h"
+#include "engine/kernel_options.h"
 
 namespace diffcalib {
 
@@ -106,19 +107,22 @@ class Graph {
   // when a held input changes, not on every run. Their results are the same bits.
   void hold_input(Value v);
   // Per node: true when every input is a parameter, a held input or a hoisted node's
-  // result (nodes without inputs, workspaces, never are). DIFFCALIB_HOIST=0: none.
+  // result (nodes without inputs, workspaces, never are).
   std::vector<bool> hoisted_nodes() const;
 
   DType activation_dtype() const { return activation_dtype_; }
-  // Set by a builder whose graph will run on a CPU device (Context::cpu_kernels):
-  // ops may then choose forms that only pay there, such as Winograd convolutions.
-  // Any graph runs on any device; this only steers speed and memory.
-  void set_cpu_kernels(bool on) { cpu_kernels_ = on; }
-  bool cpu_kernels() const { return cpu_kernels_; }
-  // Winograd convolutions where the CPU kernels take them (on by default). A memory
-  // plan turns them off where their larger weights would not fit its budget.
-  void set_winograd(bool on) { winograd_ = on; }
-  bool winograd() const { return winograd_; }
+  // The kernel forms ops choose as they are added: a builder sets the device's
+  // (vk::Context::kernels) before it builds. On CPU devices ops may then take forms
+  // that only pay there, such as Winograd convolutions. Any graph runs on any
+  // device; this only steers speed and memory.
+  void set_kernels(const KernelOptions& k) { kernels_ = k; }
+  const KernelOptions& kernels() const { return kernels_; }
+  void set_cpu_kernels(bool on) { kernels_.cpu = on; }
+  bool cpu_kernels() const { return kernels_.cpu; }
+  // Winograd convolutions where the CPU kernels take them. A memory plan turns them
+  // off where their larger weights would not fit its budget.
+  void set_winograd(bool on) { kernels_.winograd = on; }
+  bool winograd() const { return kernels_.winograd; }
   const std::vector<ValueInfo>& values() const { return values_; }
   const std::vector<Node>& nodes() const { return nodes_; }
   const ValueInfo& value(int id) const { return values_.at(id); }
@@ -129,8 +133,7 @@ class Graph {
 
  private:
   DType activation_dtype_;
-  bool cpu_kernels_ = false;
-  bool winograd_ = true;
+  KernelOptions kernels_;
   std::vector<ValueInfo> values_;
   std::vector<Node> nodes_;
 };

@@ -24,8 +24,8 @@ LoadedImage load_image(const std::string& path, uint64_t max_pixels) {
   const OIIO::ImageSpec& spec = in->spec();
   check(spec.width > 0 && spec.height > 0 && spec.nchannels > 0, path, ": the image has no pixels");
   const uint64_t pixels = static_cast<uint64_t>(spec.width) * static_cast<uint64_t>(spec.height);
-  check(pixels <= max_pixels, path, ": ", spec.width, "x", spec.height, " is ", pixels / 1000000.0,
-        " MP, above the limit of ", max_pixels / 1000000.0, " MP (--max-pixels)");
+  check_parameter(pixels <= max_pixels, "max_pixels", "exceeded: ", path, ": ", spec.width, "x", spec.height, " is ",
+                  pixels / 1000000.0, " MP, above the limit of ", max_pixels / 1000000.0, " MP");
   check(spec.depth <= 1, path, ": volume images are not supported");
   LoadedImage out;
   out.orientation = spec.get_int_attribute("Orientation", 1);

@@ -1,8 +1,7 @@
 // Multi-head attention. Three paths:
 // - on graphs for CPU devices, head dimensions of whole texels up to 64: fused, lanes
 //   over queries (shaders/attention_rows.glsl), no scores written; on lavapipe
-//   1.4-2x faster than the GEMMs at SD-2.1's 32x32 and 16x16 levels
-//   (`DIFFCALIB_ATTENTION_ROWS=0` turns it off);
+//   faster than the GEMMs at SD-2.1's 32x32 and 16x16 levels (KernelOptions::attention_rows);
 // - through GEMMs (self attention and other long key ranges): per chunk of queries,
 //   the scores S = scale Q K^T [B, heads, Nq, Nk] in fp32 (the vec4 GEMM with B
 //   transposed on CPU devices), a row softmax in place (shaders/softmax_rows.comp),
@@ -12,7 +11,6 @@
 //   odd sizes): QK^T, online softmax and the product with V in one kernel.
 #include <algorithm>
 #include <cmath>
-#include <cstdlib>
 #include <string>
 
 #include "engine/ops/op_util.h"
@@ -80,33 +78,23 @@ class AttentionNode : public Op {
 // Fused attention for CPU devices (shaders/attention_rows.glsl): lanes over queries,
 // rows_queries() of them an invocation, keys in blocks of kRowsKeyBlock with an online
 // softmax. Each key and value fetch serves every query of the invocation, and on
-// lavapipe the fetches cost more than the multiply-adds, so long attentions take 16
-// queries (`bench --op attention`, 2026-12-17, AMD EPYC VM, against 4: 1,9216,9216,5,64
-// 3.5-4.1 s against 7.3-7.6, 1,2304,2304,10,64 0.40-0.56 s against 0.83-0.94,
-// 1,256,256,10,64 5.7-7.4 ms with 16, 7.7-8.5 with 8, against 9.6-9.9); short ones
-// keep 4 or 8, where 16 leaves SIMD lanes idle or costs more than it saves
-// (10,64,64,4,32: 3.8 ms against 1.8; 1,128,128,20,64: 6.2 against 5.2;
-// 1,1024,77,5,64: 7.0 with 16, 5.7 with 8, 6.7 with 4; the shipped model's
-// 10,256,256,2,32: 9.2 with 16, 9.1 with 8, 10.0 with 4). 16 only from 1,024 keys:
-// its unrolled body takes several times as long to compile once (12 s at D = 64 in
-// fp32, 23 in fp16, more on Mesa 25). The count changes no arithmetic: each query's
-// sums run in the same order.
-// 8 keys a block were slower with 16 queries (5.3 against 3.5 s at 9216), and 2 or 8
-// with 4 queries (2026-12-16).
+// lavapipe fetches cost more than the multiply-adds, so long attentions take 16
+// queries, short ones 4 or 8; 16 only from 1,024 keys, since its unrolled body is
+// slow to compile (docs/lavapipe-kernels.md). The count changes no arithmetic: each
+// query's sums run in the same order.
 constexpr int64_t kRowsKeyBlock = 4;
 
-int64_t rows_queries(int64_t Nq, int64_t Nk) {
-  if (const char* env = std::getenv("DIFFCALIB_ATTENTION_QUERIES")) {  // for comparisons
-    const std::string v(env);
-    if (v == "4" || v == "8" || v == "16") return std::stoi(v);
-  }
+// `pinned` (KernelOptions::attention_queries) where it is a tier, else by length.
+int64_t rows_queries(int64_t Nq, int64_t Nk, int pinned) {
+  if (pinned == 4 || pinned == 8 || pinned == 16) return pinned;
   if (Nq >= 256 && Nk >= 1024) return 16;
   return (Nq >= 256 && Nk >= 256) || Nq >= 1024 ? 8 : 4;
 }
 
 class AttentionRowsNode : public Op {
  public:
-  AttentionRowsNode(int heads, float scale) : heads_(heads), scale_(scale) {}
+  AttentionRowsNode(int heads, float scale, int pinned_queries)
+      : heads_(heads), scale_(scale), pinned_queries_(pinned_queries) {}
   std::string name() const override { return "attention_rows"; }
   double flops(std::span<const TensorRef> in, const TensorRef&) const override {
     // Q K^T and P V: 2 * Nq * Nk * (H * D) multiply-adds per sample
@@ -136,7 +124,7 @@ class AttentionRowsNode : public Op {
         float scale;
       } push{i32(Nq), i32(Nk), i32(wq->shift / 4), q4, row4, i32(wk->shift / kt), kv_sb, kv_row,
              i32(wv->shift / kt), kv_sb, kv_row, i32(wo->shift / 4), q4, row4, scale_};
-      const int64_t tq = rows_queries(Nq, Nk);
+      const int64_t tq = rows_queries(Nq, Nk, pinned_queries_);
       const uint32_t invocations = ceil_div(Nq, tq);
       d.dispatch(packed ? "attention_rows_h8" : "attention_rows",
                  {static_cast<uint32_t>(D / 4), static_cast<uint32_t>(tq), static_cast<uint32_t>(kRowsKeyBlock),
@@ -149,6 +137,7 @@ class AttentionRowsNode : public Op {
  private:
   int heads_;
   float scale_;
+  int pinned_queries_;
 };
 
 // Scores of queries [q0, q0 + Qc) of samples [b0, b0 + nb) against every key,
@@ -248,8 +237,7 @@ bool attention_via_gemm(int64_t head_dim, int64_t keys) {
 // than the GEMMs and 2 slower) and its one counted loop, over key blocks, stays under
 // lavapipe's loop limit.
 bool attention_by_rows(const Graph& g, int64_t head_dim, int64_t keys) {
-  static const bool enabled = env_switch_on("DIFFCALIB_ATTENTION_ROWS");
-  return enabled && g.cpu_kernels() && head_dim % 4 == 0 && head_dim <= 64 && keys / kRowsKeyBlock < 60000;
+  return g.kernels().attention_rows && g.cpu_kernels() && head_dim % 4 == 0 && head_dim <= 64 && keys / kRowsKeyBlock < 60000;
 }
 
 Value attention_gemm(Graph& g, Value q, Value k, Value v, int heads, float scale, int64_t max_scores) {
@@ -295,7 +283,8 @@ Value attention(Value q, Value k, Value v, int heads, std::optional<float> scale
   const int64_t D = q.dim(2) / heads, Nk = k.dim(1);
   check(D <= 512, "attention: head dimension ", D, " exceeds 512");
   float s = scale ? *scale : static_cast<float>(1.0 / std::sqrt(static_cast<double>(D)));
-  if (attention_by_rows(g, D, Nk)) return add_node<AttentionRowsNode>(g, {q, k, v}, q.shape(), heads, s);
+  if (attention_by_rows(g, D, Nk)) return add_node<AttentionRowsNode>(g, {q, k, v}, q.shape(), heads, s,
+                                                                    g.kernels().attention_queries);
   if (attention_via_gemm(D, Nk))
     return attention_gemm(g, q, k, v, heads, s, max_score_elements > 0 ? max_score_elements : kScoreElementsPerChunk);
   const int64_t per = attention_keys_per_dispatch(D);

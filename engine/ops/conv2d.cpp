@@ -96,19 +96,15 @@ constexpr int64_t kCpuChannelSlice = 128;
 int64_t weight_block(int64_t Co) { return Co % 16 == 0 ? 16 : 8; }
 
 // The output channels the vec4 kernel computes: Co rounded up to eights. The extra
-// ones have zero weights and are never stored (a VAE's conv_out to 3 channels: on
-// lavapipe 128 -> 3 channels at 256x256 took 81 ms through the generic kernel, and
-// 8 channels 34 ms through this one).
+// ones have zero weights and are never stored (a VAE's conv_out to 3 channels runs
+// through this kernel rather than the generic one).
 int64_t padded_channels(int64_t Co) { return (Co + 7) / 8 * 8; }
 
 // A 3x3 weight parameter [Co, Ci, 3, 3] as the vec4 kernel reads it, made once per
-// parameter: [Cp / BW, Ci * 9, BW], Cp = padded_channels(Co), BW = weight_block(Cp). The weights of one
-// invocation's output channels over a slice of input channels are then one
-// contiguous run, where [Ci * 9, Co] put each tap Co floats after the last, so the
-// CPU's prefetch follows one stream rather than a new page per tap. On lavapipe the SD-2.1 U-Net's convolutions at 4x4 to
-// 16x16 took 12-35 % less time (`bench --op conv`, interleaved with the old
-// layout), 32x32 about 3 %. nullopt when `w` is not a parameter; shape-only
-// parameters give shape-only blocks.
+// parameter: [Cp / BW, Ci * 9, BW], Cp = padded_channels(Co), BW = weight_block(Cp).
+// The weights of one invocation's output channels over a slice of input channels are
+// then one contiguous run, which the CPU's prefetch follows. nullopt when `w` is not a
+// parameter; shape-only parameters give shape-only blocks.
 std::optional<Value> blocked_weight(Value w) {
   Graph& g = *w.graph();
   if (g.value(g.storage_of(w.id())).kind != ValueKind::param) return std::nullopt;
@@ -122,22 +118,10 @@ std::optional<Value> blocked_weight(Value w) {
   });
 }
 
-// Weights (Ci x Co x 9) up to which conv3x3_small takes tiles of 16 pixels, not 32: a
-// first run's compile time against a little run time. Lavapipe compiles the unrolled
-// body at the first dispatch, and LLVM's time grows faster than the body: 8 wide, 2
-// channels a step, a fresh shader cache (Mesa 22.3.6, one compile at a time through
-// diffcalib-prewarm), 4 rows 8.5 s at stride 1 and 6.5 s at stride 2, 2 rows 2.3 and
-// 2.2 s. The shipped model's two took 17.3 of its 37.6 s of compiles at 4 rows; its
-// first calibration (`calibrate examples/street.png`, empty caches, 3 interleaved
-// rounds) took 22.1-29.3 s with 16-pixel tiles against 29.8-40.5 s, with the same
-// outputs (each sum keeps its order; README, "Lighter compiles of small
-// convolutions", has both Mesas). Each lane fetches its channels' weights once a
-// tile, so with 16 pixels twice as often: alone, those kernels ran 10-15 % slower (`bench --op conv --reps 21`, 3
-// interleaved rounds a Mesa, ms: 10 x 128 channels at 8x8 11.4-14.5 -> 12.5-17.8 on
-// 22.3.6, 10 x 320 -> 128 24.0-26.2 -> 26.7-31.5), which for the 8 such convolutions
-// of the shipped model's U-Net is about 1 % of a warm calibration, within its noise.
-// Heavier weights lose more (one 8x8 image of 320 channels 4.2-4.5 -> 5.0-6.3, 10 of
-// them 39-47 -> 52-58, of 1280 68-85 -> 78-110) in longer runs, so SD-2.1's keep 32.
+// Weights (Ci x Co x 9) up to which conv3x3_small takes tiles of 16 pixels, not 32:
+// lavapipe compiles the unrolled body at the first dispatch, and light convolutions
+// (the shipped model's) win more compile time than the smaller tiles cost them
+// (docs/lavapipe-kernels.md). SD-2.1's heavier weights keep 32.
 constexpr int64_t kSmallConvLightWeights = int64_t{1} << 19;
 
 // Output rows per tile of conv3x3_small (lanes on output channels, the pixels shared)
@@ -146,8 +130,6 @@ constexpr int64_t kSmallConvLightWeights = int64_t{1} << 19;
 // where the weights are light, above), whole rows.
 int64_t small_conv_tile_rows(int stride, int64_t Ci, int64_t H, int64_t W, int64_t Co, int64_t Ho, int64_t Wo) {
   if ((Wo != 4 && Wo != 8 && Wo != 12) || W != stride * Wo || H != stride * Ho) return 0;
-  static const bool enabled = env_switch_on("DIFFCALIB_SMALLCONV");  // 0: the tiled kernel
-  if (!enabled) return 0;
   const int64_t pixels = Ci * Co * 9 <= kSmallConvLightWeights ? 16 : 32;
   int64_t tr = std::max<int64_t>(1, std::min<int64_t>(Ho, pixels / Wo));
   while (Ho % tr != 0) --tr;
@@ -155,12 +137,8 @@ int64_t small_conv_tile_rows(int stride, int64_t Ci, int64_t H, int64_t W, int64
 }
 
 // Input channels a step of conv3x3_small: 2 where they divide Ci and the output is
-// wider than 4, else 1. At 8x8, 1 was 3-10 % slower; 4 and 8 were no faster than 2,
-// and 4 took the shipped model's first calibration on a machine without a shader cache
-// from 47 to 78 s (LLVM compiling the unrolled body). At 4x4 one channel a step runs
-// as fast (lavapipe, `bench --op conv`, 3 interleaved rounds, ms: one image of 1280
-// channels 18.6-21.9 with 2, 20.1-22.0 with 1; 10 of 192 4.2-5.2 and 5.1-5.5) and
-// compiles in 1.5 s instead of 3.9 (Mesa 22.3.6, fresh shader cache).
+// wider than 4, else 1 (more gained nothing and compiled much slower; at 4x4 one runs
+// as fast and compiles faster).
 uint32_t small_channels_per_step(int64_t Ci, int64_t Wo) { return Wo > 4 && Ci % 2 == 0 ? 2 : 1; }
 
 // 3x3, stride 1 or 2, over rows of whole vec4 texels (shaders/conv3x3_vec4.comp), with
@@ -192,40 +170,22 @@ class Conv3x3Vec4Node : public Op {
                                                          std::min(limit * 4 / x_per, limit / y_per))));
     const uint32_t tn = Wo % 8 == 0 ? 8 : 4;
     // CPU devices: tiles of 4 rows x tn pixels x 8 channels where the samples of a
-    // dispatch have at least 8 of them, else single rows. On lavapipe the 8 lanes of
-    // a SIMD vector must be 8 tiles that share the weights' addresses: 4-row tiles
-    // then reach 55-67 GFLOP/s against 37-44 for single rows (16x16 to 128x128
-    // images), but one 8x8 image has only 2 and the lanes spread over channels (15
-    // against 37). Single rows there take 16 channels where Co allows: more FMAs per
-    // gathered input fetch (one 4x4 image of 1280 channels: 13.8 -> 16.5 GFLOP/s;
-    // 8x8: 37 -> 42-44). GPUs keep single rows of 8 channels: 64 accumulators a
-    // thread would cost occupancy. (CPU devices now run 4-, 8- and 12-wide outputs through
-    // conv3x3_small, below; these figures are from before it.)
+    // dispatch have at least 8 of them (lavapipe's 8 SIMD lanes must be 8 tiles that
+    // share the weights' addresses), else single rows, of 16 channels where Co allows
+    // (more FMAs a gathered fetch). GPUs keep single rows of 8 channels: 64
+    // accumulators a thread would cost occupancy.
     const bool cpu = d.cpu_device();
     const uint32_t rows = cpu && ceil_div(Ho, 4) * (Wo / tn) * batch_chunk >= 8 ? 4 : 1;
     const uint32_t co4 = cpu && rows == 1 && Cp % 16 == 0 ? 4 : 2;
     const uint64_t tiles_per_image = static_cast<uint64_t>(ceil_div(Ho, rows)) * static_cast<uint64_t>(Wo / tn);
     // CPU devices, outputs 4, 8 or 12 wide (the U-Net's lowest levels): conv3x3_small,
-    // whose lanes share the pixels and split the output channels. Lavapipe, `bench --op
-    // conv`, DIFFCALIB_SMALLCONV=0 (this tiled kernel) against it, 2 interleaved rounds
-    // (ms): one 4x4 image of 1280 -> 1280 channels 37.3 -> 8.0, 2560 -> 1280 74.4 ->
-    // 16.2, one 8x8 1280 -> 1280 47 -> 27-32; 10 samples of the shipped model's 4x4 level
-    // (192 channels) 3.3-5.0 -> 1.7-3.2, its 8x8 (128) 4.8-5.1 -> 2.8-3.3. Tiles of 16 or
-    // 64 pixels instead of 32 were no faster. 12 wide (768x768's lowest level), fp16:
-    // one image of 1280 channels 142 -> 63, 10 samples 847-857 -> 644-676, of 2560 -> 1280
-    // 1735-1747 -> 1311-1405 (fp32 about the same). 16 and 24 wide gained nothing (one
-    // image of 640 channels at 16x16: 43 against 31-46; 10 samples at 16x16 and one
-    // at 24x24 within 5 %), so they keep this kernel.
+    // whose lanes share the pixels and split the output channels; wider outputs gained
+    // nothing from it.
     const int64_t small_rows = cpu ? small_conv_tile_rows(stride_, Ci, H, W, Co, Ho, Wo) : 0;
     // CPU devices: each output pixel's sums in registers over an input channel's taps
-    // (conv3x3_vec4.glsl). Lavapipe, `bench --op conv`, DIFFCALIB_PIXELMAJOR=0 against
-    // it, minima of 2-3 interleaved rounds (ms): fp32 direct (DIFFCALIB_WINOGRAD=0) one
-    // image of 320 channels at 96x96 428 -> 295, 640 at 48x48 416 -> 291, 1280 at
-    // 24x24 595 -> 390; fp16 320 at 96x96 757 -> 330, 640 at 48x48 520 -> 381; the
-    // shipped VAE's 16 channels at 128x128 4.6 -> 3.4, 10 samples of its U-Net's 64 at
-    // 16x16 9.1 -> 3.6. GPUs keep the other order: their sums are in registers anyway.
-    static const bool pixel_major_on = env_switch_on("DIFFCALIB_PIXELMAJOR");
-    const bool pixel_major = cpu && pixel_major_on;
+    // (PIXEL_MAJOR in conv3x3_vec4.glsl); GPUs keep the other order, their sums are in
+    // registers anyway.
+    const bool pixel_major = cpu;
     for (int64_t b0 = 0; b0 < B; b0 += batch_chunk) {
       const int64_t nb = std::min(batch_chunk, B - b0);
       // 32 invocations per workgroup, on channels rather than idle tiles for small images
@@ -235,9 +195,8 @@ class Conv3x3Vec4Node : public Op {
       const uint32_t wg_y = 32 / wg_x;
       auto wx = d.window_vec4(x, static_cast<uint64_t>(b0) * x_per, static_cast<uint64_t>(nb) * x_per);
       // Single-row tiles on CPU devices read fp16 weights packed, 8 halves a fetch (co4
-      // is even): lavapipe, one 4x4 image of 1280 channels 34-39 -> 27-34 ms. 4-row
-      // tiles keep vec4 fetches: packed, their 9 taps held unpacked cost more than the
-      // fetches save (96x96 to 24x24 images at 768x768: 1.2-1.5x slower).
+      // is even). 4-row tiles keep vec4 fetches: packed, their 9 taps held unpacked
+      // cost more than the fetches save.
       std::optional<Window> ww =
           cpu && rows == 1 ? d.window_packed8(wt, 0, static_cast<uint64_t>(wt.numel())) : std::nullopt;
       const bool packed = ww.has_value();
@@ -273,14 +232,10 @@ class Conv3x3Vec4Node : public Op {
              i32(bw / 4)};
       std::array<uint32_t, 3> groups{ceil_div(tiles, wg_x), ceil_div(Cp / (4 * co4), wg_y), 1};
       // CPU devices: input channels in slices of kCpuChannelSlice, each dispatch adding
-      // to the partial sums, so the slice's weights and input rows stay in cache
-      // (lavapipe: 22-28 -> 40-45 GFLOP/s at 640-1280 channels). The sums stay fp32:
-      // an fp16 Y gets them from the workspace in the last slice (rounding each one
-      // would lose bits), and without a workspace takes all channels at once. Not for 64
-      // pixels or fewer a dispatch, whose weights stream once either way: interleaved
-      // `bench --op conv`, 5 rounds, medians: one 4x4 image of 1280 -> 1280 channels 31.3
-      // -> 27.2 ms, 2560 -> 1280 71.2 -> 53.8; 8x8 2560 -> 1280 (4 rounds) 87-98 -> 72-96;
-      // 8x8 1280 and 10 samples of 4x4 did not move.
+      // to the partial sums, so the slice's weights and input rows stay in cache. The
+      // sums stay fp32: an fp16 Y gets them from the workspace in the last slice, and
+      // without a workspace takes all channels at once. Not for 64 pixels or fewer a
+      // dispatch, whose weights stream once either way.
       const bool sliced = d.cpu_device() && Ci > kCpuChannelSlice && nb * Ho * Wo > 64 &&
                           (out.dtype == DType::f32 || acc);
       const int64_t cc = sliced ? kCpuChannelSlice : Ci;

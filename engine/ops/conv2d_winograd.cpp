@@ -152,25 +152,15 @@ class WinogradConvNode : public Op {
 
 std::optional<Value> winograd_conv3x3(Value x, Value weight, Value bias, Value residual, float output_scale) {
   Graph& g = *x.graph();
-  static const bool enabled = env_switch_on("DIFFCALIB_WINOGRAD");
-  static const bool enabled2 = env_switch_on("DIFFCALIB_WINOGRAD2");  // F(2x2) alone
   const int64_t B = x.dim(0), Ci = x.dim(1), H = x.dim(2), W = x.dim(3), Co = weight.dim(0);
   const ValueInfo& w = g.value(g.storage_of(weight.id()));
-  // Where it pays on lavapipe (`bench --op conv`, README's Performance section): 64
-  // tiles a sample or more (the GEMMs' rows: fewer, and the larger weights stream from
-  // memory with too little reuse), 128 channels or more (64 gain nothing). F(4x4)
-  // where a sample has 64 of its tiles and at most 640 output channels (its weights
-  // grow 4x); else F(2x2) where it has 64 of those, at most 1280 output channels
-  // (16/9: SD-2.1's 16x16 level at 256x256, its 24x24 level at 768x768). Where their
-  // weights do not fit a device-memory budget, the memory plan turns them off
-  // (Graph::set_winograd). Not counted over the batch: a member's bits must not depend
-  // on how many members share its U-Net call (the memory plan's member batches). fp16
-  // graphs too, with U, V and M in fp32 (U rounded to fp16 was off by 4e-3 of the
-  // output's range; in fp32 the error is the fp16 activations' own): their direct
-  // kernel is no faster than fp32's, so without Winograd they ran 1.3-1.5x slower a
-  // U-Net step. U is then 8x (F(4x4)) the fp16 weights it replaces; a budget that
-  // does not take that turns Winograd off as in fp32.
-  const bool possible = enabled && g.cpu_kernels() && g.winograd() && w.kind == ValueKind::param && W % 4 == 0 &&
+  // Where it pays on lavapipe (docs/lavapipe-kernels.md): 64 tiles a sample or more
+  // and 128 channels or more. F(4x4) up to 640 output channels (its weights grow 4x),
+  // else F(2x2) up to 1280 (16/9). Not counted over the batch: a member's bits must
+  // not depend on how many members share its U-Net call. fp16 graphs too, with the
+  // transformed weights and workspaces in fp32 (rounded to fp16 they lost 4e-3 of the
+  // output's range). The memory plan turns both off where their weights do not fit.
+  const bool possible = g.cpu_kernels() && g.winograd() && w.kind == ValueKind::param && W % 4 == 0 &&
                         Ci % 4 == 0 && Co % 4 == 0 && std::min(Ci, Co) >= 128 && Co <= 1280;
   if (!possible) return std::nullopt;
   // A last tile row that H does not fill reads zeros below the image and writes only
@@ -178,7 +168,7 @@ std::optional<Value> winograd_conv3x3(Value x, Value weight, Value bias, Value r
   const auto tiles_of = [H, W](int m) { return ceil_div(H, m) * (W / m); };
   std::optional<WinogradTile> f;
   if (tiles_of(4) >= 64 && Co <= 640) f = WinogradTile{4};
-  else if (enabled2 && tiles_of(2) >= 64) f = WinogradTile{2};
+  else if (g.kernels().winograd2 && tiles_of(2) >= 64) f = WinogradTile{2};
   if (!f) return std::nullopt;
   const int64_t tiles = tiles_of(f->m);
   // the workspaces: as many tiles as kChunkElements holds (242 at 1920 input channels

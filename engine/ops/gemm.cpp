@@ -2,6 +2,7 @@
 // of NCHW tensors), batched matmul. Fused epilogue: bias, residual, scale.
 #include <algorithm>
 #include <optional>
+#include <vector>
 
 #include "engine/ops/op_util.h"
 #include "engine/ops/ops.h"
@@ -18,19 +19,32 @@ struct Tiles {
 
 constexpr int64_t kCpuKSlice = 768;
 
+// The specialization constants of shaders/gemm/gemm_vec4.glsl, by constant_id.
+struct GemmVec4Constants {
+  uint32_t wg_x = 8, wg_y = 8;  // 0, 1: the workgroup
+  uint32_t unused2 = 8, unused3 = 8;
+  uint32_t bias = 0;            // 4: 0 none, 1 per column, 2 per row
+  uint32_t residual = 0;        // 5: add binding 3 (the residual, or earlier K slices' sums)
+  uint32_t nt = 0;              // 6: B transposed
+  uint32_t tm = 8;              // 7: rows of C an invocation (8, 16, 32)
+  uint32_t r4 = 0;              // 8: binding 3 as vec4 texels
+  uint32_t geglu = 0;           // 9: GEGLU epilogue
+  uint32_t row_loop = 0;        // 10: ROW_LOOP (common.glsl)
+  uint32_t nc4 = 2;             // 11: columns of C an invocation, in fours
+  std::vector<uint32_t> words() const {
+    return {wg_x, wg_y, unused2, unused3, bias, residual, nt, tm, r4, geglu, row_loop, nc4};
+  }
+};
+
 // C's columns and K from which fp32 operands take the vec4 kernel's large blocks, 32 rows
-// x 16 columns an invocation instead of 16 x 8: 2.5x the FMAs per texel fetch. That took
-// the SD-2.1 U-Net's GEMMs about 10 % less time on lavapipe (fp32 at 256x256, `bench
-// --unet-only --profile`, 5 interleaved rounds: the GEMMs' time over the rest's
-// 2.76-3.00 against 3.09-3.41). But each such pipeline compiles in 3-9 s instead of 1-2
-// (Mesa 22.3.6), which a model as small as the shipped one would not win back in many
-// calibrations, so the large blocks are for wide layers: SD-2.1's channels are 320 and
-// more, and each of the shipped model's products has N or K at 256 or less. fp16
-// operands read 8 values a fetch and gained nothing from the large blocks.
+// x 16 columns an invocation instead of 16 x 8: 2.5x the FMAs per texel fetch, but
+// pipelines that compile several times slower, which only wide layers win back
+// (SD-2.1's channels are 320 and more; the shipped model's are 256 or less). fp16
+// operands read 8 values a fetch and gained nothing from them (docs/lavapipe-kernels.md).
 constexpr int64_t kCpuLargeBlockWidth = 320;
 
 Tiles gemm_tiles(const Dispatcher& d) {
-  // CPU devices: 8x8 register blocks (see PERF-NOTES.md); GPUs: smaller blocks, more threads.
+  // CPU devices: 8x8 register blocks (docs/lavapipe-kernels.md); GPUs: smaller blocks, more threads.
   return d.cpu_device() ? Tiles{8, 8, 8, 8} : Tiles{16, 16, 4, 4};
 }
 
@@ -38,7 +52,6 @@ Tiles gemm_tiles(const Dispatcher& d) {
 uint64_t extent(const Strides& s, int64_t rows, int64_t cols) {
   return static_cast<uint64_t>((rows - 1) * s.r + (cols - 1) * s.c + 1);
 }
-
 
 // The vec4 kernel reads A along K and B along N (NN) or along K (B transposed: NT),
 // both in whole texels of `per_texel` elements (4: vec4 views; 8: packed fp16).
@@ -137,9 +150,8 @@ void record_gemm(Dispatcher& d, const std::string& label, const GemmSpec& s, con
         continue;
       }
       if (wa4 && wb4) {
-        // 16 rows of C an invocation where M has them: on lavapipe about 10 % faster
-        // at the SD-2.1 shapes than 8 (`bench --op gemm`, 40 -> 44 GFLOP/s typical);
-        // wide fp32 products take 32 rows and 16 columns (kCpuLargeBlockWidth)
+        // 16 rows of C an invocation where M has them (faster than 8 at SD-2.1's
+        // shapes); wide fp32 products take 32 rows and 16 columns (kCpuLargeBlockWidth)
         const bool large = !packed && std::min(s.N, s.K) >= kCpuLargeBlockWidth;
         const uint32_t tm = large && rows >= 32 ? 32 : rows >= 16 ? 16 : 8;
         const uint32_t nc4 = large ? 4 : 2;  // columns of C an invocation computes, in fours
@@ -147,16 +159,11 @@ void record_gemm(Dispatcher& d, const std::string& label, const GemmSpec& s, con
         std::array<uint32_t, 3> groups{ceil_div(s.N, 8 * cols), ceil_div(rows, 8 * tm), static_cast<uint32_t>(nb)};
         const uint32_t nt = layout == Vec4Layout::nt ? 1u : 0u;
         // K in slices of kCpuKSlice, each dispatch adding to C, so the operand strips
-        // stay in cache (lavapipe, K 2880-8640: about 1.4x). fp32 outputs only: an
-        // fp16 C would round every partial sum.
-        // Two full slices at least: K = 1280 (768 + 512) ran as fast or faster whole
-        // (interleaved `bench --op gemm`, 4 rounds, 2026-12-16: 1024 x 320 x 1280 23.5-30.8
-        // -> 18.7-27.0 ms, 9216 x 320 x 1280 161-229 -> 160-183, 576 and 256 x 1280 x 1280
-        // unchanged), while K = 2560 and 5120 keep gaining from slices.
-        // (Not with GEGLU: its epilogue needs the whole sums.)
+        // stay in cache; two full slices at least (K = 1280 ran as fast whole). fp32
+        // outputs only: an fp16 C would round every partial sum. Not with GEGLU: its
+        // epilogue needs the whole sums.
         const int64_t kc = out.dtype == DType::f32 && s.K >= 2 * kCpuKSlice && !s.geglu ? kCpuKSlice : s.K;
-        // C as vec4 texels where its rows are whole texels: two stores a row instead
-        // of eight (lavapipe, 1024 x 1024 x 64 scores: see the README)
+        // C as vec4 texels where its rows are whole texels: two stores a row instead of eight
         std::optional<Window> wc4;
         if (s.c.c == 1 && s.N % 4 == 0 && s.c.r % 4 == 0 && s.c.b % 4 == 0) wc4 = d.window_vec4(out, c_first, c_count);
         if (wc4) push.c_off = i32(wc4->shift);
@@ -175,10 +182,16 @@ void record_gemm(Dispatcher& d, const std::string& label, const GemmSpec& s, con
           if (!first) p.r_off = i32(wc.shift);
           if (vec4_r) p.r_off = i32(r4->shift);
           const char* shader = packed ? (wc4 ? "gemm_h8_o4" : "gemm_h8") : (wc4 ? "gemm_vec4_o4" : "gemm_vec4");
-          d.dispatch(shader,
-                     {8, 8, 8, 8, first ? bias_kind : 0u, first ? residual : 1u, nt, tm, vec4_r ? 1u : 0u, geglu,
-                      d.row_loop(), nc4},
-                     {*wa4, *wb4, wbias, vec4_r ? *r4 : first ? wr : wc}, wc4 ? *wc4 : wc, p, groups, label);
+          GemmVec4Constants c;
+          c.bias = first ? bias_kind : 0u;
+          c.residual = first ? residual : 1u;  // later slices add to the partial sums in C
+          c.nt = nt;
+          c.tm = tm;
+          c.r4 = vec4_r ? 1u : 0u;
+          c.geglu = geglu;
+          c.row_loop = d.row_loop();
+          c.nc4 = nc4;
+          d.dispatch(shader, c.words(), {*wa4, *wb4, wbias, vec4_r ? *r4 : first ? wr : wc}, wc4 ? *wc4 : wc, p, groups, label);
         }
         continue;
       }

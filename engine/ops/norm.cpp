@@ -48,9 +48,8 @@ class GroupNormNode : public Op {
 // GroupNorm in three steps over vec4 texels, for H * W % 4 == 0 (shaders/group_norm_
 // {stats,merge,apply}.comp): chunk statistics, their merge per slice, the affine
 // output. Every step spreads a slice over many invocations, where the one-kernel
-// GroupNormNode gives each slice one invocation (CPU devices) or one workgroup. On
-// lavapipe, GroupNorm + SiLU of 1 x 256 x 256 x 256 in 32 groups (the VAE decoder's
-// last level at 256 x 256): 216 ms -> 50 ms, 10 x 64 x 16 x 16: 2.0 -> 0.6 ms.
+// GroupNormNode gives each slice one invocation (CPU devices) or one workgroup:
+// several times faster on lavapipe at the VAE decoder's large levels.
 struct GnChunks {
   uint64_t slice4 = 0;     // texels per (sample, group) slice
   uint64_t chunk4 = 0;     // texels per chunk (a slice's last chunk may be shorter)

@@ -7,7 +7,6 @@
 #include <string>
 #include <utility>
 
-#include "engine/env.h"
 #include "engine/error.h"
 #include "engine/graph/dispatcher.h"
 #include "engine/graph/graph.h"

@@ -7,7 +7,6 @@
 #include <cstdlib>
 #include <cstring>
 
-#include "engine/env.h"
 #include "engine/error.h"
 
 namespace diffcalib::vk {
@@ -202,16 +201,12 @@ Context::Context(const ContextOptions& options) {
     limits_.min_texel_offset_alignment = std::max(limits_.min_texel_offset_alignment, options.min_offset_alignment);
     limits_.min_storage_offset_alignment = std::max(limits_.min_storage_offset_alignment, options.min_offset_alignment);
   }
-  std::string kernels = options.kernels;
-  if (kernels.empty())
-    if (const char* env = std::getenv("DIFFCALIB_KERNELS")) kernels = env;
-  check(kernels.empty() || kernels == "cpu" || kernels == "gpu", "kernel variants must be 'cpu' or 'gpu', not '",
-        kernels, "'");
-  cpu_kernels_ = kernels.empty() ? is_cpu() : kernels == "cpu";
-  storage_outputs_ = options.storage_outputs;
-  storage_outputs_ = storage_outputs_ && env_switch_on("DIFFCALIB_STORAGE_OUTPUTS");
-  row_loops_ = info_.driver_id == VK_DRIVER_ID_MESA_LLVMPIPE && info_.mesa_major >= 25;
-  if (const char* env = std::getenv("DIFFCALIB_ROW_LOOPS")) row_loops_ = std::string(env) != "0";
+  KernelOptions defaults;
+  defaults.cpu = is_cpu();
+  defaults.storage_outputs = options.storage_outputs;
+  // lavapipe from Mesa 25 spends most of a compile on unrolled output rows (docs/lavapipe-kernels.md)
+  defaults.row_loops = info_.driver_id == VK_DRIVER_ID_MESA_LLVMPIPE && info_.mesa_major >= 25;
+  kernels_ = kernel_options(defaults, options.kernels);
   cache_dir_ = options.cache_dir.empty() ? default_cache_dir() : (options.cache_dir == "-" ? "" : options.cache_dir);
 }
 

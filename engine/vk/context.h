@@ -10,6 +10,8 @@
 #include <string>
 #include <vector>
 
+#include "engine/kernel_options.h"
+
 namespace diffcalib::vk {
 
 // Throws diffcalib::Error naming the call when a Vulkan result is an error.
@@ -36,7 +38,7 @@ struct ContextOptions {
   // are collected (see Context::validation_messages). DIFFCALIB_VALIDATION=1 also enables it.
   bool validation = false;
   // Kernel variants: "cpu" (register-blocked, no shared memory), "gpu" (shared-memory
-  // reductions, smaller blocks) or empty for the device's own kind. DIFFCALIB_KERNELS also sets it.
+  // reductions, smaller blocks) or empty for the device's own kind (or DIFFCALIB_KERNELS).
   std::string kernels;
   // Overrides the per-binding element limit (tests use it to exercise split dispatches).
   uint64_t max_binding_elements = 0;
@@ -44,8 +46,8 @@ struct ContextOptions {
   // least this many bytes (tests use 256, the most the Vulkan spec allows, to run
   // lavapipe's 16 as strictly as any GPU could be).
   uint64_t min_offset_alignment = 0;
-  // fp32 outputs bound as storage buffers where they fit maxStorageBufferRange (see
-  // Dispatcher::dispatch); false, or DIFFCALIB_STORAGE_OUTPUTS=0: always storage texel buffers.
+  // Outputs bound as storage buffers where they fit maxStorageBufferRange (see
+  // Dispatcher::dispatch); false: always storage texel buffers (KernelOptions).
   bool storage_outputs = true;
   // Where pipelines are cached; empty: $DIFFCALIB_CACHE_DIR, $XDG_CACHE_HOME/diffcalib, ~/.cache/diffcalib.
   // "-" disables the on-disk cache.
@@ -89,15 +91,12 @@ class Context {
   const DeviceLimits& limits() const { return limits_; }
   const VkPhysicalDeviceMemoryProperties& memory_properties() const { return memory_props_; }
   bool is_cpu() const { return info_.type == VK_PHYSICAL_DEVICE_TYPE_CPU; }
-  // Whether ops pick their CPU-device kernel variants (see ContextOptions::kernels).
-  bool cpu_kernels() const { return cpu_kernels_; }
-  bool storage_outputs() const { return storage_outputs_; }
-  // Whether kernels write their output rows in a loop rather than unrolled
-  // (ROW_LOOP in shaders/common.glsl): on lavapipe from Mesa 25, whose compile time
-  // the unrolled stores dominate, measured on 25.0.7 against 22.3.6; the versions
-  // between were not measured and keep the unrolled rows. DIFFCALIB_ROW_LOOPS=0 / 1
-  // overrides, for comparisons.
-  bool row_loops() const { return row_loops_; }
+  // The kernel forms ops take on this device: its defaults with the environment's
+  // overrides (engine/kernel_options.h), read once here.
+  const KernelOptions& kernels() const { return kernels_; }
+  bool cpu_kernels() const { return kernels_.cpu; }
+  bool storage_outputs() const { return kernels_.storage_outputs; }
+  bool row_loops() const { return kernels_.row_loops; }
   const std::string& cache_dir() const { return cache_dir_; }
   const uint8_t* pipeline_cache_uuid() const { return cache_uuid_; }
   // The same in hex, for names of files in cache_dir() that only this driver build may read.
@@ -128,9 +127,7 @@ class Context {
   VkPhysicalDeviceMemoryProperties memory_props_{};
   uint8_t cache_uuid_[VK_UUID_SIZE] = {};
   std::string cache_dir_;
-  bool cpu_kernels_ = false;
-  bool storage_outputs_ = true;
-  bool row_loops_ = false;
+  KernelOptions kernels_;
   std::mutex queue_mutex_;
   std::mutex messages_mutex_;
   std::vector<std::string> messages_;

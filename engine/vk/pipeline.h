@@ -79,8 +79,8 @@ class PipelineCache {
   bool dirty_ = false;
 
   // Compile workers: one a core, at most 8. A driver compiles one pipeline at a
-  // time per call, and a U-Net's first recording creates 30-40 of them
-  // (lavapipe: 30-180 ms each even from its shader cache).
+  // time per call, and a U-Net's first recording creates 30-40 of them, each slow
+  // even from the driver's shader cache.
   std::vector<std::thread> workers_;
   std::deque<std::packaged_task<VkPipeline()>> jobs_;
   size_t jobs_running_ = 0;

@@ -1,4 +1,4 @@
-// The smallest program that embeds diffcalib (README "Embedding"): calibrates the
+// The smallest program that embeds diffcalib (docs/embedding.md): calibrates the
 // images it is given with one Calibrator and prints their intrinsics.
 //   calibrate-images [--model DIR] IMAGE...
 #include <cstdio>

@@ -23,7 +23,7 @@ SEED = 20261214
 class PlainAttnProcessor:
     """diffusers 0.25's AttnProcessor with the products written as broadcast
     multiply-and-sum. Its baddbmm(torch.empty(...), beta=0) / bmm path returned NaN
-    intermittently on Debian's PyTorch 1.13 CPU (REFERENCE.md; seen here in the
+    intermittently on Debian's PyTorch 1.13 CPU (docs/reference.md; seen here in the
     2-key cross attention even with a zeroed input), so no BLAS call is left in it."""
 
     def __call__(self, attn, hidden_states, encoder_hidden_states=None, attention_mask=None, temb=None, scale=1.0):
@@ -164,7 +164,7 @@ def write_ppm(path, img):
 
 
 def make_pipeline(out, gen):
-    """The reference DiffCalib inference (REFERENCE.md steps 1-6) with diffusers
+    """The reference DiffCalib inference (docs/reference.md steps 1-6) with diffusers
     components on the tiny models, with recorded noise, for both released
     conventions, at a non-square processing size (64x48: latent 8x6)."""
     from diffusers import DDIMScheduler
