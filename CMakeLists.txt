@@ -36,8 +36,8 @@ include(cmake/shaders.cmake)
 diffcalib_embed_shaders(diffcalib_shaders ${CMAKE_CURRENT_SOURCE_DIR}/shaders)
 
 file(GLOB ENGINE_SOURCES CONFIGURE_DEPENDS
-  engine/*.cpp engine/vk/*.cpp engine/graph/*.cpp engine/ops/*.cpp
-  engine/io/*.cpp engine/models/*.cpp engine/diffusion/*.cpp calib/*.cpp)
+  engine/*.cpp engine/util/*.cpp engine/vk/*.cpp engine/graph/*.cpp engine/ops/*.cpp
+  engine/io/*.cpp engine/models/*.cpp engine/diffusion/*.cpp engine/prewarm/*.cpp calib/*.cpp)
 add_library(diffcalib_engine STATIC ${ENGINE_SOURCES})
 add_library(diffcalib::engine ALIAS diffcalib_engine)
 if(DIFFCALIB_SANITIZE)  # an instrumented static library needs the sanitizer runtimes wherever it is linked
@@ -50,20 +50,26 @@ target_include_directories(diffcalib_engine PUBLIC $<BUILD_INTERFACE:${CMAKE_CUR
 set_source_files_properties(calib/calibrator.cpp PROPERTIES COMPILE_DEFINITIONS
   DIFFCALIB_INSTALLED_MODEL="${CMAKE_INSTALL_FULL_DATADIR}/diffcalib/models/diffcalib-default")
 set_source_files_properties(calib/c_api.cpp PROPERTIES COMPILE_DEFINITIONS DIFFCALIB_VERSION="${PROJECT_VERSION}")
-target_link_libraries(diffcalib_engine PUBLIC Vulkan::Vulkan Threads::Threads PRIVATE diffcalib_shaders PkgConfig::OIIO PkgConfig::HDF5 Eigen3::Eigen)
+target_link_libraries(diffcalib_engine PUBLIC Vulkan::Vulkan Threads::Threads PRIVATE diffcalib_shaders PkgConfig::OIIO Eigen3::Eigen)
 
-# The compile process of vk::Prewarmer (engine/vk/prewarm.h), found where prewarm.cpp
+# `diffcalib eval`'s datasets (HDF5 among them), metrics and report: only the
+# command line links it, so the engine and its CMake package need no HDF5.
+file(GLOB EVAL_SOURCES CONFIGURE_DEPENDS eval/*.cpp)
+add_library(diffcalib_eval STATIC ${EVAL_SOURCES})
+target_link_libraries(diffcalib_eval PUBLIC diffcalib_engine PRIVATE PkgConfig::HDF5 Eigen3::Eigen)
+
+# The compile process of prewarm::Prewarmer (engine/prewarm/prewarmer.h), found where prewarmer.cpp
 # says: beside the executable or library, in libexec/diffcalib, or in this build tree.
 add_executable(diffcalib-prewarm apps/prewarm.cpp)
 target_link_libraries(diffcalib-prewarm PRIVATE diffcalib_engine)
 target_link_options(diffcalib-prewarm PRIVATE -Wl,--as-needed)
 install(TARGETS diffcalib-prewarm RUNTIME DESTINATION ${CMAKE_INSTALL_LIBEXECDIR}/diffcalib)
-set_source_files_properties(engine/vk/prewarm.cpp PROPERTIES COMPILE_DEFINITIONS
+set_source_files_properties(engine/prewarm/prewarmer.cpp PROPERTIES COMPILE_DEFINITIONS
   "DIFFCALIB_PREWARM_INSTALLED=\"${CMAKE_INSTALL_FULL_LIBEXECDIR}/diffcalib/diffcalib-prewarm\";DIFFCALIB_PREWARM_BUILT=\"${CMAKE_BINARY_DIR}/diffcalib-prewarm\"")
 
 find_package(BLAS)
 add_executable(diffcalib apps/diffcalib.cpp apps/run_app.cpp apps/bench.cpp apps/info.cpp apps/device_check.cpp apps/calibrate.cpp apps/eval.cpp)
-target_link_libraries(diffcalib PRIVATE diffcalib_engine Eigen3::Eigen)
+target_link_libraries(diffcalib PRIVATE diffcalib_engine diffcalib_eval Eigen3::Eigen)
 target_compile_definitions(diffcalib PRIVATE DIFFCALIB_VERSION="${PROJECT_VERSION}")
 add_dependencies(diffcalib diffcalib-prewarm)
 if(BLAS_FOUND)

@@ -12,11 +12,11 @@
 #include <sstream>
 
 #include "apps/commands.h"
-#include "apps/stats.h"
 #include "apps/options.h"
 #include "engine/error.h"
 #include "engine/graph/executor.h"
 #include "engine/ops/ops.h"
+#include "engine/util/stats.h"
 #include "calib/solver.h"
 #include "engine/diffusion/pipeline.h"
 #include <nlohmann/json.hpp>
@@ -101,7 +101,7 @@ double blas_gemm_ms(int64_t M, int64_t N, int64_t K, int reps) {
     auto t1 = std::chrono::steady_clock::now();
     if (r) times.push_back(std::chrono::duration<double, std::milli>(t1 - t0).count());
   }
-  return median_of(times);
+  return util::median_of(times);
 #else
   (void)M, (void)N, (void)K, (void)reps;
   return 0;
@@ -221,8 +221,8 @@ Result run_case(Runtime& rt, const Case& c, DType dt, int reps) {
       if (i) times[e].push_back(gpu > 0 ? gpu : std::chrono::duration<double, std::milli>(t1 - t0).count());
     }
   Result r;
-  r.ms = median_of(times[0]);
-  if (exs.size() > 1) r.unfused_ms = median_of(times[1]);
+  r.ms = util::median_of(times[0]);
+  if (exs.size() > 1) r.unfused_ms = util::median_of(times[1]);
   r.gflop = exs[0]->flops() * 1e-9;
   r.bytes = builds[0].bytes;
   if (builds[0].gm) r.blas_ms = blas_gemm_ms(builds[0].gm, builds[0].gn, builds[0].gk, reps);
@@ -290,7 +290,7 @@ void run_model_bench(const BenchOptions& o) {
     std::vector<double> steps = pipe.time_unet(o.ensemble, H / f, W / f, o.steps + 1);
     const double warmup = steps.front();
     steps.erase(steps.begin());
-    const double step = median_of(steps);
+    const double step = util::median_of(steps);
     nlohmann::json j = device_json(rt);
     j.update({{"precision", o.precision}, {"processing_res", std::to_string(W) + "x" + std::to_string(H)},
               {"ensemble", o.ensemble}, {"steps", o.steps}, {"setup_ms", setup_ms}, {"warmup_ms", warmup},
@@ -306,7 +306,7 @@ void run_model_bench(const BenchOptions& o) {
   auto t1 = std::chrono::steady_clock::now();
   calib::solve_4dof(r.incident);  // timed, result unused
   auto t2 = std::chrono::steady_clock::now();
-  const double step = median_of(r.step_ms);
+  const double step = util::median_of(r.step_ms);
   nlohmann::json j = device_json(rt);
   j.update({{"precision", o.precision}, {"processing_res", std::to_string(W) + "x" + std::to_string(H)},
             {"ensemble", o.ensemble}, {"steps", o.steps}, {"setup_ms", setup_ms}, {"vae_encode_ms", r.encode_ms},

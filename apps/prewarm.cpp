@@ -1,6 +1,6 @@
-// diffcalib-prewarm: the compile process that vk::Prewarmer starts on lavapipe
-// (engine/vk/prewarm.h); it talks to the library through its stdin and stdout and is
+// diffcalib-prewarm: the compile process that prewarm::Prewarmer starts on lavapipe
+// (engine/prewarm/prewarmer.h); it talks to the library through its stdin and stdout and is
 // not meant to be run by hand.
-#include "engine/vk/prewarm.h"
+#include "engine/prewarm/prewarmer.h"
 
-int main(int argc, char** argv) { return diffcalib::vk::serve_compiles(argc, argv); }
+int main(int argc, char** argv) { return diffcalib::prewarm::serve_compiles(argc, argv); }

@@ -4,7 +4,7 @@
 #include <algorithm>
 #include <cmath>
 
-#include "engine/diffusion/noise.h"
+#include "engine/util/random.h"
 #include "engine/error.h"
 
 namespace diffcalib::calib {
@@ -16,7 +16,7 @@ struct Samples {
   std::vector<double> coord, tangent;
 };
 
-using Rng = diffusion::Xoshiro256;  // the project's seeded generator
+using Rng = util::Xoshiro256;  // the project's seeded generator
 
 void samples(const HostTensor& map, uint64_t seed, int64_t budget, Samples& x, Samples& y) {
   check(map.shape.size() == 3 && map.shape[2] == 3, "incident map must be [H, W, 3], not ", map.shape);

@@ -1,16 +1,51 @@
-# Compiles every shaders/*.comp to SPIR-V with glslangValidator, once per output
-# binding (fp32 and fp16 storage texel buffers or storage buffers), and embeds the words in a static library with a
-# name -> code registry (engine/vk/shader_registry.h). No shader file is read at run time.
+# Compiles every kernel to SPIR-V with glslangValidator and embeds the words in a
+# static library with a name -> code registry (engine/vk/shader_registry.h); no
+# shader file is read at run time. A kernel is each shaders/<op>/*.comp under its
+# own name, and each variant of shaders/variants.cmake. Every kernel is built four
+# times, once per output binding: fp32 or fp16, storage texel buffer or storage
+# buffer (f32, f16, f32s, f16s; see shaders/common.glsl).
 function(diffcalib_embed_shaders target shader_dir)
-  file(GLOB comps CONFIGURE_DEPENDS ${shader_dir}/*.comp)
-  file(GLOB headers CONFIGURE_DEPENDS ${shader_dir}/*.glsl)
+  file(GLOB comps CONFIGURE_DEPENDS ${shader_dir}/*/*.comp)
+  file(GLOB_RECURSE headers CONFIGURE_DEPENDS ${shader_dir}/*.glsl)
+  set(kernels)  # name|source|defines (defines joined by ',')
+  foreach(comp ${comps})
+    get_filename_component(stem ${comp} NAME_WE)
+    list(APPEND kernels "${stem}|${comp}|")
+  endforeach()
+  macro(diffcalib_shader_variant name source)
+    string(JOIN "," defines ${ARGN})
+    list(APPEND kernels "${name}|${shader_dir}/${source}|${defines}")
+  endmacro()
+  include(${shader_dir}/variants.cmake)
+  set_property(DIRECTORY APPEND PROPERTY CMAKE_CONFIGURE_DEPENDS ${shader_dir}/variants.cmake)
+
   set(out_dir ${CMAKE_CURRENT_BINARY_DIR}/shaders)
   file(MAKE_DIRECTORY ${out_dir})
   set(generated)
   set(entries "")
   set(includes "")
-  foreach(comp ${comps})
-    get_filename_component(stem ${comp} NAME_WE)
+  set(names)
+  foreach(kernel ${kernels})
+    string(REPLACE "|" ";" parts "${kernel}")
+    list(GET parts 0 name)
+    list(GET parts 1 comp)
+    list(LENGTH parts n)
+    set(defines)
+    if(n GREATER 2)
+      list(GET parts 2 joined)
+      if(joined)
+        string(REPLACE "," ";" defines "${joined}")
+      endif()
+    endif()
+    if(name IN_LIST names)
+      message(FATAL_ERROR "shader kernel '${name}' is defined twice (${comp})")
+    endif()
+    list(APPEND names ${name})
+    set(define_flags)
+    foreach(d ${defines})
+      list(APPEND define_flags -D${d})
+    endforeach()
+    get_filename_component(comp_dir ${comp} DIRECTORY)
     foreach(variant f32 f16 f32s f16s)
       set(storage 0)
       if(variant MATCHES "s$")
@@ -25,17 +60,18 @@ function(diffcalib_embed_shaders target shader_dir)
         set(fmt4 rgba32f)
         set(half 0)
       endif()
-      set(var "spv_${stem}_${variant}")
-      set(header ${out_dir}/${stem}_${variant}.h)
+      set(var "spv_${name}_${variant}")
+      set(header ${out_dir}/${name}_${variant}.h)
       add_custom_command(
         OUTPUT ${header}
-        COMMAND ${GLSLANG_VALIDATOR} -V --target-env vulkan1.1 -I${shader_dir}
-                -DOUT_FORMAT=${fmt} -DOUT4_FORMAT=${fmt4} -DOUT_HALF=${half} -DSTORAGE_OUT=${storage} --vn ${var} -o ${header} ${comp}
-        DEPENDS ${comp} ${headers}
-        COMMENT "SPIR-V ${stem} (${variant})" VERBATIM)
+        COMMAND ${GLSLANG_VALIDATOR} -V --target-env vulkan1.1 -S comp -I${shader_dir} -I${comp_dir}
+                -DOUT_FORMAT=${fmt} -DOUT4_FORMAT=${fmt4} -DOUT_HALF=${half} -DSTORAGE_OUT=${storage} ${define_flags}
+                --vn ${var} -o ${header} ${comp}
+        DEPENDS ${comp} ${headers} ${shader_dir}/variants.cmake
+        COMMENT "SPIR-V ${name} (${variant})" VERBATIM)
       list(APPEND generated ${header})
-      string(APPEND includes "#include \"${stem}_${variant}.h\"\n")
-      string(APPEND entries "    {\"${stem}\", \"${variant}\", ${var}, sizeof(${var}) / sizeof(uint32_t)},\n")
+      string(APPEND includes "#include \"${name}_${variant}.h\"\n")
+      string(APPEND entries "    {\"${name}\", \"${variant}\", ${var}, sizeof(${var}) / sizeof(uint32_t)},\n")
     endforeach()
   endforeach()
   set(registry ${out_dir}/shader_registry.cpp)

@@ -7,7 +7,8 @@
 #include "engine/vk/context.h"
 #include "engine/vk/memory.h"
 #include "engine/vk/pipeline.h"
-#include "engine/vk/prewarm.h"
+#include "engine/prewarm/prewarmer.h"
+#include "engine/vk/kernel_warmer.h"
 
 namespace diffcalib {
 
@@ -21,20 +22,20 @@ class Runtime {
  public:
   explicit Runtime(const RuntimeOptions& o = {})
       : ctx_(o.context), alloc_(ctx_, o.max_device_memory, o.staging_transfers), pipelines_(ctx_) {
-    if (vk::Prewarmer::wanted(ctx_)) prewarmer_ = std::make_unique<vk::Prewarmer>(ctx_);
+    warmer_ = prewarm::make_warmer(ctx_);
   }
   vk::Context& context() { return ctx_; }
   vk::Allocator& allocator() { return alloc_; }
   vk::PipelineCache& pipelines() { return pipelines_; }
-  // Compiles kernels in a second process where the driver compiles at first dispatch
-  // (vk/prewarm.h); null elsewhere.
-  vk::Prewarmer* prewarmer() { return prewarmer_.get(); }
+  // Compiles kernels ahead in a second process where the driver compiles at first
+  // dispatch (engine/prewarm/); null elsewhere.
+  vk::KernelWarmer* warmer() { return warmer_.get(); }
 
  private:
   vk::Context ctx_;
   vk::Allocator alloc_;
   vk::PipelineCache pipelines_;
-  std::unique_ptr<vk::Prewarmer> prewarmer_;  // last: stops first
+  std::unique_ptr<vk::KernelWarmer> warmer_;  // last: stops first
 };
 
 }  // namespace diffcalib

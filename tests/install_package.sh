@@ -14,6 +14,9 @@ model="$tmp/prefix/share/diffcalib/models/diffcalib-default"
 cmake -S "$src/examples/embed" -B "$tmp/embed" -DCMAKE_PREFIX_PATH="$tmp/prefix" > "$tmp/configure.log" 2>&1 ||
   fail "configure: $(tail -n 5 "$tmp/configure.log")"
 cmake --build "$tmp/embed" -j2 > "$tmp/build.log" 2>&1 || fail "build: $(grep -m 3 -i error "$tmp/build.log")"
+# the engine needs no HDF5 (only `diffcalib eval` reads HDF5 datasets)
+! grep -rqi hdf5 "$tmp/prefix/lib/cmake/diffcalib" || fail "the CMake package asks for HDF5"
+! readelf -d "$tmp/embed/calibrate-images" | grep -qi hdf5 || fail "the embedding program links HDF5"
 image="$src/examples/street.png"
 got=$("$tmp/embed/calibrate-images" --model "$model" "$image") || fail "calibrate-images exited non-zero"
 echo "embedded: $got"

@@ -337,7 +337,7 @@ TEST_F(CalibrateCli, ProcessesShareOnePipelineCache) {
   std::vector<fs::path> files;
   for (const auto& e : fs::directory_iterator(cache)) {
     if (e.path().filename().string().rfind("compiled-kernels-", 0) == 0) {
-      // where lavapipe's kernels are known compiled (vk::Prewarmer): whole lines, however the processes met
+      // where lavapipe's kernels are known compiled (prewarm::Prewarmer): whole lines, however the processes met
       std::ifstream list(e.path());
       std::string line;
       while (std::getline(list, line))

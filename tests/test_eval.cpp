@@ -12,11 +12,11 @@
 #include <random>
 #include <set>
 
-#include "calib/metrics.h"
 #include "calib/solver.h"
 #include "engine/error.h"
-#include "engine/io/hdf5.h"
 #include "engine/io/image.h"
+#include "eval/hdf5.h"
+#include "eval/metrics.h"
 #include "engine/io/npy.h"
 #include "synth/scene.h"
 #include "tests/testing.h"
@@ -144,9 +144,9 @@ TEST(Synth, DepthBackProjectsOntoTheGround) {
 
 TEST(Metrics, FocalAndPrincipalPointErrors) {
   calib::Intrinsics t{500, 400, 320, 240, 640, 480}, e{550, 380, 300, 250, 640, 480};
-  EXPECT_DOUBLE_EQ(calib::focal_error(e, t), 0.1);                  // max(50/500, 20/400)
-  EXPECT_DOUBLE_EQ(calib::principal_point_error(e, t), 2.0 * 20 / 640);  // max(40/640, 20/480)
-  EXPECT_DOUBLE_EQ(calib::focal_error(t, t), 0.0);
+  EXPECT_DOUBLE_EQ(eval::focal_error(e, t), 0.1);                  // max(50/500, 20/400)
+  EXPECT_DOUBLE_EQ(eval::principal_point_error(e, t), 2.0 * 20 / 640);  // max(40/640, 20/480)
+  EXPECT_DOUBLE_EQ(eval::focal_error(t, t), 0.0);
 }
 
 TEST(Metrics, ScaleShiftFitRecoversAnAffineMap) {
@@ -154,7 +154,7 @@ TEST(Metrics, ScaleShiftFitRecoversAnAffineMap) {
   for (float v : p) t.push_back(3.0f * v + 2.0f);
   std::vector<uint8_t> valid{1, 1, 1, 1, 0};
   t[4] = 1000;  // invalid pixels do not count
-  const calib::AffineFit fit = calib::fit_scale_shift(p, t, valid);
+  const eval::AffineFit fit = eval::fit_scale_shift(p, t, valid);
   EXPECT_NEAR(fit.scale, 3.0, 1e-6);
   EXPECT_NEAR(fit.shift, 2.0, 1e-6);
   EXPECT_EQ(fit.pixels, 4);
@@ -165,7 +165,7 @@ TEST(Metrics, NearestNeighbourMatchesBruteForce) {
   std::uniform_real_distribution<double> u(-5, 5);
   std::vector<Eigen::Vector3d> points(2000);
   for (auto& p : points) p = {u(rng), u(rng), u(rng)};
-  const calib::PointIndex index(points);
+  const eval::PointIndex index(points);
   for (int q = 0; q < 200; ++q) {
     const Eigen::Vector3d x{u(rng), u(rng), u(rng)};
     double best = 1e300;
@@ -178,7 +178,7 @@ TEST(Metrics, ChamferAndFScoreOfKnownClouds) {
   std::vector<Eigen::Vector3d> grid;
   for (int i = 0; i < 10; ++i)
     for (int j = 0; j < 10; ++j) grid.emplace_back(i, j, 5.0);  // 1 m spacing
-  const calib::CloudScore same = calib::compare_clouds(grid, grid, 0.05);
+  const eval::CloudScore same = eval::compare_clouds(grid, grid, 0.05);
   EXPECT_DOUBLE_EQ(same.chamfer_l1, 0.0);
   EXPECT_DOUBLE_EQ(same.f_score, 1.0);
   auto shifted = [&](double dz) {
@@ -186,16 +186,16 @@ TEST(Metrics, ChamferAndFScoreOfKnownClouds) {
     for (auto& p : s) p.z() += dz;
     return s;
   };
-  const calib::CloudScore near = calib::compare_clouds(shifted(0.03), grid, 0.05);
+  const eval::CloudScore near = eval::compare_clouds(shifted(0.03), grid, 0.05);
   EXPECT_NEAR(near.chamfer_l1, 0.03, 1e-12);
   EXPECT_DOUBLE_EQ(near.f_score, 1.0);
-  const calib::CloudScore far = calib::compare_clouds(shifted(0.2), grid, 0.05);
+  const eval::CloudScore far = eval::compare_clouds(shifted(0.2), grid, 0.05);
   EXPECT_NEAR(far.chamfer_l1, 0.2, 1e-12);
   EXPECT_DOUBLE_EQ(far.f_score, 0.0);
   // half the predicted points far off: precision 1/2, recall 1 -> F = 2/3
   std::vector<Eigen::Vector3d> half = grid;
   for (size_t i = 0; i < grid.size(); ++i) half.push_back(grid[i] + Eigen::Vector3d(0, 0, 100));
-  const calib::CloudScore h = calib::compare_clouds(half, grid, 0.05);
+  const eval::CloudScore h = eval::compare_clouds(half, grid, 0.05);
   EXPECT_DOUBLE_EQ(h.precision, 0.5);
   EXPECT_DOUBLE_EQ(h.recall, 1.0);
   EXPECT_NEAR(h.f_score, 2.0 / 3.0, 1e-12);
@@ -248,9 +248,9 @@ TEST_F(MonoCalibFile, ListsAndReadsSamples) {
   const std::vector<uint8_t> bytes{0x89, 'P', 'N', 'G', 1, 2, 3};
   write_h5(dir_ / "a.h5", {{"/scene_b", bytes, {100, 0, 32, 0, 110, 24, 0, 0, 1}, {1, 2, 3, 4, 5, 6}, 2, 3},
                            {"/scene_a", bytes, {200, 0, 16, 0, 210, 12, 0, 0, 1}, {}, 0, 0}});
-  const auto groups = io::list_monocalib_samples((dir_ / "a.h5").string());
+  const auto groups = eval::list_monocalib_samples((dir_ / "a.h5").string());
   ASSERT_EQ(groups, (std::vector<std::string>{"/scene_a", "/scene_b"}));
-  const io::MonoCalibSample b = io::read_monocalib_sample((dir_ / "a.h5").string(), "/scene_b");
+  const eval::MonoCalibSample b = eval::read_monocalib_sample((dir_ / "a.h5").string(), "/scene_b");
   EXPECT_EQ(b.color, bytes);
   EXPECT_DOUBLE_EQ(b.K[0], 100);
   EXPECT_DOUBLE_EQ(b.K[4], 110);
@@ -258,23 +258,23 @@ TEST_F(MonoCalibFile, ListsAndReadsSamples) {
   EXPECT_DOUBLE_EQ(b.K[5], 24);
   ASSERT_EQ(b.depth.shape, (Shape{2, 3}));
   EXPECT_EQ(b.depth.data[5], 6.0f);
-  EXPECT_TRUE(io::read_monocalib_sample((dir_ / "a.h5").string(), "/scene_a").depth.data.empty());
+  EXPECT_TRUE(eval::read_monocalib_sample((dir_ / "a.h5").string(), "/scene_a").depth.data.empty());
   // one sample at the root
   write_h5(dir_ / "root.h5", {{"/", bytes, {100, 0, 32, 0, 110, 24, 0, 0, 1}, {}, 0, 0}});
-  EXPECT_EQ(io::list_monocalib_samples((dir_ / "root.h5").string()), (std::vector<std::string>{"/"}));
+  EXPECT_EQ(eval::list_monocalib_samples((dir_ / "root.h5").string()), (std::vector<std::string>{"/"}));
 }
 
 TEST_F(MonoCalibFile, RefusesMalformedFiles) {
   auto refused = [&](const fs::path& p, const std::string& group, const std::string& want) {
     try {
-      io::read_monocalib_sample(p.string(), group);
+      eval::read_monocalib_sample(p.string(), group);
       ADD_FAILURE() << "accepted " << p << " " << group;
     } catch (const Error& e) {
       EXPECT_NE(std::string(e.what()).find(want), std::string::npos) << e.what();
     }
   };
   std::ofstream(dir_ / "text.h5") << "not hdf5";
-  EXPECT_THROW(io::list_monocalib_samples((dir_ / "text.h5").string()), Error);
+  EXPECT_THROW(eval::list_monocalib_samples((dir_ / "text.h5").string()), Error);
   const std::vector<uint8_t> bytes{1, 2, 3};
   write_h5(dir_ / "bad.h5", {{"/k6", bytes, {1, 2, 3, 4, 5, 6}, {}, 0, 0},
                              {"/negative", bytes, {-100, 0, 1, 0, 100, 1, 0, 0, 1}, {}, 0, 0},
@@ -285,7 +285,7 @@ TEST_F(MonoCalibFile, RefusesMalformedFiles) {
   refused(dir_ / "bad.h5", "/nan", "non-finite");
   refused(dir_ / "bad.h5", "/nocolor", "not a dataset");
   // groups without both datasets are not samples
-  EXPECT_EQ(io::list_monocalib_samples((dir_ / "bad.h5").string()), (std::vector<std::string>{"/k6", "/nan", "/negative"}));
+  EXPECT_EQ(eval::list_monocalib_samples((dir_ / "bad.h5").string()), (std::vector<std::string>{"/k6", "/nan", "/negative"}));
 }
 
 // ------------------------------------------------------------------ diffcalib eval

@@ -14,7 +14,7 @@
 #include "engine/diffusion/ddim.h"
 #include "engine/diffusion/framing.h"
 #include "engine/diffusion/memory_plan.h"
-#include "engine/diffusion/noise.h"
+#include "engine/util/random.h"
 #include "engine/diffusion/pipeline.h"
 #include "engine/error.h"
 #include "engine/io/config.h"
@@ -76,7 +76,7 @@ TEST(Ddim, SpacingsAsDiffusers) {
 }
 
 TEST(Noise, SeededGeneratorIsStandardNormalAndReproducible) {
-  diffusion::NormalGenerator a(42), b(42), c(43);
+  util::NormalGenerator a(42), b(42), c(43);
   std::vector<float> x = a.take(200000), y = b.take(200000), z = c.take(10);
   EXPECT_EQ(x, y);
   EXPECT_NE(std::vector<float>(x.begin(), x.begin() + 10), z);

@@ -1,4 +1,4 @@
-// Kernel compiles in a compile process (vk::Prewarmer): a program lists each kernel and
+// Kernel compiles in a compile process (prewarm::Prewarmer): a program lists each kernel and
 // view format it dispatches once, the process's device compiles every one of them with
 // valid Vulkan usage, the results are the same bits, what was compiled (there or by a
 // run) is remembered in the cache folder so no later runtime compiles it again, and the
@@ -16,7 +16,7 @@
 #include <thread>
 
 #include "engine/ops/ops.h"
-#include "engine/vk/prewarm.h"
+#include "engine/prewarm/prewarmer.h"
 #include "tests/testing.h"
 
 using namespace diffcalib;
@@ -99,7 +99,7 @@ class PrewarmTest : public TempDirTest {
     auto g = small_graph(1);
     Executor ex(rt, *g);
     const auto uses = ex.kernel_uses();
-    vk::Prewarmer w(rt.context());
+    prewarm::Prewarmer w(rt.context());
     w.ran({uses.begin(), uses.end() - 1});
     return uses;
   }
@@ -137,8 +137,8 @@ TEST_F(PrewarmTest, TheCompileProcessCompilesEveryKernelAndTheResultsAreTheSameB
   setenv("MESA_SHADER_CACHE_DIR", mesa.c_str(), 1);  // TearDown restores it
   auto rt = runtime_with_cache(dir_ / "pipelines");
   auto g = small_graph(2, DType::f32, false);
-  ASSERT_EQ(rt->prewarmer(), nullptr);
-  vk::Prewarmer w(rt->context());
+  ASSERT_EQ(rt->warmer(), nullptr);
+  prewarm::Prewarmer w(rt->context());
   Executor ex(*rt, *g);
   const auto uses = ex.kernel_uses();
   const uint64_t before = settled_bytes(mesa);
@@ -166,7 +166,7 @@ TEST_F(PrewarmTest, TheCompileProcessCompilesEveryKernelAndTheResultsAreTheSameB
   EXPECT_EQ(std::memcmp(got.data.data(), want.data.data(), got.data.size() * sizeof(float)), 0);
 
   // A later runtime on the same cache folder knows them all: nothing to compile.
-  vk::Prewarmer again(rt->context());
+  prewarm::Prewarmer again(rt->context());
   again.warm(uses);
   again.wait_idle();
   EXPECT_EQ(again.compiled(), 0u);
@@ -175,7 +175,7 @@ TEST_F(PrewarmTest, TheCompileProcessCompilesEveryKernelAndTheResultsAreTheSameB
 TEST_F(PrewarmTest, KernelsThatRanAreNotCompiledAgainAndNewOnesAre) {
   auto rt = runtime_with_cache(dir_);
   const auto uses = uses_all_but_the_last_ran(*rt);
-  vk::Prewarmer w(rt->context());
+  prewarm::Prewarmer w(rt->context());
   w.warm(uses);
   w.wait_idle();
   EXPECT_EQ(w.compiled(), 1u);
@@ -188,7 +188,7 @@ TEST_F(PrewarmTest, TheLogListsEveryKernelOfAProgramCompiledOrNot) {
   const auto uses = uses_all_but_the_last_ran(*rt);
   const auto log = dir_ / "kernels.txt";
   setenv("DIFFCALIB_PREWARM_LOG", log.c_str(), 1);
-  vk::Prewarmer w(rt->context());
+  prewarm::Prewarmer w(rt->context());
   w.warm(uses);
   w.warm(uses);  // appended again
   w.wait_idle();
@@ -209,7 +209,7 @@ TEST_F(PrewarmTest, KernelsTheRunHasReachedAreLeftToIt) {
   // and a second Prewarmer that is told of the events only after the run set them.
   setenv("DIFFCALIB_PREWARM", "1", 1);
   auto rt = runtime_with_cache(dir_);
-  ASSERT_NE(rt->prewarmer(), nullptr);
+  ASSERT_NE(rt->warmer(), nullptr);
   auto g = small_graph(1);
   Executor ex(*rt, *g);
   const auto uses = ex.kernel_uses();
@@ -222,7 +222,7 @@ TEST_F(PrewarmTest, KernelsTheRunHasReachedAreLeftToIt) {
   // Forget that they ran, so that only the events can keep them from compiling.
   for (const auto& f : std::filesystem::directory_iterator(dir_))
     if (f.path().filename().string().rfind("compiled-kernels-", 0) == 0) std::filesystem::remove(f.path());
-  vk::Prewarmer w(rt->context());
+  prewarm::Prewarmer w(rt->context());
   w.warm(uses, progress);
   w.wait_idle();
   EXPECT_EQ(w.skipped(), uses.size()) << "every kernel was reached, the first included";
@@ -251,7 +251,7 @@ TEST_F(PrewarmTest, TheProcessMayExitWhileAKernelCompiles) {
           Runtime* rt = runtime_with_cache(dir_ / "pipelines").release();
           Graph* g = small_graph(3).release();
           Executor* ex = new Executor(*rt, *g);
-          vk::Prewarmer* w = new vk::Prewarmer(rt->context());
+          prewarm::Prewarmer* w = new prewarm::Prewarmer(rt->context());
           w->warm(ex->kernel_uses());
           for (int i = 0; i < 60000 && w->compiled() < e.done; ++i)
             std::this_thread::sleep_for(std::chrono::milliseconds(1));
@@ -282,7 +282,7 @@ TEST_F(PrewarmTest, WithoutAWorkingCompileProgramItWarmsNothingAndSaysWhy) {
   for (const Case& c : {Case{"/nonexistent/diffcalib-prewarm", "no diffcalib-prewarm program found"},
                         Case{"/bin/false", "ended without an answer"}, Case{other, "holds other shaders"}}) {
     setenv("DIFFCALIB_PREWARM_PROGRAM", c.program.c_str(), 1);
-    vk::Prewarmer w(rt->context());
+    prewarm::Prewarmer w(rt->context());
     w.warm(uses);
     w.wait_idle();
     EXPECT_EQ(w.compiled(), 0u) << c.program;
@@ -292,25 +292,25 @@ TEST_F(PrewarmTest, WithoutAWorkingCompileProgramItWarmsNothingAndSaysWhy) {
     EXPECT_EQ(w.compiled(), 0u) << c.program;
   }
   setenv("DIFFCALIB_PREWARM_PROGRAM", "/nonexistent/diffcalib-prewarm", 1);
-  EXPECT_EQ(vk::Prewarmer::program_path(), "");
-  EXPECT_FALSE(vk::Prewarmer::wanted(rt->context())) << "no program, no Prewarmer";
+  EXPECT_EQ(prewarm::Prewarmer::program_path(), "");
+  EXPECT_FALSE(prewarm::Prewarmer::wanted(rt->context())) << "no program, no Prewarmer";
   unsetenv("DIFFCALIB_PREWARM_PROGRAM");
-  EXPECT_NE(vk::Prewarmer::program_path(), "") << "the build tree's";
+  EXPECT_NE(prewarm::Prewarmer::program_path(), "") << "the build tree's";
 }
 
 TEST_F(PrewarmTest, OnlyWhereTheDriverCompilesAtFirstDispatchUnlessTold) {
   auto rt = runtime_with_cache(dir_);
   unsetenv("DIFFCALIB_PREWARM");
   const bool lavapipe = rt->context().info().driver_id == VK_DRIVER_ID_MESA_LLVMPIPE;
-  EXPECT_EQ(vk::Prewarmer::wanted(rt->context()), lavapipe && std::thread::hardware_concurrency() >= 2);
+  EXPECT_EQ(prewarm::Prewarmer::wanted(rt->context()), lavapipe && std::thread::hardware_concurrency() >= 2);
   setenv("DIFFCALIB_PREWARM", "1", 1);
-  EXPECT_TRUE(vk::Prewarmer::wanted(rt->context()));
+  EXPECT_TRUE(prewarm::Prewarmer::wanted(rt->context()));
   setenv("DIFFCALIB_PREWARM", "0", 1);
-  EXPECT_FALSE(vk::Prewarmer::wanted(rt->context()));
+  EXPECT_FALSE(prewarm::Prewarmer::wanted(rt->context()));
   unsetenv("DIFFCALIB_PREWARM");
   RuntimeOptions o;
   o.context.cache_dir.assign(1, '-');
   Runtime uncached(o);
-  EXPECT_FALSE(vk::Prewarmer::wanted(uncached.context())) << "without a cache folder a warm start would redo it";
-  EXPECT_EQ(uncached.prewarmer(), nullptr);
+  EXPECT_FALSE(prewarm::Prewarmer::wanted(uncached.context())) << "without a cache folder a warm start would redo it";
+  EXPECT_EQ(uncached.warmer(), nullptr);
 }

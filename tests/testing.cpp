@@ -89,8 +89,8 @@ std::vector<std::string> take_all_validation_messages() {
   }
   // and their compile processes' (a compile still under way reports to a later test)
   for (Runtime* rt : lasting_runtimes())
-    if (rt->prewarmer())
-      for (std::string& m : rt->prewarmer()->take_validation_messages()) all.push_back("compile process: " + m);
+    if (rt->warmer())
+      for (std::string& m : rt->warmer()->take_validation_messages()) all.push_back("compile process: " + m);
   return all;
 }
 

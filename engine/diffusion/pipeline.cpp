@@ -7,7 +7,7 @@
 #include <filesystem>
 #include <random>
 
-#include "engine/diffusion/noise.h"
+#include "engine/util/random.h"
 #include "engine/error.h"
 #include "engine/io/npy.h"
 #include "engine/io/tensor_file.h"
@@ -395,7 +395,7 @@ RunResult Pipeline::run(const HostTensor& image, const RunOptions& o) {
           " (ensemble, ", nc, " channels, latent height, width), not ", noise.shape);
   } else {
     noise = HostTensor({E, nc, h, w});
-    NormalGenerator gen(o.seed);
+    util::NormalGenerator gen(o.seed);
     noise.data = gen.take(static_cast<size_t>(noise.numel()));
   }
   std::vector<float> incident(static_cast<size_t>(E * plane)), depth(static_cast<size_t>(E * plane));

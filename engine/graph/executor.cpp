@@ -65,7 +65,7 @@ Executor::Executor(Runtime& rt, const Graph& g, const ExecutorOptions& options)
 
 Executor::~Executor() {
   // the events the prewarmer may still look at die with the programs
-  if (vk::Prewarmer* w = rt_.prewarmer()) w->forget(kernel_progress());
+  if (vk::KernelWarmer* w = rt_.warmer()) w->forget(kernel_progress());
 }
 
 TensorRef Executor::ref(int value) const {
@@ -130,7 +130,7 @@ void Executor::record() {
   for (bool h : hoisted) hoisted_count_ += h ? 1 : 0;
   auto begin = [&](vk::Program& p, bool held, bool timing) {
     p.begin(timing);
-    if (rt_.prewarmer()) p.track_progress();
+    if (rt_.warmer()) p.track_progress();
     for (auto& [id, link] : links_)
       if (link.staging && g_.value(id).kind == ValueKind::input && g_.value(id).held == held)
         p.copy(link.staging.buffer(), link.staging.offset(), own_[id].buffer(), own_[id].offset(),
@@ -160,7 +160,7 @@ void Executor::record() {
                      value_bytes(g_.value(id)));
   program_->end();
   rt_.pipelines().save();
-  if (vk::Prewarmer* w = rt_.prewarmer()) w->warm(kernel_uses(), kernel_progress());
+  if (vk::KernelWarmer* w = rt_.warmer()) w->warm(kernel_uses(), kernel_progress());
 }
 
 std::vector<VkEvent> Executor::kernel_progress() const {
@@ -206,7 +206,7 @@ void Executor::run() {
   program_->run();
   if (!ran_) {
     ran_ = true;
-    if (vk::Prewarmer* w = rt_.prewarmer()) w->ran(kernel_uses());
+    if (vk::KernelWarmer* w = rt_.warmer()) w->ran(kernel_uses());
   }
 }
 

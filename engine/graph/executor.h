@@ -40,7 +40,7 @@ class Executor {
   const vk::Program& program() const { return *program_; }
   // The kernels the prologue and then the program dispatch (vk::Program::kernel_uses).
   std::vector<vk::KernelUse> kernel_uses() const;
-  // Where the Runtime has a Prewarmer: per kernel use, the event set when its first
+  // Where the Runtime has a kernel warmer: per kernel use, the event set when its first
   // dispatch is reached (vk::Program::track_progress); empty otherwise.
   std::vector<VkEvent> kernel_progress() const;
   uint64_t parameter_bytes() const { return parameter_bytes_; }
@@ -70,7 +70,7 @@ class Executor {
   std::unique_ptr<vk::Program> program_;
   std::unique_ptr<vk::Program> prologue_;  // the hoisted nodes; null when there are none
   bool prologue_stale_ = true;             // a held input changed since it last ran
-  bool ran_ = false;                       // run() has been called (Prewarmer::ran)
+  bool ran_ = false;                       // run() has been called (KernelWarmer::ran)
   size_t hoisted_count_ = 0, prologue_runs_ = 0;
   uint64_t parameter_bytes_ = 0;
   double flops_ = 0;

@@ -1,13 +1,13 @@
 // Multi-head attention. Three paths:
 // - on graphs for CPU devices, head dimensions of whole texels up to 64: fused, lanes
-//   over queries (shaders/attention_rows.glsl), no scores written; on lavapipe
+//   over queries (shaders/attention/attention_rows.comp), no scores written; on lavapipe
 //   faster than the GEMMs at SD-2.1's 32x32 and 16x16 levels (KernelOptions::attention_rows);
 // - through GEMMs (self attention and other long key ranges): per chunk of queries,
 //   the scores S = scale Q K^T [B, heads, Nq, Nk] in fp32 (the vec4 GEMM with B
-//   transposed on CPU devices), a row softmax in place (shaders/softmax_rows.comp),
+//   transposed on CPU devices), a row softmax in place (shaders/attention/softmax_rows.comp),
 //   then P V. Chunks of (samples, queries) keep each score block under
 //   kScoreElementsPerChunk, so 96x96-latent attention in a batch of 10 fits.
-// - fused (shaders/attention.comp) for the rest (cross attention on a few tokens,
+// - fused (shaders/attention/attention.comp) for the rest (cross attention on a few tokens,
 //   odd sizes): QK^T, online softmax and the product with V in one kernel.
 #include <algorithm>
 #include <cmath>
@@ -75,7 +75,7 @@ class AttentionNode : public Op {
   bool first_, last_;
 };
 
-// Fused attention for CPU devices (shaders/attention_rows.glsl): lanes over queries,
+// Fused attention for CPU devices (shaders/attention/attention_rows.comp): lanes over queries,
 // rows_queries() of them an invocation, keys in blocks of kRowsKeyBlock with an online
 // softmax. Each key and value fetch serves every query of the invocation, and on
 // lavapipe fetches cost more than the multiply-adds, so long attentions take 16

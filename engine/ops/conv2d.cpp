@@ -1,7 +1,7 @@
-// 2-D convolution: implicit GEMM in shaders/conv2d.comp (kernel size as
+// 2-D convolution: implicit GEMM in shaders/conv2d/conv2d.comp (kernel size as
 // specialization constants: the 3x3 loops unroll), 1x1 stride-1 through the GEMM,
 // 3x3 through the vec4 kernel below (on CPU devices, outputs 4, 8 or 12 wide
-// through shaders/conv3x3_small.glsl) or, in graphs built for CPU devices, as
+// through shaders/conv2d/conv3x3_small.comp) or, in graphs built for CPU devices, as
 // Winograd F(4x4, 3x3) (conv2d_winograd.cpp).
 #include <algorithm>
 #include <optional>
@@ -141,7 +141,7 @@ int64_t small_conv_tile_rows(int stride, int64_t Ci, int64_t H, int64_t W, int64
 // as fast and compiles faster).
 uint32_t small_channels_per_step(int64_t Ci, int64_t Wo) { return Wo > 4 && Ci % 2 == 0 ? 2 : 1; }
 
-// 3x3, stride 1 or 2, over rows of whole vec4 texels (shaders/conv3x3_vec4.comp), with
+// 3x3, stride 1 or 2, over rows of whole vec4 texels (shaders/conv2d/conv3x3_vec4.comp), with
 // the weights blocked once (blocked_weight). `pad` is the top and left padding.
 class Conv3x3Vec4Node : public Op {
  public:
@@ -183,7 +183,7 @@ class Conv3x3Vec4Node : public Op {
     // nothing from it.
     const int64_t small_rows = cpu ? small_conv_tile_rows(stride_, Ci, H, W, Co, Ho, Wo) : 0;
     // CPU devices: each output pixel's sums in registers over an input channel's taps
-    // (PIXEL_MAJOR in conv3x3_vec4.glsl); GPUs keep the other order, their sums are in
+    // (PIXEL_MAJOR in conv3x3_vec4.comp); GPUs keep the other order, their sums are in
     // registers anyway.
     const bool pixel_major = cpu;
     for (int64_t b0 = 0; b0 < B; b0 += batch_chunk) {
@@ -300,7 +300,7 @@ class Conv3x3Vec4Node : public Op {
            bias_ ? 1 : 0, residual_ ? 1 : 0, i32(bw)};
     constexpr uint32_t kLanes = 8;
     // bias, residual and the weights' block width as push constants: one pipeline (one
-    // compile) for all their combinations (conv3x3_small.glsl)
+    // compile) for all their combinations (conv3x3_small.comp)
     d.dispatch(packed ? "conv3x3_small_h8" : "conv3x3_small",
                {kLanes, static_cast<uint32_t>(Wo), static_cast<uint32_t>(tr), static_cast<uint32_t>(stride_),
                 static_cast<uint32_t>(pad_),

@@ -2,10 +2,10 @@
 // graphs built for CPU devices: F(4x4, 3x3), each 4x4 output tile costing 36
 // products per channel pair instead of 144, and for images with too few such tiles
 // F(2x2, 3x3), 16 products a 2x2 tile instead of 36. Three stages per chunk of
-// tiles, each a dispatch (or the GEMM's): shaders/winograd_in.comp (winograd2_in)
+// tiles, each a dispatch (or the GEMM's): shaders/conv2d/winograd_in.comp (winograd2_in)
 // transforms the input tiles into V [n, tiles, Ci] (n = 36 or 16); n GEMMs
 // V[xi] U[xi] give M [n, tiles, Co] (detail::record_gemm, the vec4 kernel reading U
-// along Co); shaders/winograd_out.comp (winograd2_out) transforms M back and adds
+// along Co); shaders/conv2d/winograd_out.comp (winograd2_out) transforms M back and adds
 // bias and residual. U = G g G^T is computed once per parameter on the host,
 // [n, Ci, Co]: 4x (F(4x4)) or 16/9 (F(2x2)) the weights of the direct kernel.
 #include <algorithm>

@@ -1,6 +1,6 @@
-// Elementwise ops: binary with broadcasting (shaders/binary.comp; binary_rows_vec4.comp
-// for [rows, D] outputs in whole texels), unary (shaders/unary.comp) and GEGLU
-// (shaders/geglu.comp; geglu_vec4.comp for whole texels).
+// Elementwise ops: binary with broadcasting (shaders/elementwise/binary.comp; binary_rows_vec4.comp
+// for [rows, D] outputs in whole texels), unary (shaders/elementwise/unary.comp) and GEGLU
+// (shaders/elementwise/geglu.comp; geglu_vec4.comp for whole texels).
 #include <algorithm>
 #include <cmath>
 #include <optional>
@@ -108,7 +108,7 @@ class BinaryNode : public Op {
   }
 
  private:
-  // shaders/binary_rows_vec4.comp for outputs that collapse to [rows, D], D % 4 == 0,
+  // shaders/elementwise/binary_rows_vec4.comp for outputs that collapse to [rows, D], D % 4 == 0,
   // where each operand is a full [rows, D] or one value a row (rows = dims[2] of this
   // chunk, D = dims[3]); false where it does not apply.
   bool record_rows_vec4(Dispatcher& d, std::span<const TensorRef> in, const TensorRef& out, const Collapsed& c, int k,

@@ -1,4 +1,4 @@
-// Matrix products through shaders/gemm.comp: linear layers (also over the channels
+// Matrix products through shaders/gemm/gemm.comp: linear layers (also over the channels
 // of NCHW tensors), batched matmul. Fused epilogue: bias, residual, scale.
 #include <algorithm>
 #include <optional>
@@ -19,7 +19,7 @@ struct Tiles {
 
 constexpr int64_t kCpuKSlice = 768;
 
-// The specialization constants of shaders/gemm/gemm_vec4.glsl, by constant_id.
+// The specialization constants of shaders/gemm/gemm_vec4.comp, by constant_id.
 struct GemmVec4Constants {
   uint32_t wg_x = 8, wg_y = 8;  // 0, 1: the workgroup
   uint32_t unused2 = 8, unused3 = 8;

@@ -1,6 +1,6 @@
-// Data movement: concatenation (shaders/copy_slice.comp, one dispatch per input;
+// Data movement: concatenation (shaders/layout/copy_slice.comp, one dispatch per input;
 // copy_slice_vec4.comp for rows of whole texels) and nearest upsampling
-// (shaders/upsample_nearest.comp; upsample2x_vec4.comp for exactly 2x, even rows).
+// (shaders/layout/upsample_nearest.comp; upsample2x_vec4.comp for exactly 2x, even rows).
 #include <cmath>
 
 #include "engine/ops/op_util.h"

@@ -1,5 +1,5 @@
-// Normalisations: GroupNorm (+ fused SiLU) in shaders/group_norm.comp and
-// LayerNorm in shaders/layer_norm.comp. Statistics are fp32 in both.
+// Normalisations: GroupNorm (+ fused SiLU) in shaders/norm/group_norm.comp and
+// LayerNorm in shaders/norm/layer_norm.comp. Statistics are fp32 in both.
 #include <cmath>
 
 #include "engine/ops/op_util.h"
@@ -27,7 +27,7 @@ class GroupNormNode : public Op {
         uint32_t C, HW, G, x_off, y_off, g_off, b_off, slice0, slices;
         float eps;
       } push{u32(C), u32(HW), u32(groups_), wx.shift, wy.shift, wg.shift, wb.shift, u32(first), u32(n), eps_};
-      // One invocation per slice on CPU devices (see shaders/group_norm.comp), unless
+      // One invocation per slice on CPU devices (see shaders/norm/group_norm.comp), unless
       // its three passes would pass lavapipe's 65535-iteration loop limit per
       // invocation; then the workgroup variant, whose lanes share the slice.
       const bool per_lane = d.cpu_device() && 3 * slice < 60000;
@@ -45,7 +45,7 @@ class GroupNormNode : public Op {
   bool silu_;
 };
 
-// GroupNorm in three steps over vec4 texels, for H * W % 4 == 0 (shaders/group_norm_
+// GroupNorm in three steps over vec4 texels, for H * W % 4 == 0 (shaders/norm/group_norm_
 // {stats,merge,apply}.comp): chunk statistics, their merge per slice, the affine
 // output. Every step spreads a slice over many invocations, where the one-kernel
 // GroupNormNode gives each slice one invocation (CPU devices) or one workgroup:

@@ -2,7 +2,7 @@
 // arguments' shapes and dtypes (throwing diffcalib::Error naming the op and the
 // shapes), adds one node to the inputs' graph and returns its output value.
 // Outputs take the graph's activation dtype. Each family's file in this folder
-// holds the functions, the recording of their shaders (shaders/<name>.comp) and
+// holds the functions, the recording of their shaders (shaders/<op>/<name>.comp) and
 // a CPU reference (double accumulation) in namespace ref, used by the tests.
 #pragma once
 #include <optional>

@@ -1,4 +1,4 @@
-// Sinusoidal timestep embedding (shaders/timestep_embedding.comp). The timestep is
+// Sinusoidal timestep embedding (shaders/timestep/timestep_embedding.comp). The timestep is
 // a graph input, so a denoising loop changes it without re-recording.
 #include <cmath>
 

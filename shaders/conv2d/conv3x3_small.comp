@@ -1,8 +1,11 @@
-// The body of conv3x3_small.comp (fp32 weights as vec4 texels) and conv3x3_small_h8.comp
-// (fp16 weights packed 8 halves to an RGBA32UI texel): a 3x3 convolution, stride 1
+#version 450
+#extension GL_GOOGLE_include_directive : require
+#extension GL_EXT_control_flow_attributes : require
+// Kernels conv3x3_small (fp32 weights as vec4 texels) and conv3x3_small_h8 (H8 1: fp16
+// weights packed 8 halves to an RGBA32UI texel): a 3x3 convolution, stride 1
 // (padding 1) or 2 (padding 1, or the VAE's 0 top/left and 1 bottom/right), for
 // images too small to give the 8 lanes of a lavapipe SIMD vector 8
-// pixel tiles that share the weights (conv3x3_vec4.glsl). Here the lanes share the
+// pixel tiles that share the weights (conv3x3_vec4.comp). Here the lanes share the
 // pixels instead: all invocations of a workgroup compute the same tile, TR whole rows
 // of the WO-wide image, each for its own 8 output channels. The tile's input rows are
 // then the same fetch in every lane (about one load), and a lane's only per-lane

@@ -1,4 +1,4 @@
-#include "engine/io/hdf5.h"
+#include "eval/hdf5.h"
 
 #include <hdf5.h>
 
@@ -8,7 +8,7 @@
 
 #include "engine/error.h"
 
-namespace diffcalib::io {
+namespace diffcalib::eval {
 namespace {
 
 constexpr hsize_t kMaxColorBytes = 512ull << 20;
@@ -177,4 +177,4 @@ MonoCalibSample read_monocalib_sample(const std::string& path, const std::string
   return s;
 }
 
-}  // namespace diffcalib::io
+}  // namespace diffcalib::eval

@@ -1,4 +1,4 @@
-#include "calib/metrics.h"
+#include "eval/metrics.h"
 
 #include <algorithm>
 #include <cmath>
@@ -6,7 +6,7 @@
 
 #include "engine/error.h"
 
-namespace diffcalib::calib {
+namespace diffcalib::eval {
 
 double focal_error(const Intrinsics& e, const Intrinsics& t) {
   return std::max(std::abs(e.fx - t.fx) / t.fx, std::abs(e.fy - t.fy) / t.fy);
@@ -120,4 +120,4 @@ CloudScore compare_clouds(const std::vector<Eigen::Vector3d>& predicted, const s
   return s;
 }
 
-}  // namespace diffcalib::calib
+}  // namespace diffcalib::eval

@@ -36,26 +36,26 @@
 #include <thread>
 #include <vector>
 
+#include "engine/vk/context.h"
+#include "engine/vk/kernel_warmer.h"
 #include "engine/vk/program.h"
 
-namespace diffcalib::vk {
+namespace diffcalib::prewarm {
 
-class Context;
-
-class Prewarmer {
+class Prewarmer : public vk::KernelWarmer {
  public:
   // Whether a runtime on `ctx` keeps one: on lavapipe with a pipeline cache folder,
   // at least 2 cores and the compile program (program_path). DIFFCALIB_PREWARM=0
   // turns it off, =1 on for any device.
-  static bool wanted(const Context& ctx);
+  static bool wanted(const vk::Context& ctx);
   // The diffcalib-prewarm program: $DIFFCALIB_PREWARM_PROGRAM, else the first found
   // beside this process's executable, beside the library or executable that holds
   // this code (and in its ../libexec/diffcalib), in the install's libexec folder, in
   // the build tree. Empty where there is none.
   static std::string program_path();
 
-  explicit Prewarmer(const Context& ctx);
-  ~Prewarmer();  // stop()
+  explicit Prewarmer(const vk::Context& ctx);
+  ~Prewarmer() override;  // stop()
   Prewarmer(const Prewarmer&) = delete;
   Prewarmer& operator=(const Prewarmer&) = delete;
 
@@ -64,12 +64,12 @@ class Prewarmer {
   // event set just before its first dispatch (Program::track_progress): a kernel whose
   // event is set has been reached by the run, which compiles it itself, so the
   // compile process is not asked for it.
-  void warm(const std::vector<KernelUse>& uses, const std::vector<VkEvent>& progress = {});
+  void warm(const std::vector<vk::KernelUse>& uses, const std::vector<VkEvent>& progress = {}) override;
   // Drops the queued kernels that look at these events (their program is going).
-  void forget(const std::vector<VkEvent>& progress);
+  void forget(const std::vector<VkEvent>& progress) override;
   // The program ran, so its kernels are compiled and in the driver's cache: they
   // leave the queue and are remembered.
-  void ran(const std::vector<KernelUse>& uses);
+  void ran(const std::vector<vk::KernelUse>& uses) override;
 
   // Drops what is queued, ends the compile process (a compile under way is killed)
   // and the thread; warm() then does nothing.
@@ -83,11 +83,11 @@ class Prewarmer {
   std::string failure() const;
   // The compile process's validation messages, where the main device validates
   // (Context::validation_enabled); clears them.
-  std::vector<std::string> take_validation_messages();
+  std::vector<std::string> take_validation_messages() override;
 
  private:
   class CompileProcess;
-  uint64_t hash(const KernelUse& u);  // with mutex_ held
+  uint64_t hash(const vk::KernelUse& u);  // with mutex_ held
   void remember(uint64_t h);          // with mutex_ held
   void loop();
 
@@ -95,11 +95,11 @@ class Prewarmer {
   bool validation_ = false;
   std::string list_path_;  // the file of compiled kernels' hashes; empty: kept in memory only
   std::string salt_;       // what else the driver's cache depends on (MESA_SHADER_CACHE_DIR)
-  std::map<std::pair<std::string, Output>, uint64_t> spirv_hashes_;
+  std::map<std::pair<std::string, vk::Output>, uint64_t> spirv_hashes_;
   std::set<uint64_t> compiled_set_;
   struct Job {
     uint64_t hash;
-    KernelUse use;
+    vk::KernelUse use;
     VkEvent reached;  // set once the run has reached this kernel; null: not known
   };
   std::deque<Job> queue_;
@@ -122,4 +122,7 @@ class Prewarmer {
 // the process ends with it. Returns the exit status.
 int serve_compiles(int argc, char** argv);
 
-}  // namespace diffcalib::vk
+// A Prewarmer where the device wants one (Prewarmer::wanted), else null.
+std::unique_ptr<vk::KernelWarmer> make_warmer(const vk::Context& ctx);
+
+}  // namespace diffcalib::prewarm

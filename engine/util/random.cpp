@@ -1,8 +1,8 @@
-#include "engine/diffusion/noise.h"
+#include "engine/util/random.h"
 
 #include <cmath>
 
-namespace diffcalib::diffusion {
+namespace diffcalib::util {
 
 Xoshiro256::Xoshiro256(uint64_t seed) {
   uint64_t x = seed;
@@ -49,4 +49,4 @@ std::vector<float> NormalGenerator::take(size_t n) {
   return v;
 }
 
-}  // namespace diffcalib::diffusion
+}  // namespace diffcalib::util

@@ -1,6 +1,8 @@
-// The body of gemm_vec4.comp (VEC4_OUT 0) and gemm_vec4_o4.comp (VEC4_OUT 1, C
-// written as vec4 texels); see gemm_vec4.comp. With H8 1 (gemm_h8.comp,
-// gemm_h8_o4.comp) A and B are fp16 read 8 halves to an RGBA32UI texel
+#version 450
+#extension GL_GOOGLE_include_directive : require
+#extension GL_EXT_control_flow_attributes : require
+// Kernels gemm_vec4, gemm_vec4_o4 (VEC4_OUT 1: C written as vec4 texels), gemm_h8
+// and gemm_h8_o4 (shaders/variants.cmake). With H8 1 A and B are fp16 read 8 halves to an RGBA32UI texel
 // (Dispatcher::window_packed8), so each fetch brings 8 values instead of 4 and a
 // step covers 8 k: twice the FMAs per fetch. Offsets and strides of A and B
 // are then multiples of 8.
@@ -21,6 +23,9 @@
 #include "common.glsl"
 #ifndef H8
 #define H8 0
+#endif
+#ifndef VEC4_OUT
+#define VEC4_OUT 0
 #endif
 layout(local_size_x_id = 0, local_size_y_id = 1) in;
 layout(constant_id = 4) const int BIAS = 0;      // 0 none, 1 per column n, 2 per row m

@@ -1,5 +1,9 @@
-// The body of conv3x3_vec4.comp (VEC4_OUT 0) and conv3x3_vec4_o4.comp (VEC4_OUT 1:
-// Y written as vec4 texels, TN / 4 stores a tile row and channel).
+#version 450
+#extension GL_GOOGLE_include_directive : require
+#extension GL_EXT_control_flow_attributes : require
+// Kernels conv3x3_vec4, conv3x3_vec4_o4 (VEC4_OUT 1: Y written as vec4 texels, TN / 4
+// stores a tile row and channel), conv3x3_h8 and conv3x3_h8_o4 (H8 1: fp16 weights
+// packed 8 halves to a texel); shaders/variants.cmake.
 // 3x3 convolution, stride S = 1 (padding 1) or 2 (padding 1, or diffusers' VAE
 // padding 0 top/left and 1 bottom/right), for input and output rows that are whole
 // vec4 texels. Each invocation computes a tile of ROWS output rows x TN pixels (TN =
@@ -19,6 +23,9 @@
 #include "common.glsl"
 #ifndef H8
 #define H8 0
+#endif
+#ifndef VEC4_OUT
+#define VEC4_OUT 0
 #endif
 // The bias and the residual (or the partial sums of earlier channel slices) are push
 // constants, p.bias_on and p.residual_on, not specialization constants: lavapipe

@@ -1,10 +1,10 @@
-// Summary statistics the subcommands report (eval's tables, bench's step times).
+// Summary statistics (eval's tables, bench's step times).
 #pragma once
 #include <algorithm>
 #include <numeric>
 #include <vector>
 
-namespace diffcalib::app {
+namespace diffcalib::util {
 
 inline double mean_of(const std::vector<double>& v) {
   return v.empty() ? 0 : std::accumulate(v.begin(), v.end(), 0.0) / static_cast<double>(v.size());
@@ -18,4 +18,4 @@ inline double median_of(std::vector<double> v) {
   return n % 2 ? v[n / 2] : 0.5 * (v[n / 2 - 1] + v[n / 2]);
 }
 
-}  // namespace diffcalib::app
+}  // namespace diffcalib::util

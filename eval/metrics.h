@@ -14,7 +14,9 @@
 
 #include "calib/intrinsics.h"
 
-namespace diffcalib::calib {
+namespace diffcalib::eval {
+
+using calib::Intrinsics;
 
 double focal_error(const Intrinsics& estimate, const Intrinsics& truth);
 double principal_point_error(const Intrinsics& estimate, const Intrinsics& truth);
@@ -58,4 +60,4 @@ class PointIndex {
   int32_t root_ = -1;
 };
 
-}  // namespace diffcalib::calib
+}  // namespace diffcalib::eval

@@ -1,4 +1,7 @@
-// The body of attention_rows.comp (H8 0) and attention_rows_h8.comp (H8 1: fp16 k
+#version 450
+#extension GL_GOOGLE_include_directive : require
+#extension GL_EXT_control_flow_attributes : require
+// Kernels attention_rows (k and v as vec4 texels) and attention_rows_h8 (H8 1: fp16 k
 // and v read 8 halves to an RGBA32UI texel, Dispatcher::window_packed8, so one
 // fetch brings two texels' worth of a key or value row; offsets and strides of k
 // and v then count packed texels and D is a multiple of 8).

@@ -12,7 +12,7 @@
 
 #include "engine/graph/tensor.h"
 
-namespace diffcalib::io {
+namespace diffcalib::eval {
 
 struct MonoCalibSample {
   std::string name;            // the group's path inside the file ("/" for the root)
@@ -25,4 +25,4 @@ struct MonoCalibSample {
 std::vector<std::string> list_monocalib_samples(const std::string& path);
 MonoCalibSample read_monocalib_sample(const std::string& path, const std::string& group);
 
-}  // namespace diffcalib::io
+}  // namespace diffcalib::eval

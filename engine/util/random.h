@@ -1,14 +1,14 @@
-// The documented generator behind --seed: xoshiro256** seeded through
-// SplitMix64, standard normals by Box-Muller (both outputs used, in order),
-// computed in double and rounded to float. Initial latents are drawn member by
-// member, incident latent first, then (when it starts from noise) depth, each in
-// C order. The same seed gives the same latents on every machine.
+// The project's seeded generators, the same bits on every machine: xoshiro256**
+// seeded through SplitMix64, and standard normals by Box-Muller (both outputs used,
+// in order) computed in double and rounded to float. The pipeline's initial
+// latents (--seed: member by member, incident latent first, then depth when it
+// starts from noise, each in C order) and the solvers' RANSAC samples use them.
 #pragma once
 #include <cstddef>
 #include <cstdint>
 #include <vector>
 
-namespace diffcalib::diffusion {
+namespace diffcalib::util {
 
 // xoshiro256** (Blackman and Vigna), seeded through SplitMix64.
 class Xoshiro256 {
@@ -33,4 +33,4 @@ class NormalGenerator {
   double spare_ = 0;
 };
 
-}  // namespace diffcalib::diffusion
+}  // namespace diffcalib::util
