@@ -4,10 +4,13 @@
 #include <gtest/gtest.h>
 
 #include <cmath>
+#include <fstream>
+#include <nlohmann/json.hpp>
 #include <cstdlib>
 #include <random>
 
 #include "engine/error.h"
+#include "engine/io/npy.h"
 #include "engine/ops/ops.h"
 #include "tests/testing.h"
 
@@ -588,15 +591,38 @@ TEST_P(OpTest, ConcatAndUpsample) {
   }
 }
 
+// Against numbers diffusers 0.25 made (get_timestep_embedding, the U-Net's time_proj:
+// tools/golden/make_golden.py --only timestep), not against a reference that shares
+// the op's formula; the CPU reference is held to them too. Odd dimensions end in a
+// zero column, as diffusers pads them. PyTorch's fp32 exp (SLEEF) is one unit in the
+// last place off the correctly rounded frequency at 16 of SD's 160, which moves the
+// argument at t = 999 by up to 6e-5: hence 1e-4 against diffusers, and the kernel
+// held to its reference at 2e-6.
 TEST_P(OpTest, TimestepEmbeddingMatchesDiffusers) {
-  for (auto [dim, flip, shift] : std::vector<std::tuple<int, bool, float>>{{320, true, 0.0f}, {32, false, 1.0f}, {33, true, 0.0f}}) {
+  const std::string golden = std::string(DIFFCALIB_SOURCE_DIR) + "/tests/golden/";
+  std::ifstream spec_file(golden + "timestep.json");
+  const nlohmann::json spec = nlohmann::json::parse(spec_file);
+  const std::vector<float> steps = spec["timesteps"].get<std::vector<float>>();
+  const int64_t n = static_cast<int64_t>(steps.size());
+  ASSERT_EQ(spec["cases"].size(), 3u);
+  for (const auto& c : spec["cases"]) {
+    const int dim = c["dim"].get<int>();
+    const bool flip = c["flip_sin_to_cos"].get<bool>();
+    const float shift = c["freq_shift"].get<float>();
+    const HostTensor want = io::read_npy(golden + c["name"].get<std::string>() + ".npy");
+    ASSERT_EQ(want.shape, (Shape{n, dim})) << c["name"];
     reset();
-    HostTensor t({4}, std::vector<float>{999.0f, 801.0f, 1.0f, 0.0f});
+    HostTensor t({n}, steps);
     inputs_["t"] = t;
-    Value tv = g_->input("t", {4}, DType::f32);
+    Value tv = g_->input("t", {n}, DType::f32);
     HostTensor got = run_one(ops::timestep_embedding(tv, dim, flip, shift));
+    const std::string what = "timestep_embedding " + c["name"].get<std::string>();
+    const HostTensor ref = ops::ref::timestep_embedding(t, dim, flip, shift);
     Tol tl = tol({0, 2e-6}, {0, 1e-3});
-    expect_close(got, ops::ref::timestep_embedding(t, dim, flip, shift), tl.rtol, tl.atol, "timestep_embedding");
+    expect_close(got, ref, tl.rtol, tl.atol, what + " against the CPU reference");
+    Tol td = tol({0, 1e-4}, {0, 1e-3});
+    expect_close(got, want, td.rtol, td.atol, what + " against diffusers");
+    expect_close(ref, want, 0, 1e-4, what + ": the CPU reference against diffusers");
   }
 }
 

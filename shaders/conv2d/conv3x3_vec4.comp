@@ -16,7 +16,7 @@
 // reads are one contiguous run. S = 1, TN = 8, CO4 = 2, per input channel:
 // ROWS = 1, 30 fetches feed 576 FMAs; ROWS = 4, 42 fetches feed 2304 (conv2d.cpp
 // says where each is used).
-// With H8 1 (conv3x3_h8.comp, conv3x3_h8_o4.comp) the weights are fp16 read 8
+// With H8 1 (kernels conv3x3_h8, conv3x3_h8_o4) the weights are fp16 read 8
 // halves to an RGBA32UI texel (Dispatcher::window_packed8): one fetch brings 8
 // output channels of a tap, half the weight fetches (CO4 is then even and the
 // weight offsets count packed texels).

@@ -5,7 +5,7 @@ their inputs and outputs, for the engine's model tests.
 Development tool only (the build and the tests never run Python). Environment:
 a venv over Debian's python3-torch (1.13) with
     pip install diffusers==0.25.0 huggingface_hub==0.20.3 safetensors
-Run:  .venv/bin/python tools/golden/make_golden.py [--out tests/golden]
+Run:  .venv/bin/python tools/golden/make_golden.py [--out tests/golden] [--only timestep]
 """
 import argparse
 import json
@@ -233,18 +233,43 @@ def make_pipeline(out, gen):
     return {"ensemble": E, "steps": steps, "processing": [64, 48]}
 
 
+# (dim, flip_sin_to_cos, downscale_freq_shift) of the engine's timestep test
+TIMESTEP_CASES = [(320, True, 0.0), (32, False, 1.0), (33, True, 0.0)]
+TIMESTEPS = [999.0, 801.0, 1.0, 0.0]
+
+
+def make_timestep(out):
+    """diffusers' own sinusoidal embedding (the U-Net's time_proj), in fp32, so the
+    engine's formula is checked against numbers it did not make itself."""
+    from diffusers.models.embeddings import get_timestep_embedding
+    t = torch.tensor(TIMESTEPS, dtype=torch.float32)
+    cases = []
+    for dim, flip, shift in TIMESTEP_CASES:
+        e = get_timestep_embedding(t, dim, flip_sin_to_cos=flip, downscale_freq_shift=shift)
+        name = f"timestep_{dim}_{int(flip)}_{int(shift)}"
+        save_npy(out, name, e.to(torch.float32))
+        cases.append({"name": name, "dim": dim, "flip_sin_to_cos": flip, "freq_shift": shift})
+    with open(os.path.join(out, "timestep.json"), "w") as f:
+        json.dump({"timesteps": TIMESTEPS, "cases": cases, "diffusers": __import__("diffusers").__version__}, f, indent=2)
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "..", "..", "tests", "golden"))
+    ap.add_argument("--only", choices=["timestep"], help="write only this part")
     args = ap.parse_args()
     out = os.path.abspath(args.out)
     os.makedirs(out, exist_ok=True)
+    if args.only == "timestep":
+        make_timestep(out)
+        return
     torch.manual_seed(SEED)
     gen = torch.Generator().manual_seed(SEED)
     unet_params, unet_cases = make_unet(out, gen)
     vae_params = make_vae(out, gen)
     make_refusals(out)
     pipeline = make_pipeline(out, gen)
+    make_timestep(out)
     manifest = {"generator": "tools/golden/make_golden.py", "seed": SEED, "torch": torch.__version__,
                 "diffusers": __import__("diffusers").__version__, "unet_parameters": unet_params,
                 "vae_parameters": vae_params, "unet_cases": unet_cases, "pipeline": pipeline}
