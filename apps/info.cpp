@@ -73,9 +73,13 @@ void print_devices(const InfoOptions& o) {
   std::printf("  shared memory %u KiB, subgroup %u, fp16 arithmetic %s, fp16 texel read/write %s/%s, timestamps %s\n",
               l.max_shared_memory >> 10, l.subgroup_size, l.float16_arithmetic ? "yes" : "no",
               l.r16f_texel_read ? "yes" : "no", l.r16f_texel_write ? "yes" : "no", l.timestamps ? "yes" : "no");
-  std::printf("  kernels: %s%s\n", ctx.cpu_kernels() ? "CPU-device variants (register blocks, no shared memory)"
-                                                     : "GPU variants (shared-memory tiles)",
-              ctx.row_loops() ? ", output rows in loops" : "");
+  const KernelOptions& k = ctx.kernels();
+  std::printf("  kernels: %s%s%s%s%s\n", k.cpu ? "CPU-device variants (register blocks, no shared memory)"
+                                             : "GPU variants (shared-memory tiles)",
+              k.row_loops ? ", output rows in loops" : "",
+              k.cpu && !k.winograd ? ", no Winograd (DIFFCALIB_WINOGRAD=0)" : "",
+              k.cpu && k.winograd && !k.winograd2 ? ", no F(2x2) Winograd (DIFFCALIB_WINOGRAD2=0)" : "",
+              k.cpu && !k.attention_rows ? ", attention through GEMMs (DIFFCALIB_ATTENTION_ROWS=0)" : "");
   std::printf("  outputs: %s\n", !ctx.storage_outputs() ? "storage texel buffers (DIFFCALIB_STORAGE_OUTPUTS=0)"
                                   : l.storage16 ? "storage buffers up to the range above, fp32 and fp16"
                                                 : "storage buffers up to the range above for fp32, texel buffers for fp16");

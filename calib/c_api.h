@@ -65,7 +65,7 @@ void diffcalib_run_options_default(diffcalib_run_options* o);
 /* NULL on failure (err says why). */
 diffcalib_calibrator* diffcalib_open(const diffcalib_open_options* o, char* err, size_t err_size);
 /* Frees the calibrator and its device memory. A process may also exit with
-   calibrators still open (README, "Thread safety"). */
+   calibrators still open (docs/embedding.md, "Threads and processes"). */
 void diffcalib_close(diffcalib_calibrator* cal);
 
 int diffcalib_calibrate_file(diffcalib_calibrator* cal, const char* path, const diffcalib_run_options* o,

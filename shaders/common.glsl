@@ -52,9 +52,8 @@ vec4 fp16_checked(vec4 v) { return vec4(fp16_checked(v.x), fp16_checked(v.y), fp
 // invocation's block unrolled, 1 in a real loop over them, from a copy of the
 // accumulators indexed by the loop's row (the accumulators themselves only ever by
 // constants). Lavapipe compiles every unrolled store into a per-lane loop of its own:
-// from Mesa 25 on that made most of a kernel's compile time (conv3x3_small 21-28 ->
-// 14 s, attention_rows 30 -> 7 s), while Mesa 22.3 compiled and ran the varying index
-// slower (vk::Context::row_loops picks). EACH_ROW(r, n, STMT) runs STMT for r = 0 ..
+// from Mesa 25 on that made most of a kernel's compile time, while Mesa 22.3 compiled
+// and ran the varying index slower (vk::Context::row_loops picks; docs/lavapipe-kernels.md). EACH_ROW(r, n, STMT) runs STMT for r = 0 ..
 // n - 1 the way ROW_LOOP says.
 #define EACH_ROW(r, n, STMT)                                     \
   if (ROW_LOOP == 1) {                                           \

@@ -38,6 +38,13 @@ expect_line "processing 128 px" info "$src/models/diffcalib-default"
 # the device report says how outputs are bound, and the switch that forces texel buffers
 expect_line "outputs: storage buffers" info
 DIFFCALIB_STORAGE_OUTPUTS=0 expect_line "outputs: storage texel buffers" info
+# the kernel switches, read once with the device, reach the device report and the
+# graphs a run builds (lavapipe's plan: Winograd's 3679 MiB of U-Net weights, 3303 without)
+DIFFCALIB_KERNELS=gpu expect_line "kernels: GPU variants" info
+DIFFCALIB_WINOGRAD=0 expect_line "no Winograd (DIFFCALIB_WINOGRAD=0)" info
+DIFFCALIB_ATTENTION_ROWS=0 expect_line "attention through GEMMs (DIFFCALIB_ATTENTION_ROWS=0)" info
+expect_line "U-Net step (whole batch)     weights  3679 MiB" info "$src/tests/data/sd21-config" --processing-res 256 --batch 1 --precision fp32 --device 0
+DIFFCALIB_WINOGRAD=0 expect_line "U-Net step (whole batch)     weights  3303 MiB" info "$src/tests/data/sd21-config" --processing-res 256 --batch 1 --precision fp32 --device 0
 # bad input: one line, non-zero
 err=$("$bin" info "$src/tests/golden" --processing-res 60 2>&1 >/dev/null) && { echo "FAIL: 60 accepted"; status=1; }
 case "$err" in *"multiple of the VAE's factor 8"*) echo "ok: --processing-res 60 refused" ;; *) echo "FAIL: $err"; status=1 ;; esac

@@ -6,6 +6,7 @@
 #include <algorithm>
 #include <optional>
 #include <string>
+#include <vector>
 
 #include "engine/ops/op_util.h"
 #include "engine/ops/ops.h"
@@ -90,6 +91,33 @@ class Conv2dNode : public Op {
 };
 
 constexpr int64_t kCpuChannelSlice = 128;
+
+// The specialization constants of shaders/conv2d/conv3x3_vec4.comp, by constant_id.
+struct Conv3x3Vec4Constants {
+  uint32_t wg_x = 8, wg_y = 4;  // 0, 1: the workgroup
+  uint32_t tn = 8;              // 2: pixels per tile row (8 or 4)
+  uint32_t rows = 1;            // 3: output rows per tile
+  uint32_t co4 = 2;             // 4: output channels an invocation, in fours
+  uint32_t stride = 1;          // 5: 1 or 2
+  uint32_t pad = 1;             // 6: top and left padding
+  uint32_t pixel_major = 0;     // 7: each pixel's sums in registers over a channel's taps
+  uint32_t r4 = 0;              // 8: binding 3 as vec4 texels
+  uint32_t row_loop = 0;        // 9: ROW_LOOP (common.glsl)
+  std::vector<uint32_t> words() const { return {wg_x, wg_y, tn, rows, co4, stride, pad, pixel_major, r4, row_loop}; }
+};
+
+// The specialization constants of shaders/conv2d/conv3x3_small.comp, by constant_id.
+struct Conv3x3SmallConstants {
+  uint32_t lanes = 8;     // 0: the workgroup (lanes over output channels)
+  uint32_t wo = 4;        // 1: the output's width (4, 8 or 12)
+  uint32_t tr = 4;        // 2: output rows a tile
+  uint32_t stride = 1;    // 3
+  uint32_t pad = 1;       // 4
+  uint32_t cb = 1;        // 5: input channels a step
+  uint32_t r4 = 1;        // 6: binding 3 as vec4 texels
+  uint32_t row_loop = 0;  // 7: ROW_LOOP (common.glsl)
+  std::vector<uint32_t> words() const { return {lanes, wo, tr, stride, pad, cb, r4, row_loop}; }
+};
 
 // Output channels in one block of the 3x3 kernel's weights: 16 (an invocation's
 // most) where Co allows, else 8.
@@ -259,10 +287,11 @@ class Conv3x3Vec4Node : public Op {
         if (r4) p.r_off = i32(r4->shift);
         else if (!first) p.r_off = i32(wp.shift);
         const char* shader = packed ? (o4 ? "conv3x3_h8_o4" : "conv3x3_h8") : (o4 ? "conv3x3_vec4_o4" : "conv3x3_vec4");
-        d.dispatch(shader,
-                   {wg_x, wg_y, tn, rows, co4, static_cast<uint32_t>(stride_), static_cast<uint32_t>(pad_),
-                    pixel_major ? 1u : 0u, r4 ? 1u : 0u, d.row_loop()},
-                   {*wx, *ww, wb, r4 ? *r4 : r}, target, p, groups, name());
+        Conv3x3Vec4Constants c;
+        c.wg_x = wg_x, c.wg_y = wg_y, c.tn = tn, c.rows = rows, c.co4 = co4;
+        c.stride = static_cast<uint32_t>(stride_), c.pad = static_cast<uint32_t>(pad_);
+        c.pixel_major = pixel_major ? 1u : 0u, c.r4 = r4 ? 1u : 0u, c.row_loop = d.row_loop();
+        d.dispatch(shader, c.words(), {*wx, *ww, wb, r4 ? *r4 : r}, target, p, groups, name());
       }
     }
   }
@@ -301,11 +330,11 @@ class Conv3x3Vec4Node : public Op {
     constexpr uint32_t kLanes = 8;
     // bias, residual and the weights' block width as push constants: one pipeline (one
     // compile) for all their combinations (conv3x3_small.comp)
-    d.dispatch(packed ? "conv3x3_small_h8" : "conv3x3_small",
-               {kLanes, static_cast<uint32_t>(Wo), static_cast<uint32_t>(tr), static_cast<uint32_t>(stride_),
-                static_cast<uint32_t>(pad_),
-                small_channels_per_step(Ci, Wo), wr4 ? 1u : 0u, d.row_loop()},
-               {wx, *ww, wb, wr}, wy, push,
+    Conv3x3SmallConstants c;
+    c.lanes = kLanes, c.wo = static_cast<uint32_t>(Wo), c.tr = static_cast<uint32_t>(tr);
+    c.stride = static_cast<uint32_t>(stride_), c.pad = static_cast<uint32_t>(pad_);
+    c.cb = small_channels_per_step(Ci, Wo), c.r4 = wr4 ? 1u : 0u, c.row_loop = d.row_loop();
+    d.dispatch(packed ? "conv3x3_small_h8" : "conv3x3_small", c.words(), {wx, *ww, wb, wr}, wy, push,
                {ceil_div(static_cast<uint64_t>(Cp / 8), kLanes), static_cast<uint32_t>(Ho / tr), static_cast<uint32_t>(nb)},
                name());
   }

@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Trains a small DiffCalib (AutoencoderKL + 12-in/8-out UNet2DConditionModel)
 on a diffcalib-synth dataset and writes a diffusers model folder the engine
-loads. The recipe follows the paper (see ../shared/seed) at small scale:
+loads. The recipe follows the DiffCalib paper (AAAI'25) at small scale:
 
   vae     AutoencoderKL trained on images, incident maps and depth replicated
           to 3 channels (L1 reconstruction + a small KL term).
