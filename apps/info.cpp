@@ -80,6 +80,10 @@ void print_devices(const InfoOptions& o) {
               k.cpu && !k.winograd ? ", no Winograd (DIFFCALIB_WINOGRAD=0)" : "",
               k.cpu && k.winograd && !k.winograd2 ? ", no F(2x2) Winograd (DIFFCALIB_WINOGRAD2=0)" : "",
               k.cpu && !k.attention_rows ? ", attention through GEMMs (DIFFCALIB_ATTENTION_ROWS=0)" : "");
+  // the matrix units a cooperative-matrix kernel family would use (none uses them yet)
+  const auto& shapes = ctx.info().matrix_shapes;
+  std::printf("  matrix units (%s): %s\n", vk::kCooperativeMatrixExtension, shapes.empty() ? "none" : "");
+  for (const auto& s : shapes) std::printf("    %s\n", vk::describe(s).c_str());
   std::printf("  outputs: %s\n", !ctx.storage_outputs() ? "storage texel buffers (DIFFCALIB_STORAGE_OUTPUTS=0)"
                                   : l.storage16 ? "storage buffers up to the range above, fp32 and fp16"
                                                 : "storage buffers up to the range above for fp32, texel buffers for fp16");

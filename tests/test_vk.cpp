@@ -4,7 +4,9 @@
 #include <cstdlib>
 #include <filesystem>
 #include <set>
+#include <string>
 #include <thread>
+#include <vector>
 
 #include "engine/error.h"
 #include "engine/vk/memory.h"
@@ -209,4 +211,27 @@ TEST(Vk, TimestampDifferencesSurviveTheCounterWrapping) {
   EXPECT_EQ(vk::timestamp_ticks(top36 - 9, 20, 36), 30u);  // 10 ticks to the wrap, 20 after
   EXPECT_EQ(vk::timestamp_ticks(~0ull - 4, 5, 64), 10u);
   EXPECT_EQ(vk::timestamp_ticks(7, 7, 36), 0u);
+}
+
+// The matrix units' shapes are reported exactly where the device names the
+// extension: lavapipe from Mesa 26 offers them (scripts/with-newest-mesa), Mesa 22
+// and 25 do not. Each shape is a real one: positive sizes, a scope, float types.
+TEST(Vk, MatrixShapesAreReportedWhereTheDeviceOffersThem) {
+  const vk::Context& ctx = runtime().context();
+  uint32_t n = 0;
+  ASSERT_EQ(vkEnumerateDeviceExtensionProperties(ctx.physical_device(), nullptr, &n, nullptr), VK_SUCCESS);
+  std::vector<VkExtensionProperties> ext(n);
+  ASSERT_EQ(vkEnumerateDeviceExtensionProperties(ctx.physical_device(), nullptr, &n, ext.data()), VK_SUCCESS);
+  bool offered = false;
+  for (const auto& e : ext) offered = offered || std::string(e.extensionName) == vk::kCooperativeMatrixExtension;
+  const auto& shapes = ctx.info().matrix_shapes;
+  EXPECT_EQ(!shapes.empty(), offered) << ctx.info().driver;
+  for (const auto& s : shapes) {
+    EXPECT_GT(s.m * s.n * s.k, 0u) << vk::describe(s);
+    EXPECT_TRUE(s.scope == vk::MatrixScope::subgroup || s.scope == vk::MatrixScope::workgroup) << vk::describe(s);
+    EXPECT_STRNE(vk::component_name(s.a), "?") << vk::describe(s);
+  }
+  if (ctx.info().driver_id == VK_DRIVER_ID_MESA_LLVMPIPE && ctx.info().mesa_major < 26) {
+    EXPECT_TRUE(shapes.empty());
+  }
 }

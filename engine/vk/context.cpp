@@ -99,7 +99,7 @@ std::vector<VkPhysicalDevice> physical_devices(VkInstance instance) {
   return out;
 }
 
-DeviceInfo describe(VkPhysicalDevice pd, uint32_t index) {
+DeviceInfo describe(VkInstance instance, VkPhysicalDevice pd, uint32_t index) {
   VkPhysicalDeviceProperties p;
   vkGetPhysicalDeviceProperties(pd, &p);
   VkPhysicalDeviceMemoryProperties m;
@@ -124,6 +124,7 @@ DeviceInfo describe(VkPhysicalDevice pd, uint32_t index) {
   for (uint32_t i = 0; i < m.memoryHeapCount; ++i)
     if (m.memoryHeaps[i].flags & VK_MEMORY_HEAP_DEVICE_LOCAL_BIT)
       info.device_local_bytes = std::max<uint64_t>(info.device_local_bytes, m.memoryHeaps[i].size);
+  info.matrix_shapes = matrix_shapes(instance, pd);
   return info;
 }
 
@@ -173,7 +174,7 @@ std::vector<DeviceInfo> Context::list_devices() {
   VkInstance instance = make_instance(false, &unused);
   std::vector<DeviceInfo> out;
   auto devices = physical_devices(instance);
-  for (uint32_t i = 0; i < devices.size(); ++i) out.push_back(describe(devices[i], i));
+  for (uint32_t i = 0; i < devices.size(); ++i) out.push_back(describe(instance, devices[i], i));
   vkDestroyInstance(instance, nullptr);
   return out;
 }
@@ -250,7 +251,7 @@ void Context::pick_device(const std::string& selector) {
   std::vector<std::pair<VkPhysicalDevice, DeviceInfo>> usable;
   for (uint32_t i = 0; i < devices.size(); ++i) {
     uint32_t family = 0;
-    DeviceInfo info = describe(devices[i], i);
+    DeviceInfo info = describe(instance_, devices[i], i);
     if (info.api_version < VK_API_VERSION_1_1 || !has_compute_queue(devices[i], &family)) continue;
     usable.emplace_back(devices[i], info);
   }

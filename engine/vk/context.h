@@ -11,6 +11,7 @@
 #include <vector>
 
 #include "engine/kernel_options.h"
+#include "engine/vk/matrix_units.h"
 
 namespace diffcalib::vk {
 
@@ -28,6 +29,8 @@ struct DeviceInfo {
   std::string driver;
   VkDriverId driver_id = static_cast<VkDriverId>(0);  // 0 where the device does not say
   int mesa_major = 0;  // Mesa drivers: the major version in the driver string (lavapipe's driverVersion is 1)
+  // The matrix units' shapes (VK_KHR_cooperative_matrix); empty where there are none.
+  std::vector<MatrixShape> matrix_shapes;
 };
 
 struct ContextOptions {
