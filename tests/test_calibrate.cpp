@@ -462,3 +462,46 @@ TEST(InfoCli, CheckComparesEveryKernelFamilyWithItsReference) {
     EXPECT_EQ(r.out.find("DIFFERS"), std::string::npos) << r.out;
   }
 }
+
+// A model folder whose configs hold values nothing can use ends calibrate and info
+// with one line naming the key and the file, never a crash (norm_num_groups 0 was a
+// division by zero); an unknown manifest key is a one-line warning, not silence.
+TEST_F(CalibrateCli, BrokenConfigsEndWithOneLine) {
+  fs::path model = dir_ / "edited-model";
+  fs::create_directories(model / "unet");
+  fs::create_directories(model / "vae");
+  fs::create_directory_symlink(kGolden + "scheduler", model / "scheduler");
+  fs::copy_file(kGolden + "empty_text_embed.pt", model / "empty_text_embed.pt");
+  for (const char* sub : {"unet", "vae"}) {
+    fs::create_symlink(kGolden + sub + "/diffusion_pytorch_model.safetensors",
+                       model / sub / "diffusion_pytorch_model.safetensors");
+    fs::copy_file(kGolden + sub + "/config.json", model / sub / "config.json");
+  }
+  const std::string image = kGolden + "pipeline_image.ppm --model " + model.string() + " --steps 1 --ensemble 1";
+  auto edit = [&](const std::string& file, const std::string& key, const nlohmann::json& v) {
+    std::ifstream in(kGolden + file);
+    nlohmann::json j = nlohmann::json::parse(in);
+    j[key] = v;
+    std::ofstream(model / file) << j.dump();
+  };
+  edit("unet/config.json", "norm_num_groups", 0);
+  expect_refused("calibrate " + image, "unet/config.json: 'norm_num_groups' is 0");
+  CliRun info = run_cli("info " + model.string());
+  EXPECT_EQ(info.code, 1) << info.err;
+  EXPECT_NE(info.err.find("'norm_num_groups'"), std::string::npos) << info.err;
+  fs::copy_file(kGolden + "unet/config.json", model / "unet/config.json", fs::copy_options::overwrite_existing);
+  edit("vae/config.json", "latent_channels", uint64_t{18446744073709551615u});
+  expect_refused("calibrate " + image, "vae/config.json: 'latent_channels' is too large");
+  fs::copy_file(kGolden + "vae/config.json", model / "vae/config.json", fs::copy_options::overwrite_existing);
+
+  std::ifstream best(kGolden + "diffcalib.json");
+  nlohmann::json manifest = nlohmann::json::parse(best);
+  manifest["processing_resolution"] = 64;  // a typo of processing_res
+  std::ofstream(model / "diffcalib.json") << manifest.dump();
+  CliRun r = run_cli("calibrate " + image + " --processing-res 64x48 --quiet --out " + (dir_ / "typo").string());
+  EXPECT_EQ(r.code, 0) << r.err;
+  EXPECT_NE(r.err.find("unknown key 'processing_resolution' (ignored)"), std::string::npos) << r.err;
+  EXPECT_EQ(std::count(r.err.begin(), r.err.end(), '\n'), 1) << r.err;
+  std::ofstream(model / "diffcalib.json") << "[1, 2]";
+  expect_refused("calibrate " + image, "diffcalib.json: must hold a JSON object");
+}

@@ -4,7 +4,14 @@
 // between processes, so fp32 must be within 1e-4 max abs.
 #include <gtest/gtest.h>
 
+#include <functional>
+#include <nlohmann/json.hpp>
+#include <string>
+#include <vector>
+
+#include "engine/diffusion/ddim.h"
 #include "engine/error.h"
+#include "engine/io/config.h"
 #include "engine/io/npy.h"
 #include "engine/models/unet.h"
 #include "engine/models/vae.h"
@@ -183,4 +190,76 @@ TEST_F(ShippedModel, MatchesDiffusers) {
   w.check_all_used();
   expect_close(run(runtime(), g, {{"sample", sample}, {"t", t}, {"ctx", ctx}}, {"out"}).at("out"), npy("unet_out"), 0, 1e-4,
                "shipped U-Net");
+}
+
+// Every numeric field of a model folder's configs is range-checked before anything
+// divides by it or narrows it: zero, negative, past 2^31 and past 2^63 (which JSON
+// parsers keep as unsigned, and a cast would wrap into a valid value), and
+// fractions where an integer belongs. Each refusal names the key and the file.
+TEST(Configs, EveryNumericFieldIsRangeChecked) {
+  const nlohmann::json unet = io::read_json(kGolden + "unet/config.json");
+  const nlohmann::json vae = io::read_json(kGolden + "vae/config.json");
+  const nlohmann::json sched = io::read_json(kGolden + "scheduler/scheduler_config.json");
+  const std::vector<nlohmann::json> bad{0, -1, int64_t{1} << 31, int64_t{1} << 40, uint64_t{18446744073709551615u}, 2.5};
+  auto refused = [](const std::function<void()>& parse, const std::string& key, const std::string& what) {
+    try {
+      parse();
+      ADD_FAILURE() << key << " = " << what << " was accepted";
+    } catch (const Error& e) {
+      const std::string m = e.what();
+      EXPECT_NE(m.find("'" + key + "'"), std::string::npos) << m;
+      EXPECT_NE(m.find("edited/"), std::string::npos) << m;  // the file
+    }
+  };
+  for (const char* key : {"norm_num_groups", "in_channels", "out_channels", "layers_per_block", "cross_attention_dim",
+                          "block_out_channels", "attention_head_dim", "transformer_layers_per_block",
+                          "conv_in_kernel"}) {
+    for (const auto& v : bad) {
+      nlohmann::json j = unet;
+      j[key] = v;
+      refused([&] { models::UNetConfig::parse(io::Config(j, "edited/unet/config.json")); }, key, v.dump());
+    }
+  }
+  for (const char* key : {"norm_num_groups", "in_channels", "out_channels", "latent_channels", "layers_per_block",
+                          "block_out_channels"}) {
+    for (const auto& v : bad) {
+      nlohmann::json j = vae;
+      j[key] = v;
+      refused([&] { models::VaeConfig::parse(io::Config(j, "edited/vae/config.json")); }, key, v.dump());
+    }
+  }
+  for (const char* key : {"num_train_timesteps", "steps_offset"}) {
+    for (const auto& v : std::vector<nlohmann::json>{-1, int64_t{1} << 40, uint64_t{18446744073709551615u}, 2.5}) {
+      nlohmann::json j = sched;
+      j[key] = v;
+      refused([&] { diffusion::DdimScheduler::from_config(io::Config(j, "edited/scheduler_config.json")); }, key,
+              v.dump());
+    }
+  }
+  // numbers that must be finite and positive
+  for (const auto& [key, v] : std::vector<std::pair<std::string, nlohmann::json>>{
+           {"norm_eps", 0.0}, {"norm_eps", -1e-5}, {"norm_eps", 1e300}, {"freq_shift", 7.0}, {"mid_block_scale_factor", 0.0}}) {
+    nlohmann::json j = unet;
+    j[key] = v;
+    refused([&] { models::UNetConfig::parse(io::Config(j, "edited/unet/config.json")); }, key, v.dump());
+  }
+  for (const auto& v : std::vector<nlohmann::json>{0.0, -0.18215, 1e300}) {
+    nlohmann::json j = vae;
+    j["scaling_factor"] = v;
+    refused([&] { models::VaeConfig::parse(io::Config(j, "edited/vae/config.json")); }, "scaling_factor", v.dump());
+  }
+  for (const auto& [key, v] : std::vector<std::pair<std::string, nlohmann::json>>{
+           {"beta_start", 0.0}, {"beta_end", -0.02}, {"beta_end", 1.5}}) {
+    nlohmann::json j = sched;
+    j[key] = v;
+    refused([&] { diffusion::DdimScheduler::from_config(io::Config(j, "edited/scheduler_config.json")); }, key, v.dump());
+  }
+  // relations between fields: channels that do not split into the groups
+  nlohmann::json j = unet;
+  j["norm_num_groups"] = 3;
+  refused([&] { models::UNetConfig::parse(io::Config(j, "edited/unet/config.json")); }, "norm_num_groups", "3");
+  // the golden configs themselves still parse
+  EXPECT_NO_THROW(models::UNetConfig::parse(io::Config(unet, "unet")));
+  EXPECT_NO_THROW(models::VaeConfig::parse(io::Config(vae, "vae")));
+  EXPECT_NO_THROW(diffusion::DdimScheduler::from_config(io::Config(sched, "scheduler")));
 }

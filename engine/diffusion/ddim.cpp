@@ -41,12 +41,11 @@ std::vector<float> linspace_f32(float start, float end, int n) {
 
 DdimScheduler DdimScheduler::from_config(const io::Config& c) {
   DdimScheduler s;
-  const int n = static_cast<int>(c.integer("num_train_timesteps", 1000));
-  check(n >= 1 && n <= 100000, c.source(), ": num_train_timesteps out of range");
+  const int n = static_cast<int>(c.integer_in("num_train_timesteps", 1, 100000, 1000));
   check(!c.has("trained_betas"), c.source(), ": trained_betas is not supported");
   check(!c.boolean("rescale_betas_zero_snr", false), c.source(), ": rescale_betas_zero_snr is not supported");
   check(!c.boolean("thresholding", false), c.source(), ": thresholding is not supported");
-  const double b0 = c.number("beta_start", 0.0001), b1 = c.number("beta_end", 0.02);
+  const double b0 = c.number_in("beta_start", 1e-12, 0.999, 0.0001), b1 = c.number_in("beta_end", 1e-12, 0.999, 0.02);
   const std::string schedule = c.string("beta_schedule", "linear");
   std::vector<float> betas;
   if (schedule == "linear") {
@@ -72,7 +71,7 @@ DdimScheduler DdimScheduler::from_config(const io::Config& c) {
   s.spacing_ = c.string("timestep_spacing", "leading");
   check(s.spacing_ == "leading" || s.spacing_ == "trailing" || s.spacing_ == "linspace", c.source(),
         ": timestep_spacing '", s.spacing_, "' is not supported");
-  s.steps_offset_ = static_cast<int>(c.integer("steps_offset", 0));
+  s.steps_offset_ = static_cast<int>(c.integer_in("steps_offset", 0, n - 1, 0));
   check(!c.boolean("clip_sample", false), c.source(), ": clip_sample is not supported");
   return s;
 }

@@ -84,8 +84,11 @@ Manifest Manifest::load(const std::string& path) {
   if (c.has("unet_input_order")) m.unet_input_order = c.strings("unet_input_order");
   if (c.has("unet_output_order")) m.unet_output_order = c.strings("unet_output_order");
   m.depth_latent_init = c.string("depth_latent_init", "image_latent");
-  m.processing_res = static_cast<int>(c.integer("processing_res", 768));
+  m.processing_res = static_cast<int>(c.integer_in("processing_res", 8, 8192, 768));
   m.resize = c.string("resize", "squash");
+  // trained_steps: written by tools/train, for the model card
+  m.unknown_keys = c.unknown_keys({"unet_input_order", "unet_output_order", "depth_latent_init", "processing_res",
+                                   "resize", "trained_steps"});
   auto sorted = [](std::vector<std::string> v) {
     std::sort(v.begin(), v.end());
     return v;
@@ -96,7 +99,6 @@ Manifest Manifest::load(const std::string& path) {
         ": unet_output_order must list incident and depth once each");
   check(m.depth_latent_init == "image_latent" || m.depth_latent_init == "noise", path,
         ": depth_latent_init must be 'image_latent' or 'noise'");
-  check(m.processing_res >= 8 && m.processing_res <= 8192, path, ": processing_res out of range");
   check(m.resize == "squash" || m.resize == "letterbox", path, ": resize must be 'squash' or 'letterbox'");
   return m;
 }
@@ -127,6 +129,9 @@ Pipeline::Pipeline(Runtime& rt, const std::string& folder, DType precision, cons
   const fs::path dir(folder);
   check(fs::is_directory(dir), folder, ": model folder not found");
   manifest_ = Manifest::load(manifest_path.empty() ? (dir / "diffcalib.json").string() : manifest_path);
+  for (const std::string& key : manifest_.unknown_keys)
+    std::fprintf(stderr, "diffcalib: warning: %s: unknown key '%s' (ignored)\n",
+                 (manifest_path.empty() ? (dir / "diffcalib.json").string() : manifest_path).c_str(), key.c_str());
   unet_cfg_ = models::UNetConfig::parse(io::Config::load((dir / "unet" / "config.json").string()));
   vae_cfg_ = models::VaeConfig::parse(io::Config::load((dir / "vae" / "config.json").string()));
   scheduler_ = DdimScheduler::from_config(io::Config::load((dir / "scheduler" / "scheduler_config.json").string()));

@@ -27,6 +27,9 @@ struct Manifest {
   std::vector<std::string> unet_output_order{"incident", "depth"};
   int processing_res = 768;
   std::string resize = "squash";  // or "letterbox" (framing.h); the reference squashes
+  // Keys the file holds that nothing reads (a typo such as processing_resolution):
+  // the pipeline warns of them once on stderr.
+  std::vector<std::string> unknown_keys;
   static Manifest load(const std::string& path);  // defaults when the file does not exist
   bool depth_from_noise() const { return depth_latent_init == "noise"; }
   bool letterbox() const { return resize == "letterbox"; }

@@ -1,5 +1,8 @@
 #include "engine/io/config.h"
 
+#include <algorithm>
+#include <cmath>
+#include <cstdint>
 #include <fstream>
 #include <iterator>
 
@@ -18,6 +21,12 @@ nlohmann::json read_json(const std::string& path) {
   }
 }
 
+Config Config::load(const std::string& path) {
+  nlohmann::json j = read_json(path);
+  check(j.is_object(), path, ": must hold a JSON object");
+  return {std::move(j), path};
+}
+
 namespace {
 template <typename T>
 T need(const Config& c, const std::string& key, const std::optional<T>& fallback) {
@@ -29,10 +38,54 @@ T need(const Config& c, const std::string& key, const std::optional<T>& fallback
 }
 }  // namespace
 
+namespace {
+
+// An integer of the JSON as int64, refusing one past its range (nlohmann keeps those
+// as unsigned, and get<int64_t> would wrap them).
+int64_t as_int64(const nlohmann::json& v, const std::string& source, const std::string& key) {
+  check(v.is_number_integer(), source, ": '", key, "' must be an integer");
+  check(!v.is_number_unsigned() || v.get<uint64_t>() <= static_cast<uint64_t>(INT64_MAX), source, ": '", key,
+        "' is too large");
+  return v.get<int64_t>();
+}
+
+void check_range(int64_t v, int64_t lo, int64_t hi, const std::string& source, const std::string& key) {
+  check(v >= lo && v <= hi, source, ": '", key, "' is ", v, "; it must be between ", lo, " and ", hi);
+}
+
+}  // namespace
+
 int64_t Config::integer(const std::string& key, std::optional<int64_t> fallback) const {
   if (!has(key)) return need(*this, key, fallback);
-  check(j_[key].is_number_integer(), source_, ": '", key, "' must be an integer");
-  return j_[key].get<int64_t>();
+  return as_int64(j_[key], source_, key);
+}
+
+int64_t Config::integer_in(const std::string& key, int64_t lo, int64_t hi, std::optional<int64_t> fallback) const {
+  const int64_t v = integer(key, fallback);
+  check_range(v, lo, hi, source_, key);
+  return v;
+}
+
+std::vector<int64_t> Config::integers_in(const std::string& key, size_t count, int64_t lo, int64_t hi,
+                                         std::optional<int64_t> fallback) const {
+  std::vector<int64_t> v = integers(key, count, fallback);
+  for (int64_t x : v) check_range(x, lo, hi, source_, key);
+  return v;
+}
+
+double Config::number_in(const std::string& key, double lo, double hi, std::optional<double> fallback) const {
+  const double v = number(key, fallback);
+  check(std::isfinite(v) && v >= lo && v <= hi, source_, ": '", key, "' is ", v, "; it must be between ", lo, " and ",
+        hi);
+  return v;
+}
+
+std::vector<std::string> Config::unknown_keys(const std::vector<std::string>& known) const {
+  std::vector<std::string> out;
+  if (!j_.is_object()) return out;
+  for (auto it = j_.begin(); it != j_.end(); ++it)
+    if (std::find(known.begin(), known.end(), it.key()) == known.end()) out.push_back(it.key());
+  return out;
 }
 
 double Config::number(const std::string& key, std::optional<double> fallback) const {
@@ -69,12 +122,12 @@ std::vector<int64_t> Config::integers(const std::string& key, size_t count, std:
     return std::vector<int64_t>(count, *fallback);
   }
   const auto& v = j_[key];
-  if (v.is_number_integer()) return std::vector<int64_t>(count, v.get<int64_t>());
+  if (v.is_number_integer()) return std::vector<int64_t>(count, as_int64(v, source_, key));
   check(v.is_array() && v.size() == count, source_, ": '", key, "' must be an integer or a list of ", count);
   std::vector<int64_t> out;
   for (auto& x : v) {
     check(x.is_number_integer(), source_, ": '", key, "' must hold integers");
-    out.push_back(x.get<int64_t>());
+    out.push_back(as_int64(x, source_, key));
   }
   return out;
 }

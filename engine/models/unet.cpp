@@ -10,38 +10,44 @@ namespace diffcalib::models {
 
 UNetConfig UNetConfig::parse(const io::Config& c) {
   UNetConfig u;
-  u.in_channels = c.integer("in_channels", 4);
-  u.out_channels = c.integer("out_channels", 4);
+  // Ranges before use: nothing below divides by or narrows a value that is not checked.
+  constexpr int64_t kMaxChannels = 1 << 16;
+  u.in_channels = c.integer_in("in_channels", 1, kMaxChannels, 4);
+  u.out_channels = c.integer_in("out_channels", 1, kMaxChannels, 4);
   u.down_block_types = c.strings("down_block_types");
   u.up_block_types = c.strings("up_block_types");
   u.mid_block_type = c.string("mid_block_type", "UNetMidBlock2DCrossAttn");
   const size_t n = u.down_block_types.size();
-  check(n >= 1 && u.up_block_types.size() == n, c.source(), ": down_block_types and up_block_types must have the same length");
-  u.block_out_channels = c.integers("block_out_channels", n);
-  u.layers_per_block = static_cast<int>(c.integer("layers_per_block", 2));
+  check(n >= 1 && n <= 8 && u.up_block_types.size() == n, c.source(),
+        ": down_block_types and up_block_types must have the same length, 1 to 8");
+  u.block_out_channels = c.integers_in("block_out_channels", n, 1, kMaxChannels);
+  u.layers_per_block = static_cast<int>(c.integer_in("layers_per_block", 1, 64, 2));
   // diffusers' quirk: without num_attention_heads, attention_head_dim is the number of heads.
-  u.heads = c.has("num_attention_heads") ? c.integers("num_attention_heads", n) : c.integers("attention_head_dim", n, 8);
-  u.transformer_layers = c.integers("transformer_layers_per_block", n, 1);
-  u.cross_attention_dim = c.integer("cross_attention_dim", 1280);
+  u.heads = c.has("num_attention_heads") ? c.integers_in("num_attention_heads", n, 1, 4096)
+                                         : c.integers_in("attention_head_dim", n, 1, 4096, 8);
+  u.transformer_layers = c.integers_in("transformer_layers_per_block", n, 1, 64, 1);
+  u.cross_attention_dim = c.integer_in("cross_attention_dim", 1, kMaxChannels, 1280);
   u.use_linear_projection = c.boolean("use_linear_projection", false);
   u.upcast_attention = c.boolean("upcast_attention", false);
-  u.norm_num_groups = static_cast<int>(c.integer("norm_num_groups", 32));
-  u.norm_eps = static_cast<float>(c.number("norm_eps", 1e-5));
+  u.norm_num_groups = static_cast<int>(c.integer_in("norm_num_groups", 1, 4096, 32));
+  u.norm_eps = static_cast<float>(c.number_in("norm_eps", 1e-12, 1.0, 1e-5));
   u.flip_sin_to_cos = c.boolean("flip_sin_to_cos", true);
-  u.freq_shift = static_cast<float>(c.number("freq_shift", 0));
-  u.conv_in_kernel = static_cast<int>(c.integer("conv_in_kernel", 3));
-  u.conv_out_kernel = static_cast<int>(c.integer("conv_out_kernel", 3));
-  u.mid_block_scale_factor = static_cast<float>(c.number("mid_block_scale_factor", 1));
+  u.freq_shift = static_cast<float>(c.number_in("freq_shift", 0.0, 1.0, 0.0));
+  u.conv_in_kernel = static_cast<int>(c.integer_in("conv_in_kernel", 1, 7, 3));
+  u.conv_out_kernel = static_cast<int>(c.integer_in("conv_out_kernel", 1, 7, 3));
+  check(u.conv_in_kernel % 2 == 1 && u.conv_out_kernel % 2 == 1, c.source(),
+        ": conv_in_kernel and conv_out_kernel must be odd (the convolutions keep the size)");
+  u.mid_block_scale_factor = static_cast<float>(c.number_in("mid_block_scale_factor", 1e-6, 1e6, 1.0));
   for (const auto& t : u.down_block_types)
     check(t == "CrossAttnDownBlock2D" || t == "DownBlock2D", c.source(), ": unsupported down block type '", t, "'");
   for (const auto& t : u.up_block_types)
     check(t == "CrossAttnUpBlock2D" || t == "UpBlock2D", c.source(), ": unsupported up block type '", t, "'");
   check(u.mid_block_type == "UNetMidBlock2DCrossAttn", c.source(), ": unsupported mid block type '", u.mid_block_type, "'");
   for (size_t i = 0; i < n; ++i) {
-    check(u.block_out_channels[i] > 0 && u.block_out_channels[i] % u.norm_num_groups == 0, c.source(),
-          ": block_out_channels must be multiples of norm_num_groups");
-    check(u.heads[i] > 0 && u.block_out_channels[i] % u.heads[i] == 0, c.source(), ": ", u.block_out_channels[i],
-          " channels do not split into ", u.heads[i], " heads");
+    check(u.block_out_channels[i] % u.norm_num_groups == 0, c.source(), ": 'block_out_channels' ",
+          u.block_out_channels[i], " is not a multiple of 'norm_num_groups' ", u.norm_num_groups);
+    check(u.block_out_channels[i] % u.heads[i] == 0, c.source(), ": 'block_out_channels' ", u.block_out_channels[i],
+          " does not split into ", u.heads[i], " heads ('attention_head_dim' or 'num_attention_heads')");
   }
   for (const char* key : {"class_embed_type", "addition_embed_type", "encoder_hid_dim", "time_cond_proj_dim"})
     check(!c.has(key), c.source(), ": '", key, "' is not supported");

@@ -22,20 +22,24 @@ Value mid_block(const Scope& m, Value h, const VaeConfig& c) {
 
 VaeConfig VaeConfig::parse(const io::Config& c) {
   VaeConfig v;
-  v.in_channels = c.integer("in_channels", 3);
-  v.out_channels = c.integer("out_channels", 3);
-  v.latent_channels = c.integer("latent_channels", 4);
+  // Ranges before use: nothing below divides by or narrows a value that is not checked.
+  constexpr int64_t kMaxChannels = 1 << 16;
+  v.in_channels = c.integer_in("in_channels", 1, kMaxChannels, 3);
+  v.out_channels = c.integer_in("out_channels", 1, kMaxChannels, 3);
+  v.latent_channels = c.integer_in("latent_channels", 1, 1024, 4);
   auto down = c.strings("down_block_types"), up = c.strings("up_block_types");
-  check(!down.empty() && down.size() == up.size(), c.source(), ": down_block_types and up_block_types must match");
+  check(!down.empty() && down.size() <= 8 && down.size() == up.size(), c.source(),
+        ": down_block_types and up_block_types must match, 1 to 8");
   for (auto& t : down) check(t == "DownEncoderBlock2D", c.source(), ": unsupported down block type '", t, "'");
   for (auto& t : up) check(t == "UpDecoderBlock2D", c.source(), ": unsupported up block type '", t, "'");
-  v.block_out_channels = c.integers("block_out_channels", down.size());
-  v.layers_per_block = static_cast<int>(c.integer("layers_per_block", 1));
-  v.norm_num_groups = static_cast<int>(c.integer("norm_num_groups", 32));
-  v.scaling_factor = static_cast<float>(c.number("scaling_factor", 0.18215));
+  v.block_out_channels = c.integers_in("block_out_channels", down.size(), 1, kMaxChannels);
+  v.layers_per_block = static_cast<int>(c.integer_in("layers_per_block", 1, 64, 1));
+  v.norm_num_groups = static_cast<int>(c.integer_in("norm_num_groups", 1, 4096, 32));
+  v.scaling_factor = static_cast<float>(c.number_in("scaling_factor", 1e-6, 1e6, 0.18215));
   v.mid_block_add_attention = c.boolean("mid_block_add_attention", true);
   for (int64_t ch : v.block_out_channels)
-    check(ch > 0 && ch % v.norm_num_groups == 0, c.source(), ": block_out_channels must be multiples of norm_num_groups");
+    check(ch % v.norm_num_groups == 0, c.source(), ": 'block_out_channels' ", ch,
+          " is not a multiple of 'norm_num_groups' ", v.norm_num_groups);
   return v;
 }
 
