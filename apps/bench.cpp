@@ -387,15 +387,16 @@ void add_bench_command(CLI::App& app) {
   CLI::App* cmd = app.add_subcommand("bench", "time kernels (GPU timestamps) beside OpenBLAS sgemm");
   cmd->add_option("--model", o->model, "time the whole pipeline on this model folder (random weights are fine)");
   cmd->add_option("--processing-res", o->processing_res, "with --model: N or WxH (default: the folder's)");
-  cmd->add_option("--ensemble", o->ensemble, "with --model: members in the U-Net batch (1)");
-  cmd->add_option("--steps", o->steps, "with --model: DDIM steps (2)");
-  cmd->add_option("--max-device-memory", o->max_device_memory_gib, "GiB the allocator may reserve (default: the device heap; 3/4 of RAM on CPU devices)");
+  cmd->add_option("--ensemble", o->ensemble, "with --model: members in the U-Net batch (1)")->check(integer_in(1, 1000));
+  cmd->add_option("--steps", o->steps, "with --model: DDIM steps (2)")->check(integer_in(1, 1000));
+  cmd->add_option("--max-device-memory", o->max_device_memory_gib, "GiB the allocator may reserve (default: the device heap; 3/4 of RAM on CPU devices)")
+      ->check(finite_in(0, 1e6));
   cmd->add_option("--op", o->op, "gemm | geglu | matmul | conv | attention | groupnorm (default: all SD-2.1 768x768 shapes)");
   cmd->add_option("--shape", o->shape,
                   "gemm M,N,K | geglu M,N,K | matmul B,M,N,K | conv B,Ci,H,W,Co,k | attention B,Nq,Nk,heads,D | groupnorm B,C,H,W");
   cmd->add_option("--precision", o->precision, "fp32 | fp16");
   cmd->add_option("--device", o->device, "device index or name substring");
-  cmd->add_option("--reps", o->reps, "timed repetitions (median reported)");
+  cmd->add_option("--reps", o->reps, "timed repetitions (median reported)")->check(integer_in(1, 100000));
   cmd->add_flag("--json", o->json, "one JSON object per line");
   cmd->add_flag("--random-weights", o->random_weights,
                 "with --model: read only the configs and use random weights (no checkpoint needed)");

@@ -5,6 +5,7 @@
 #include <csignal>
 #include <cstdio>
 #include <filesystem>
+#include <map>
 #include <iostream>
 #include <tuple>
 
@@ -122,6 +123,7 @@ io::LoadedImage load_quietly(const std::string& path, double max_pixels) {
 
 void report(const CalibrateOptions& o, const calib::Calibration& c, const std::string& out_dir) {
   c.write(out_dir);
+  for (const std::string& w : c.warnings) std::fprintf(stderr, "%s: warning: %s\n", c.source.c_str(), w.c_str());
   if (o.json) {
     std::cout << c.intrinsics_json().dump(2) << std::endl;
   } else if (!o.quiet) {
@@ -139,6 +141,16 @@ void run_calibrate(const CalibrateOptions& o) {
   check(o.noise.empty() || o.images.size() == 1, "--noise applies to one image");
   check(!(o.keep_going && o.shared), "--keep-going does not apply to --shared (one solve needs every image)");
   for (const auto& img : o.images) check(fs::exists(img), img, ": no such file");
+  // one folder an image: two that would share one are refused before any work
+  if (o.images.size() > 1) {
+    std::map<std::string, std::string> folder_of;
+    for (const auto& img : o.images) {
+      const std::string folder = (fs::path(o.out) / fs::path(img).stem()).string();
+      auto [it, fresh] = folder_of.emplace(folder, img);
+      check(fresh, it->second, " and ", img, " would both write ", folder,
+            " (one folder per file name): give them different names or separate runs");
+    }
+  }
   check(o.max_device_memory_gib >= 0, "--max-device-memory must not be negative");
   calib::CalibratorOptions opts;
   opts.model = o.model;
@@ -232,7 +244,13 @@ void run_solve(const SolveOptions& o) {
   calib::SolverOptions so = calib::solver_options(o.reference_quirks, aspect);
   calib::Solution s = o.solver == "1dof" ? calib::solve_1dof(map, so) : calib::solve_4dof(map, so);
   calib::Intrinsics k = s.k.rescaled(iw, ih);
+  const std::string impossible = calib::impossible_camera(k);
+  check(impossible.empty(), o.incident, ": no camera: ", impossible,
+        "; the map does not describe a pinhole camera (a channel flipped or out of order?)");
   nlohmann::json j = calib::camera_json(k);
+  const std::vector<std::string> warnings = calib::camera_warnings(k);
+  for (const std::string& w : warnings) std::fprintf(stderr, "%s: warning: %s\n", o.incident.c_str(), w.c_str());
+  if (!warnings.empty()) j["warnings"] = warnings;
   j["solver"] = o.solver;
   j["inlier_ratio_x"] = s.inlier_ratio_x;
   j["inlier_ratio_y"] = s.inlier_ratio_y;
@@ -250,18 +268,20 @@ void add_calibrate_command(CLI::App& app) {
   c->add_option("IMAGE", o->images, "input images")->required();
   c->add_option("--model", o->model, "DiffCalib model folder (default: the shipped model)");
   c->add_option("--out", o->out, "output folder (several images: one subfolder per image)");
-  c->add_option("--steps", o->steps, "DDIM steps (10)");
-  c->add_option("--ensemble", o->ensemble, "ensemble members (10)");
-  c->add_option("--seed", o->seed, "seed of the initial noise (42)");
+  c->add_option("--steps", o->steps, "DDIM steps (10)")->check(integer_in(1, 1000));
+  c->add_option("--ensemble", o->ensemble, "ensemble members (10)")->check(integer_in(1, 1000));
+  c->add_option("--seed", o->seed, "seed of the initial noise (42)")->check(whole_number(UINT64_MAX));
   c->add_option("--noise", o->noise, "float32 [E, C, h, w] initial latents instead of the generator");
   c->add_option("--processing-res", o->processing_res, "N or WxH (default: the model's diffcalib.json)");
   c->add_option("--precision", o->precision, "fp16 | fp32 (fp32)");
   c->add_option("--solver", o->solver, "4dof | 1dof (4dof)");
   c->add_option("--device", o->device, "Vulkan device index or name substring");
-  c->add_option("--batch", o->batch, "ensemble members per U-Net batch (default: all)");
-  c->add_option("--max-pixels", o->max_pixels, "refuse larger images before decoding (100e6)");
+  c->add_option("--batch", o->batch, "ensemble members per U-Net batch (default: all)")->check(integer_in(0, 1000));
+  c->add_option("--max-pixels", o->max_pixels, "refuse larger images before decoding (100e6)")
+      ->check(finite_in(1, 1e12));
   c->add_option("--max-device-memory", o->max_device_memory_gib,
-                "GiB of device memory to use at most (default: the device heap; 3/4 of RAM on CPU devices)");
+                "GiB of device memory to use at most (default: the device heap; 3/4 of RAM on CPU devices)")
+      ->check(finite_in(0, 1e6));
   c->add_flag("--reference-quirks", o->reference_quirks, "reproduce the reference solver (8-bit map, 4/3, no refinement)");
   c->add_flag("--shared", o->shared, "one camera for all images: pool their incident maps into one solve");
   c->add_flag("--keep-going", o->keep_going, "several images: skip one that fails, report it, and go on (exit 1 at the end)");

@@ -146,17 +146,20 @@ void add_eval_command(CLI::App& app) {
   c->add_option("--out", o->out, "folder for eval.json and report.html (diffcalib-eval)");
   c->add_option("--baseline-from", o->baseline_from,
                 "cameras.json whose mean focal (at the image centre) is scored as a trivial baseline");
-  c->add_option("--steps", o->steps, "DDIM steps (10)");
-  c->add_option("--ensemble", o->ensemble, "ensemble members (10)");
-  c->add_option("--seed", o->seed, "seed of the initial noise (42)");
-  c->add_option("--limit", o->limit, "at most this many images per dataset");
+  c->add_option("--steps", o->steps, "DDIM steps (10)")->check(integer_in(1, 1000));
+  c->add_option("--ensemble", o->ensemble, "ensemble members (10)")->check(integer_in(1, 1000));
+  c->add_option("--seed", o->seed, "seed of the initial noise (42)")->check(whole_number(UINT64_MAX));
+  c->add_option("--limit", o->limit, "at most this many images per dataset")->check(integer_in(0, INT32_MAX));
   c->add_option("--processing-res", o->processing_res, "N or WxH (default: the model's diffcalib.json)");
   c->add_option("--precision", o->precision, "fp16 | fp32 (fp32)");
   c->add_option("--device", o->device, "Vulkan device index or name substring");
-  c->add_option("--f-threshold", o->f_threshold, "F-score distance threshold, depth units (0.05)");
-  c->add_option("--max-depth", o->max_depth, "ignore ground-truth depth beyond this (0: no limit)");
-  c->add_option("--cloud-points", o->cloud_points, "points per cloud for Chamfer and F-score (20000)");
-  c->add_option("--max-pixels", o->max_pixels, "refuse larger images before decoding (100e6)");
+  c->add_option("--f-threshold", o->f_threshold, "F-score distance threshold, depth units (0.05)")
+      ->check(finite_in(1e-12, 1e12));
+  c->add_option("--max-depth", o->max_depth, "ignore ground-truth depth beyond this (0: no limit)")
+      ->check(finite_in(0, 1e12));
+  c->add_option("--cloud-points", o->cloud_points, "points per cloud for Chamfer and F-score (20000)")
+      ->check(integer_in(16, 100000000));
+  c->add_option("--max-pixels", o->max_pixels, "refuse larger images before decoding (100e6)")->check(finite_in(1, 1e12));
   c->add_flag("--quiet", o->quiet, "no progress on stderr");
   c->callback([o] { run_eval(*o); });
 }

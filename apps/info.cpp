@@ -225,13 +225,14 @@ void add_info_command(CLI::App& app) {
                   "device index or name substring (default: DIFFCALIB_DEVICE, then best); with DIR, plan for that "
                   "device (its kernels and per-binding limit)");
   cmd->add_option("--processing-res", o->processing_res, "N or WxH (default: the folder's diffcalib.json, else 768)");
-  cmd->add_option("--batch", o->batch, "ensemble members per U-Net batch (default 10)");
+  cmd->add_option("--batch", o->batch, "ensemble members per U-Net batch (default 10)")->check(integer_in(1, 1000));
   cmd->add_option("--precision", o->precision, "fp16 | fp32 (default fp16)");
   cmd->add_option("--kernels", o->kernels,
                   "gpu | cpu: memory of the GPU kernels (default) or of CPU devices' (Winograd weights in fp32: "
                   "4x, 8x in fp16); not with --device");
   cmd->add_option("--max-device-memory", o->max_device_memory_gib,
-                  "GiB: show how a run fits this budget (members per U-Net call, VAE decode tiles)");
+                  "GiB: show how a run fits this budget (members per U-Net call, VAE decode tiles)")
+      ->check(finite_in(0, 1e6));
   cmd->add_flag("--check", o->check,
                  "without DIR: also run each kernel family on the device in fp32 and fp16 against its CPU "
                  "reference; exit 1 if one differs");

@@ -32,7 +32,10 @@ int run_app(CLI::App& app, int argc, char** argv, const char* program) {
   try {
     app.parse(argc, argv);
   } catch (const CLI::ParseError& e) {
-    return app.exit(e);
+    if (e.get_exit_code() == 0) return app.exit(e);  // --help, --version
+    // one line, as every other failure (CLI11's own ending adds a second)
+    std::fprintf(stderr, "%s: error: %s\n", program, e.what());
+    return 1;
   } catch (const std::bad_alloc&) {
     std::fprintf(stderr, "%s: error: out of host memory\n", program);
     return 1;

@@ -165,6 +165,12 @@ Calibration Calibrator::finish(Inference inference, const Solution& s, bool shar
   static_cast<Inference&>(c) = std::move(inference);
   c.solution = s;
   c.k = c.solution.k.rescaled(c.image.width, c.image.height);
+  // a map that no pinhole camera makes (a broken model, a canvas too small to show
+  // one) is not a result
+  const std::string impossible = impossible_camera(c.k);
+  check(impossible.empty(), c.source.empty() ? std::string("the image") : c.source, ": no camera: ", impossible,
+        "; the incident map does not describe a pinhole camera");
+  c.warnings = camera_warnings(c.k);
   c.shared = shared;
   const std::vector<HostTensor>& members = c.run.member_incident;
   if (c.options.member_spread && !members.empty()) {
@@ -220,6 +226,7 @@ nlohmann::json Calibration::intrinsics_json() const {
   j["steps"] = options.steps;
   j["seed"] = from_noise_file ? nlohmann::json(nullptr) : nlohmann::json(options.seed);
   j["reference_quirks"] = options.reference_quirks;
+  if (!warnings.empty()) j["warnings"] = warnings;
   const DepthToPoints dp;
   j["depth_to_points"] = {{"method", "affine: z = near + (far - near) * min-max normalised depth"},
                           {"depth", pcd_model ? "members aligned (scale, shift) and median-reduced" : "depth.npy"},

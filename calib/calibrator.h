@@ -75,6 +75,9 @@ struct Calibration : Inference {
   Solution solution;                // at processing size (the region), with inlier ratios
   double fx_std = 0, fy_std = 0;    // over the members, each map solved alone (input size)
   bool shared = false;              // solved together with other images of one camera
+  // What is suspect about the camera (camera_warnings): intrinsics.json "warnings",
+  // and one stderr line each from the command line.
+  std::vector<std::string> warnings;
 
   // intrinsics.json (docs/cli-and-model.md).
   nlohmann::json intrinsics_json() const;

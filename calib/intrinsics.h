@@ -3,6 +3,8 @@
 // normalised, z > 0. Maps are [H, W, 3] float.
 #pragma once
 #include <cstdint>
+#include <string>
+#include <vector>
 
 #include "engine/graph/tensor.h"
 
@@ -18,5 +20,12 @@ struct Intrinsics {
 };
 
 HostTensor incident_map(const Intrinsics& k);
+
+// Why `k` cannot be a camera (a focal length that is not a positive, finite number),
+// or empty when it can.
+std::string impossible_camera(const Intrinsics& k);
+// What is possible but suspect about `k`: a principal point more than half the
+// image beyond its edges. Empty when nothing is.
+std::vector<std::string> camera_warnings(const Intrinsics& k);
 
 }  // namespace diffcalib::calib

@@ -23,4 +23,23 @@ expect_error "geglu --shape is M,N,K" bench --op geglu --shape 4,4
 expect_error "its tensors need 19073493 MiB, more than the device's" bench --op geglu --shape 1000000,1000000,1000000
 # 1.6 GB of weights: more than lavapipe's 128 MiB binding (a GPU with 4 GiB bindings would run it)
 expect_error "operand (400000000 elements) exceeds the device's binding limit" bench --op gemm --shape 4,20000,20000
+# flags parsed into their real range, or refused in one line (a negative seed used
+# to wrap to 2^64 - 1, NaN and 1e30 to turn the size guard off)
+src=$(dirname "$0")/..
+img="$src/examples/street.png"
+expect_error "--seed: 'abc' is not a whole number" calibrate "$img" --seed abc
+expect_error "--seed: '-1' is not a whole number" calibrate "$img" --seed -1
+expect_error "--seed: '18446744073709551616' is past 2^64 - 1" calibrate "$img" --seed 18446744073709551616
+expect_error "--batch: '-5' must be between 0 and 1000" calibrate "$img" --batch -5
+expect_error "--max-pixels: '-1' must be between 1 and" calibrate "$img" --max-pixels -1
+expect_error "--max-pixels: 'nan' must be between 1 and" calibrate "$img" --max-pixels nan
+expect_error "--max-pixels: '1e30' must be between 1 and" calibrate "$img" --max-pixels 1e30
+expect_error "--steps: '0' must be between 1 and 1000" calibrate "$img" --steps 0
+expect_error "--ensemble: '99999999999' must be between 1 and 1000" calibrate "$img" --ensemble 99999999999
+expect_error "--max-device-memory: 'inf' must be between 0 and" calibrate "$img" --max-device-memory inf
+expect_error "--limit: '-3' must be between 0 and" eval "$src/examples" --limit -3
+expect_error "--f-threshold: 'nan' must be between" eval "$src/examples" --f-threshold nan
+expect_error "--reps: '0' must be between 1 and" bench --op gemm --reps 0
+expect_error "--batch: '0' must be between 1 and 1000" info "$src/tests/data/sd21-config" --batch 0
+expect_error "IMAGE is required" calibrate
 exit $status

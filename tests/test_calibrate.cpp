@@ -12,6 +12,7 @@
 #include <cstdio>
 #include <filesystem>
 #include <fstream>
+#include <random>
 
 // the same configuration as calib/pointcloud.cpp, which holds the implementation
 #define TINYGLTF_NO_STB_IMAGE
@@ -19,6 +20,7 @@
 #define TINYGLTF_NO_EXTERNAL_IMAGE
 #include <tiny_gltf.h>
 
+#include "calib/intrinsics.h"
 #include "engine/io/image.h"
 #include "engine/io/npy.h"
 #include "tests/testing.h"
@@ -33,6 +35,16 @@ const std::string kSrc = DIFFCALIB_SOURCE_DIR;
 const std::string kGolden = kSrc + "/tests/golden/";
 
 CliRun run_cli(const std::string& args) { return run_command(std::string(DIFFCALIB_BINARY) + " " + args); }
+
+// Lines of stderr other than warnings (the golden models' random weights give odd
+// cameras, which are flagged on stderr).
+int64_t lines_but_warnings(const std::string& err) {
+  int64_t n = 0;
+  size_t start = 0;
+  for (size_t end; (end = err.find('\n', start)) != std::string::npos; start = end + 1)
+    if (err.substr(start, end - start).find(": warning: ") == std::string::npos) ++n;
+  return n;
+}
 
 class CalibrateCli : public TempDirTest {
  protected:
@@ -216,13 +228,13 @@ TEST_F(CalibrateCli, KeepGoingSkipsTheImagesThatFail) {
   EXPECT_TRUE(fs::exists(dir_ / "out/c/intrinsics.json"));  // went on past b
   EXPECT_NE(r.err.find("b.png: skipped: "), std::string::npos) << r.err;
   EXPECT_NE(r.err.find("error: 1 of 3 images failed"), std::string::npos) << r.err;
-  EXPECT_EQ(std::count(r.err.begin(), r.err.end(), '\n'), 2) << r.err;
+  EXPECT_EQ(lines_but_warnings(r.err), 2) << r.err;
   // without it the run stops at b
   CliRun s = run_cli("calibrate " + images + args + (dir_ / "out2").string());
   EXPECT_NE(s.code, 0);
   EXPECT_TRUE(fs::exists(dir_ / "out2/a/intrinsics.json"));
   EXPECT_FALSE(fs::exists(dir_ / "out2/c/intrinsics.json"));
-  EXPECT_EQ(std::count(s.err.begin(), s.err.end(), '\n'), 1) << s.err;
+  EXPECT_EQ(lines_but_warnings(s.err), 1) << s.err;
   CliRun t = run_cli("calibrate " + images + args + (dir_ / "out3").string() + " --keep-going --shared");
   EXPECT_NE(t.err.find("--keep-going does not apply to --shared"), std::string::npos) << t.err;
 }
@@ -500,8 +512,55 @@ TEST_F(CalibrateCli, BrokenConfigsEndWithOneLine) {
   std::ofstream(model / "diffcalib.json") << manifest.dump();
   CliRun r = run_cli("calibrate " + image + " --processing-res 64x48 --quiet --out " + (dir_ / "typo").string());
   EXPECT_EQ(r.code, 0) << r.err;
-  EXPECT_NE(r.err.find("unknown key 'processing_resolution' (ignored)"), std::string::npos) << r.err;
-  EXPECT_EQ(std::count(r.err.begin(), r.err.end(), '\n'), 1) << r.err;
+  EXPECT_NE(r.err.find("warning: " + (model / "diffcalib.json").string() + ": unknown key 'processing_resolution' (ignored)"),
+            std::string::npos) << r.err;
+  EXPECT_EQ(r.err.find("error"), std::string::npos) << r.err;
   std::ofstream(model / "diffcalib.json") << "[1, 2]";
   expect_refused("calibrate " + image, "diffcalib.json: must hold a JSON object");
+}
+
+// A map no pinhole camera makes is not a result: one with its y channel flipped
+// solves to a negative fy, which `solve` refuses naming the reason. A camera whose
+// principal point lies far outside the image is kept, and flagged in the JSON and
+// on stderr.
+TEST_F(CalibrateCli, ImpossibleCamerasAreRefusedAndOddOnesFlagged) {
+  calib::Intrinsics k{80, 80, 32, 24, 64, 48};
+  HostTensor map = calib::incident_map(k);
+  for (int64_t p = 0; p < 64 * 48; ++p) map.data[static_cast<size_t>(p * 3 + 1)] *= -1;
+  std::mt19937 rng(3);  // a little noise, as a network's map has: the exact flip has no line fit at all
+  for (float& v : map.data) v += 0.04f * (static_cast<float>(rng()) / 4294967296.0f - 0.5f);
+  io::write_npy((dir_ / "flipped.npy").string(), map);
+  expect_refused("solve " + (dir_ / "flipped.npy").string(), "a focal length must be positive and finite");
+  calib::Intrinsics off{80, 80, 3 * 64, 24, 64, 48};  // cx three widths to the right
+  io::write_npy((dir_ / "off.npy").string(), calib::incident_map(off));
+  CliRun r = run_cli("solve " + (dir_ / "off.npy").string() + " --json");
+  ASSERT_EQ(r.code, 0) << r.err;
+  EXPECT_NE(r.err.find("warning: the principal point"), std::string::npos) << r.err;
+  const nlohmann::json j = nlohmann::json::parse(r.out);
+  ASSERT_TRUE(j.contains("warnings")) << r.out;
+  EXPECT_NE(j["warnings"][0].get<std::string>().find("beyond its edges"), std::string::npos);
+  EXPECT_NEAR(j["cx"].get<double>(), 192, 1);
+}
+
+// Two inputs with one file name would write one folder; the run is refused before
+// any work, naming both.
+TEST_F(CalibrateCli, InputsThatWouldShareAFolderAreRefused) {
+  fs::create_directories(dir_ / "a");
+  fs::create_directories(dir_ / "b");
+  fs::copy_file(kGolden + "pipeline_image.ppm", dir_ / "a/x.ppm");
+  fs::copy_file(kGolden + "pipeline_image.ppm", dir_ / "b/x.ppm");
+  expect_refused("calibrate " + (dir_ / "a/x.ppm").string() + " " + (dir_ / "b/x.ppm").string() + " --model " + kGolden,
+                 "would both write");
+}
+
+// --noise with a NaN is refused before the run, as the parameter it is (the run
+// used to end in the U-Net's "non-finite values" advising fp32 in an fp32 run).
+TEST_F(CalibrateCli, NonFiniteNoiseIsRefused) {
+  HostTensor noise = io::read_npy(kGolden + "pipeline_best_noise.npy");
+  noise.data[5] = std::nanf("");
+  io::write_npy((dir_ / "nan.npy").string(), noise);
+  expect_refused("calibrate " + kGolden + "pipeline_image.ppm --model " + kGolden +
+                     " --processing-res 64x48 --ensemble 3 --steps 4 --precision fp32 --quiet --noise " +
+                     (dir_ / "nan.npy").string(),
+                 "--noise holds a value that is not finite");
 }

@@ -31,10 +31,11 @@ void report(const RunOptions& o, Progress::Stage stage, int64_t done, int64_t to
   if (o.progress && !o.progress(Progress{stage, done, total})) throw Cancelled();
 }
 
-void check_finite(const std::vector<float>& v, const char* stage) {
+void check_finite(const std::vector<float>& v, const char* stage, DType precision) {
   for (float x : v)
     check(std::isfinite(x), "the network produced non-finite values in the ", stage,
-          " (try fp32 precision; the model or its weights may be broken)");
+          precision == DType::f16 ? " (try fp32 precision; the model or its weights may be broken)"
+                                  : " (the model or its weights may be broken)");
 }
 
 }  // namespace
@@ -303,7 +304,7 @@ std::vector<float> Pipeline::decode_window(const std::vector<float>& z, int64_t 
     dec.run();
     std::vector<float> img = dec.read("image").data;
     if (all_finite(img)) return img;
-    check_finite(dt == DType::f16 ? std::vector<float>{} : img, "VAE decoder");
+    check_finite(dt == DType::f16 ? std::vector<float>{} : img, "VAE decoder", dt);
     note_fp16_overflow("VAE decoder");
     if (fell_back) *fell_back = true;
   }
@@ -383,7 +384,7 @@ RunResult Pipeline::run(const HostTensor& image, const RunOptions& o) {
     enc.run();
     rgb = enc.read("mean").data;
     if (all_finite(rgb)) break;
-    check_finite(dt == DType::f16 ? std::vector<float>{} : rgb, "VAE encoder");
+    check_finite(dt == DType::f16 ? std::vector<float>{} : rgb, "VAE encoder", dt);
     note_fp16_overflow("VAE encoder");
     r.vae_fp32_fallback = true;
   }
@@ -398,6 +399,7 @@ RunResult Pipeline::run(const HostTensor& image, const RunOptions& o) {
     noise = *o.noise;
     check_parameter(noise.shape == Shape{E, nc, h, w}, "noise", "must be float32 ", to_string(Shape{E, nc, h, w}),
           " (ensemble, ", nc, " channels, latent height, width), not ", noise.shape);
+    for (float v : noise.data) check_parameter(std::isfinite(v), "noise", "holds a value that is not finite (", v, ")");
   } else {
     noise = HostTensor({E, nc, h, w});
     util::NormalGenerator gen(o.seed);
@@ -437,7 +439,7 @@ RunResult Pipeline::run(const HostTensor& image, const RunOptions& o) {
       net.run();
       r.step_ms.push_back(ms_since(step_start));
       HostTensor pred = net.read("out");
-      check_finite(pred.data, "U-Net");
+      check_finite(pred.data, "U-Net", precision_);
       for (int64_t i = 0; i < nb; ++i) {
         const float* p = pred.data.data() + i * 2 * plane;
         for (int k = 0; k < 2; ++k) {
