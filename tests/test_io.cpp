@@ -80,6 +80,19 @@ TEST_F(IoTest, SafetensorsRefusesMalformedFiles) {
                "8 bytes for shape [3]");
   expect_error([&] { io::open_safetensors(write("neg", safetensors(R"({"a":{"dtype":"F32","shape":[-1],"data_offsets":[0,4]}})", "1234"))); },
                "negative dimension");
+  // the tensors must tile the data section: overlapping offsets (two tensors sharing
+  // bytes), a gap between tensors, or bytes after the last are refused
+  expect_error([&] { io::open_safetensors(write("overlap", safetensors(
+                   R"({"a":{"dtype":"F32","shape":[2],"data_offsets":[0,8]},"b":{"dtype":"F32","shape":[2],"data_offsets":[4,12]}})",
+                   "123456789012"))); }, "overlap");
+  expect_error([&] { io::open_safetensors(write("same", safetensors(
+                   R"({"a":{"dtype":"F32","shape":[2],"data_offsets":[0,8]},"b":{"dtype":"F32","shape":[2],"data_offsets":[0,8]}})",
+                   "12345678"))); }, "overlap");
+  expect_error([&] { io::open_safetensors(write("gap", safetensors(
+                   R"({"a":{"dtype":"F32","shape":[1],"data_offsets":[0,4]},"b":{"dtype":"F32","shape":[1],"data_offsets":[8,12]}})",
+                   "123456789012"))); }, "4 bytes before tensor 'b' belong to no tensor");
+  expect_error([&] { io::open_safetensors(write("tail", safetensors(good, "1234567890"))); },
+               "2 bytes at the end of the data section belong to no tensor");
   // every truncation of a real checkpoint is refused cleanly
   std::string real = read_all(kGolden + "unet/diffusion_pytorch_model.safetensors");
   for (size_t cut : {size_t(7), size_t(100), real.size() / 2, real.size() - 1})

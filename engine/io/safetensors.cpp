@@ -1,7 +1,11 @@
 // safetensors reader: https://github.com/huggingface/safetensors (format only).
 #include <nlohmann/json.hpp>
 
+#include <algorithm>
 #include <cstring>
+#include <string>
+#include <tuple>
+#include <vector>
 
 #include "engine/error.h"
 #include "engine/io/tensor_file.h"
@@ -31,6 +35,7 @@ class SafetensorsFile : public TensorFile {
     check(header.is_object(), path, ": header is not a JSON object");
     const uint8_t* data = p + 8 + header_len;
     const uint64_t data_size = size - 8 - header_len;
+    std::vector<std::tuple<uint64_t, uint64_t, std::string>> spans;  // begin, end, key
     for (auto& [key, entry] : header.items()) {
       if (key == "__metadata__") continue;
       auto where = path + ": tensor '" + key + "'";
@@ -64,7 +69,20 @@ class SafetensorsFile : public TensorFile {
       t.data = data + begin;
       t.span_elements = n;
       tensors_.emplace(key, std::move(t));
+      spans.emplace_back(begin, end, key);
     }
+    // The format's rule: the tensors tile the data section exactly, in order, with no
+    // overlap and no gap; overlapping offsets would give two tensors the same bytes.
+    std::sort(spans.begin(), spans.end());
+    uint64_t at = 0;
+    std::string previous;
+    for (const auto& [begin, end, key] : spans) {
+      check(begin >= at, path, ": tensors '", previous, "' and '", key, "' overlap (data_offsets)");
+      check(begin == at, path, ": ", begin - at, " bytes before tensor '", key, "' belong to no tensor (data_offsets)");
+      at = end;
+      previous = key;
+    }
+    check(at == data_size, path, ": ", data_size - at, " bytes at the end of the data section belong to no tensor");
   }
 };
 
