@@ -34,6 +34,7 @@ struct CalibrateOptions {
   double max_pixels = 100e6;
   double max_device_memory_gib = 0;
   bool json = false, quiet = false, reference_quirks = false, shared = false, keep_going = false;
+  bool accept_damaged = false;
 };
 
 // Image codecs (libpng, libjpeg) print their own complaints on stderr; the command
@@ -116,9 +117,14 @@ class ProgressLine {
   bool tty_, open_ = false;
 };
 
-io::LoadedImage load_quietly(const std::string& path, double max_pixels) {
-  QuietStderr quiet;
-  return io::load_image(path, static_cast<uint64_t>(max_pixels));
+io::LoadedImage load_quietly(const std::string& path, double max_pixels, bool accept_damaged) {
+  io::LoadedImage img;
+  {
+    QuietStderr quiet;
+    img = io::load_image(path, static_cast<uint64_t>(max_pixels), accept_damaged);
+  }
+  if (!img.damage.empty()) std::fprintf(stderr, "%s: warning: damaged image read as far as it goes (%s)\n", path.c_str(), img.damage.c_str());
+  return img;
 }
 
 void report(const CalibrateOptions& o, const calib::Calibration& c, const std::string& out_dir) {
@@ -177,7 +183,7 @@ void run_calibrate(const CalibrateOptions& o) {
   };
   // the image's sizes, its region of the canvas and the work, before it runs
   auto infer = [&](const std::string& path) {
-    const io::LoadedImage img = load_quietly(path, o.max_pixels);
+    const io::LoadedImage img = load_quietly(path, o.max_pixels, o.accept_damaged);
     if (!o.quiet) {
       const int64_t W = co.processing_width, H = co.processing_height;
       const diffusion::Region g = diffusion::fit_region(img.width, img.height, W, H, cal.pipeline().manifest().letterbox());
@@ -284,6 +290,8 @@ void add_calibrate_command(CLI::App& app) {
       ->check(finite_in(0, 1e6));
   c->add_flag("--reference-quirks", o->reference_quirks, "reproduce the reference solver (8-bit map, 4/3, no refinement)");
   c->add_flag("--shared", o->shared, "one camera for all images: pool their incident maps into one solve");
+  c->add_flag("--accept-damaged", o->accept_damaged,
+              "read what can be read of a damaged or truncated image, with a warning (default: refuse it)");
   c->add_flag("--keep-going", o->keep_going, "several images: skip one that fails, report it, and go on (exit 1 at the end)");
   c->add_flag("--json", o->json, "print intrinsics.json on stdout");
   c->add_flag("--quiet", o->quiet, "no progress on stderr");

@@ -195,7 +195,7 @@ Calibration Calibrator::calibrate(const io::LoadedImage& image, const CalibrateO
 
 Calibration Calibrator::calibrate_file(const std::string& path, const CalibrateOptions& o,
                                        const diffusion::ProgressFn& progress) {
-  Inference r = infer(io::load_image(path, o.max_pixels), o, progress);
+  Inference r = infer(io::load_image(path, o.max_pixels, o.accept_damaged), o, progress);
   r.source = path;
   return solve(std::move(r));
 }

@@ -45,6 +45,7 @@ struct CalibrateOptions {
   bool member_spread = true;        // solve each member's map alone for fx_std, fy_std
   bool keep_member_maps = false;    // keep run.member_incident in the Calibration (E maps: 70 MB at 768 x 10)
   uint64_t max_pixels = 100'000'000;  // calibrate_file refuses larger images before decoding
+  bool accept_damaged = false;        // calibrate_file reads what it can of a damaged image (io::load_image)
 };
 
 // What a calibration keeps of its input image (not the pixels).

@@ -564,3 +564,31 @@ TEST_F(CalibrateCli, NonFiniteNoiseIsRefused) {
                      (dir_ / "nan.npy").string(),
                  "--noise holds a value that is not finite");
 }
+
+// A JPEG cut in half, or corrupted in its middle, decodes "successfully" (libjpeg
+// fills in grey) but is an error, naming the flag that accepts it; with the flag it
+// calibrates, with a warning.
+TEST_F(CalibrateCli, DamagedJpegsAreRefusedUnlessAccepted) {
+  const io::LoadedImage src = io::load_image(kGolden + "pipeline_image.ppm", 1000000);
+  HostTensor hwc({src.height, src.width, 3});
+  const size_t plane = static_cast<size_t>(src.width * src.height);
+  for (size_t p = 0; p < plane; ++p)
+    for (size_t c = 0; c < 3; ++c) hwc.data[p * 3 + c] = src.rgb.data[c * plane + p];
+  io::write_image((dir_ / "whole.jpg").string(), hwc);
+  std::ifstream f(dir_ / "whole.jpg", std::ios::binary);
+  const std::string jpeg((std::istreambuf_iterator<char>(f)), {});
+  ASSERT_GT(jpeg.size(), 1000u);
+  std::ofstream(dir_ / "cut.jpg", std::ios::binary) << jpeg.substr(0, jpeg.size() / 2);
+  std::string corrupt = jpeg;  // an end-of-image marker in the middle of the scan
+  corrupt[corrupt.size() / 2] = '\xff', corrupt[corrupt.size() / 2 + 1] = '\xd9';
+  std::ofstream(dir_ / "corrupt.jpg", std::ios::binary) << corrupt;
+  const std::string model = " --model " + kGolden + " --processing-res 64x48 --ensemble 2 --steps 2 --quiet";
+  expect_refused("calibrate " + (dir_ / "cut.jpg").string() + model, "damaged or truncated (JPEG error: Premature end");
+  expect_refused("calibrate " + (dir_ / "corrupt.jpg").string() + model, "--accept-damaged reads what it can");
+  CliRun ok = run_cli("calibrate " + (dir_ / "whole.jpg").string() + model + " --out " + (dir_ / "o1").string());
+  EXPECT_EQ(ok.code, 0) << ok.err;
+  CliRun r = run_cli("calibrate " + (dir_ / "cut.jpg").string() + model + " --accept-damaged --out " + (dir_ / "o2").string());
+  EXPECT_EQ(r.code, 0) << r.err;
+  EXPECT_NE(r.err.find("warning: damaged image read as far as it goes"), std::string::npos) << r.err;
+  EXPECT_TRUE(fs::exists(dir_ / "o2/intrinsics.json"));
+}

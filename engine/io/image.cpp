@@ -14,7 +14,7 @@ namespace diffcalib::io {
 
 namespace OIIO = OIIO_NAMESPACE;
 
-LoadedImage load_image(const std::string& path, uint64_t max_pixels) {
+LoadedImage load_image(const std::string& path, uint64_t max_pixels, bool accept_damaged) {
   check(std::filesystem::exists(path), path, ": no such file");
   auto in = OIIO::ImageInput::open(path);
   if (!in) {
@@ -41,6 +41,14 @@ LoadedImage load_image(const std::string& path, uint64_t max_pixels) {
   if (!in->read_image(0, 0, 0, nch, OIIO::TypeDesc::FLOAT, px.data())) {
     std::string why = in->geterror();
     fail(path, ": the image is damaged or truncated (", why.substr(0, why.find('\n')), ")");
+  }
+  // Decoders that fill in what they could not read (libjpeg: grey after a cut, or
+  // after corrupt data) still leave their complaint
+  if (std::string why = in->geterror(); !why.empty()) {
+    why = why.substr(0, why.find('\n'));
+    check_parameter(accept_damaged, "accept_damaged", "reads what it can of ", path,
+                    ", which is damaged or truncated (", why, ")");
+    out.damage = why;
   }
   in->close();
   // grey -> RGB, alpha and extra channels dropped

@@ -17,9 +17,15 @@ struct LoadedImage {
   double focal_length_mm = 0, focal_length_35mm = 0;
   double focal_plane_x_res = 0, focal_plane_y_res = 0;  // pixels per focal_plane_unit_mm
   double focal_plane_unit_mm = 0;
+  // What the decoder said of damage it read past (a cut or corrupted JPEG) when the
+  // caller accepted damaged images; empty for an intact one.
+  std::string damage;
 };
 
-LoadedImage load_image(const std::string& path, uint64_t max_pixels);
+// A damaged image (the decoder reports a cut or corrupted stream, even where it
+// could fill in the rest) is an error, unless `accept_damaged`: then it loads, and
+// LoadedImage::damage says what was wrong.
+LoadedImage load_image(const std::string& path, uint64_t max_pixels, bool accept_damaged = false);
 // Antialiased resize of [3, H, W] to [3, out_h, out_w] (Catmull-Rom filter, widened when shrinking).
 HostTensor resize_image(const HostTensor& rgb, int64_t out_w, int64_t out_h);
 // Reads the raw float channels [H, W, C] of a data image (EXR incident maps): no clamping, no orientation.
