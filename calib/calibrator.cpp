@@ -100,7 +100,9 @@ void Calibrator::check_options(const CalibrateOptions& o) const {
   check_parameter(o.steps >= 1, "steps", "must be at least 1, not ", o.steps);
   check_parameter(o.ensemble >= 1, "ensemble", "must be at least 1, not ", o.ensemble);
   pipe_->scheduler().timesteps(o.steps);
-  processing_size(o);
+  const auto [W, H] = processing_size(o);
+  // the memory plan too, before an image is framed at a size no device could run
+  pipe_->plan(H, W, o.ensemble, o.max_batch);
 }
 
 Inference Calibrator::infer(const io::LoadedImage& image, const CalibrateOptions& o,

@@ -279,6 +279,11 @@ TEST_F(CalibrateCli, BadInputEndsCleanly) {
   expect_refused("calibrate " + kGolden + "pipeline_image.ppm --model " + kGolden + " --processing-res 64x48 --steps 1000",
                  "use fewer steps");
   expect_refused("calibrate " + kGolden + "pipeline_image.ppm --model " + (dir_ / "nomodel").string(), "model folder not found");
+  // a processing size no budget holds is refused by the plan, before the image is
+  // framed at that size (one line: not even the image's line comes first)
+  expect_refused("calibrate " + kGolden + "pipeline_image.ppm --model " + kGolden +
+                     " --processing-res 16384 --max-device-memory 1",
+                 "more than the device-memory budget");
   expect_refused("solve " + write("bad.npy", "garbage"), "not a .npy file");
 }
 
