@@ -108,8 +108,9 @@ void Calibrator::check_options(const CalibrateOptions& o) const {
 Inference Calibrator::infer(const io::LoadedImage& image, const CalibrateOptions& o,
                             const diffusion::ProgressFn& progress) {
   check_options(o);
-  check(image.rgb.shape.size() == 3 && image.rgb.shape[0] == 3 && image.rgb.shape[1] == image.height &&
-            image.rgb.shape[2] == image.width,
+  const int64_t f = std::max(1, image.reduction);  // a large image read reduced (io::LoadedImage)
+  check(image.rgb.shape.size() == 3 && image.rgb.shape[0] == 3 && image.rgb.shape[1] == (image.height + f - 1) / f &&
+            image.rgb.shape[2] == (image.width + f - 1) / f,
         "calibrate: the image must be [3, height, width] with its width and height set, not ", image.rgb.shape);
   const auto [W, H] = processing_size(o);
   auto [canvas, region] = pipe_->frame(image.rgb, W, H);

@@ -2,6 +2,8 @@
 // through the command line, every output file read back, and bad input ending
 // with one clear line, a non-zero exit and no intrinsics.json.
 #include <gtest/gtest.h>
+#include <OpenImageIO/imagebuf.h>
+#include <OpenImageIO/imagebufalgo.h>
 #include <OpenImageIO/imageio.h>
 #include <nlohmann/json.hpp>
 
@@ -331,6 +333,111 @@ TEST(ImageLoading, ExifOrientationIsApplied) {
   EXPECT_FLOAT_EQ(img.rgb.data[0], 0.30f);
   // displayed top-right is the stored top-left
   EXPECT_FLOAT_EQ(img.rgb.data[3], 0.0f);
+}
+
+// Every EXIF orientation (1-8) is shown as the EXIF standard says: where the stored
+// top-left and top-right pixels land, and every pixel as OpenImageIO's reorient
+// places it, except 5 and 7, which Debian 12's OpenImageIO 2.4 swaps (its issue
+// #4661, fixed upstream in 2026).
+TEST(ImageLoading, EveryExifOrientationIsShownAsTheStandardSays) {
+  const fs::path p = fs::temp_directory_path() / ("diffcalib-orient-" + std::to_string(::getpid()) + ".tif");
+  const int W = 5, H = 3;
+  std::vector<float> px(W * H * 3);
+  for (size_t i = 0; i < px.size(); ++i) px[i] = static_cast<float>(i) / static_cast<float>(px.size());
+  const float top_left = px[0], top_right = px[(W - 1) * 3];
+  // displayed (x, y) of the stored top-left and top-right pixels, per orientation,
+  // on the displayed image of size w x h
+  auto corners = [](int o, int w, int h) -> std::array<std::pair<int, int>, 2> {
+    switch (o) {
+      case 2: return {{{w - 1, 0}, {0, 0}}};
+      case 3: return {{{w - 1, h - 1}, {0, h - 1}}};
+      case 4: return {{{0, h - 1}, {w - 1, h - 1}}};
+      case 5: return {{{0, 0}, {0, h - 1}}};
+      case 6: return {{{w - 1, 0}, {w - 1, h - 1}}};
+      case 7: return {{{w - 1, h - 1}, {w - 1, 0}}};
+      case 8: return {{{0, h - 1}, {0, 0}}};
+      default: return {{{0, 0}, {w - 1, 0}}};
+    }
+  };
+  for (int o = 1; o <= 8; ++o) {
+    auto out = OIIO::ImageOutput::create(p.string());
+    OIIO::ImageSpec spec(W, H, 3, OIIO::TypeDesc::FLOAT);
+    spec.attribute("Orientation", o);
+    ASSERT_TRUE(out->open(p.string(), spec));
+    ASSERT_TRUE(out->write_image(OIIO::TypeDesc::FLOAT, px.data()));
+    out->close();
+    const io::LoadedImage img = io::load_image(p.string(), 1000);
+    const int w = static_cast<int>(img.width), h = static_cast<int>(img.height);
+    ASSERT_EQ(w, o >= 5 ? H : W) << "orientation " << o;
+    ASSERT_EQ(h, o >= 5 ? W : H) << "orientation " << o;
+    const auto [tl, tr] = corners(o, w, h);
+    EXPECT_EQ(img.rgb.data[static_cast<size_t>(tl.second * w + tl.first)], top_left) << "orientation " << o;
+    EXPECT_EQ(img.rgb.data[static_cast<size_t>(tr.second * w + tr.first)], top_right) << "orientation " << o;
+    if (o == 5 || o == 7) continue;
+    OIIO::ImageBuf stored(spec);  // the same pixels and Orientation, in memory
+    stored.set_pixels(OIIO::ROI::All(), OIIO::TypeDesc::FLOAT, px.data());
+    const OIIO::ImageBuf shown = OIIO::ImageBufAlgo::reorient(stored);
+    std::vector<float> want(static_cast<size_t>(w * h * 3));
+    shown.get_pixels(OIIO::ROI(0, w, 0, h, 0, 1, 0, 3), OIIO::TypeDesc::FLOAT, want.data());
+    for (int y = 0; y < h; ++y)
+      for (int x = 0; x < w; ++x)
+        for (int c = 0; c < 3; ++c)
+          EXPECT_EQ(img.rgb.data[static_cast<size_t>((c * h + y) * w + x)], want[static_cast<size_t>((y * w + x) * 3 + c)])
+              << "orientation " << o << " at " << x << "," << y;
+  }
+  fs::remove(p);
+}
+
+// Images are bounded by what they decode to, not by their file's size: more
+// channels than an image has, or more bytes than 8 a pixel of the limit, are
+// refused before decoding; and a photo above about 24 MP is read reduced, box
+// averaged as its rows stream in, keeping its own size for the camera.
+TEST(ImageLoading, LargeAndOddImagesAreBoundedByWhatTheyDecodeTo) {
+  const fs::path dir = fs::temp_directory_path() / ("diffcalib-large-" + std::to_string(::getpid()));
+  fs::create_directories(dir);
+  auto write = [&](const std::string& name, int w, int h, int ch, OIIO::TypeDesc type, const std::vector<float>& px) {
+    auto out = OIIO::ImageOutput::create((dir / name).string());
+    OIIO::ImageSpec spec(w, h, ch, type);
+    EXPECT_TRUE(out->open((dir / name).string(), spec));
+    EXPECT_TRUE(out->write_image(OIIO::TypeDesc::FLOAT, px.data()));
+    out->close();
+    return (dir / name).string();
+  };
+  auto refused = [](const std::string& path, uint64_t max_pixels, const std::string& want) {
+    try {
+      io::load_image(path, max_pixels);
+      ADD_FAILURE() << path << " was accepted";
+    } catch (const Error& e) {
+      EXPECT_NE(std::string(e.what()).find(want), std::string::npos) << e.what();
+    }
+  };
+  refused(write("five.tif", 8, 8, 5, OIIO::TypeDesc::UINT8, std::vector<float>(8 * 8 * 5, 0.5f)), 1000,
+          "5 channels; an image has 1 (grey) to 4");
+  // 100 x 100 float RGBA: 10,000 pixels within the limit, 160 KB past its 8 bytes a pixel
+  refused(write("deep.tif", 100, 100, 4, OIIO::TypeDesc::FLOAT, std::vector<float>(100 * 100 * 4, 0.5f)), 10000,
+          "decode to 0.16 MB, above 0.08 MB");
+  // 6000 x 4500 = 27 MP: read at half size, each pixel the mean of its 2 x 2 block
+  const int W = 6000, H = 4500;
+  std::vector<float> px(static_cast<size_t>(W) * H * 3);
+  for (int y = 0; y < H; ++y)
+    for (int x = 0; x < W; ++x)
+      for (int c = 0; c < 3; ++c) px[(static_cast<size_t>(y) * W + x) * 3 + c] = ((x + 2 * y + 50 * c) % 256) / 255.0f;
+  const std::string big = write("big.png", W, H, 3, OIIO::TypeDesc::UINT8, px);
+  px = {};
+  const io::LoadedImage img = io::load_image(big, 100'000'000);
+  EXPECT_EQ(img.width, W);
+  EXPECT_EQ(img.height, H);
+  EXPECT_EQ(img.reduction, 2);
+  ASSERT_EQ(img.rgb.shape, (Shape{3, H / 2, W / 2}));
+  for (int c = 0; c < 3; ++c)
+    for (int y : {0, 1000, H / 2 - 1})
+      for (int x : {0, 77, W / 2 - 1}) {
+        double mean = 0;
+        for (int dy = 0; dy < 2; ++dy)
+          for (int dx = 0; dx < 2; ++dx) mean += ((2 * x + dx + 2 * (2 * y + dy) + 50 * c) % 256) / 255.0 / 4;
+        EXPECT_NEAR(img.rgb.data[static_cast<size_t>((c * (H / 2) + y) * (W / 2) + x)], mean, 1e-6) << x << "," << y;
+      }
+  fs::remove_all(dir);
 }
 
 // Three processes start on one empty pipeline-cache folder at once: each writes

@@ -10,8 +10,11 @@
 namespace diffcalib::io {
 
 struct LoadedImage {
-  HostTensor rgb;            // [3, H, W] in [0, 1], as displayed (orientation applied)
-  int64_t width = 0, height = 0;
+  // [3, H, W] in [0, 1], as displayed (orientation applied); for images of more than
+  // about 24 MP, [3, ceil(H / reduction), ceil(W / reduction)] (box-averaged)
+  HostTensor rgb;
+  int64_t width = 0, height = 0;  // the image's own size, as displayed
+  int reduction = 1;
   int orientation = 1;       // the EXIF orientation that was applied (1 = none)
   // EXIF focal data when present (0 otherwise)
   double focal_length_mm = 0, focal_length_35mm = 0;
