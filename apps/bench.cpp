@@ -325,7 +325,6 @@ void run_model_bench(const BenchOptions& o) {
 void run_bench(const BenchOptions& o) {
   if (!o.model.empty()) return run_model_bench(o);
   check(o.precision == "fp32" || o.precision == "fp16", "--precision must be fp16 or fp32");
-  check(o.reps >= 1, "--reps must be at least 1");
   check(!o.op.empty() || o.shape.empty(), "--shape needs --op");
   std::vector<Case> cases;
   if (o.shape.empty()) {

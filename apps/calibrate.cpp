@@ -117,19 +117,24 @@ class ProgressLine {
   bool tty_, open_ = false;
 };
 
+// One line on stderr that does not change the exit status.
+void warn(const std::string& source, const std::string& what) {
+  std::fprintf(stderr, "%s: warning: %s\n", source.c_str(), what.c_str());
+}
+
 io::LoadedImage load_quietly(const std::string& path, double max_pixels, bool accept_damaged) {
   io::LoadedImage img;
   {
     QuietStderr quiet;
     img = io::load_image(path, static_cast<uint64_t>(max_pixels), accept_damaged);
   }
-  if (!img.damage.empty()) std::fprintf(stderr, "%s: warning: damaged image read as far as it goes (%s)\n", path.c_str(), img.damage.c_str());
+  if (!img.damage.empty()) warn(path, "damaged image read as far as it goes (" + img.damage + ")");
   return img;
 }
 
 void report(const CalibrateOptions& o, const calib::Calibration& c, const std::string& out_dir) {
   c.write(out_dir);
-  for (const std::string& w : c.warnings) std::fprintf(stderr, "%s: warning: %s\n", c.source.c_str(), w.c_str());
+  for (const std::string& w : c.warnings) warn(c.source, w);
   if (o.json) {
     std::cout << c.intrinsics_json().dump(2) << std::endl;
   } else if (!o.quiet) {
@@ -140,10 +145,14 @@ void report(const CalibrateOptions& o, const calib::Calibration& c, const std::s
   }
 }
 
+// Where an image's files go: --out itself for one image, else a folder per image.
+std::string image_folder(const CalibrateOptions& o, const std::string& img) {
+  return o.images.size() == 1 ? o.out : (fs::path(o.out) / fs::path(img).stem()).string();
+}
+
 void run_calibrate(const CalibrateOptions& o) {
   check(o.precision == "fp16" || o.precision == "fp32", "--precision must be fp16 or fp32");
   check(o.solver == "4dof" || o.solver == "1dof", "--solver must be 4dof or 1dof");
-  check(o.steps >= 1 && o.ensemble >= 1, "--steps and --ensemble must be at least 1");
   check(o.noise.empty() || o.images.size() == 1, "--noise applies to one image");
   check(!(o.keep_going && o.shared), "--keep-going does not apply to --shared (one solve needs every image)");
   for (const auto& img : o.images) check(fs::exists(img), img, ": no such file");
@@ -151,13 +160,12 @@ void run_calibrate(const CalibrateOptions& o) {
   if (o.images.size() > 1) {
     std::map<std::string, std::string> folder_of;
     for (const auto& img : o.images) {
-      const std::string folder = (fs::path(o.out) / fs::path(img).stem()).string();
+      const std::string folder = image_folder(o, img);
       auto [it, fresh] = folder_of.emplace(folder, img);
       check(fresh, it->second, " and ", img, " would both write ", folder,
             " (one folder per file name): give them different names or separate runs");
     }
   }
-  check(o.max_device_memory_gib >= 0, "--max-device-memory must not be negative");
   calib::CalibratorOptions opts;
   opts.model = o.model;
   opts.precision = o.precision == "fp16" ? DType::f16 : DType::f32;
@@ -178,9 +186,7 @@ void run_calibrate(const CalibrateOptions& o) {
   StopOnSignal stop_on_signal;
   ProgressLine progress_line(o.quiet);
   const diffusion::ProgressFn progress = progress_line.callback();
-  auto out_dir = [&](const std::string& img) {
-    return o.images.size() == 1 ? o.out : (fs::path(o.out) / fs::path(img).stem()).string();
-  };
+  auto out_dir = [&](const std::string& img) { return image_folder(o, img); };
   // the image's sizes, its region of the canvas and the work, before it runs
   auto infer = [&](const std::string& path) {
     const io::LoadedImage img = load_quietly(path, o.max_pixels, o.accept_damaged);
@@ -255,7 +261,7 @@ void run_solve(const SolveOptions& o) {
         "; the map does not describe a pinhole camera (a channel flipped or out of order?)");
   nlohmann::json j = calib::camera_json(k);
   const std::vector<std::string> warnings = calib::camera_warnings(k);
-  for (const std::string& w : warnings) std::fprintf(stderr, "%s: warning: %s\n", o.incident.c_str(), w.c_str());
+  for (const std::string& w : warnings) warn(o.incident, w);
   if (!warnings.empty()) j["warnings"] = warnings;
   j["solver"] = o.solver;
   j["inlier_ratio_x"] = s.inlier_ratio_x;

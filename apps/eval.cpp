@@ -51,9 +51,6 @@ void write_file_atomic(const fs::path& path, const std::string& text) {
 
 void run_eval(const EvalOptions& o) {
   check(o.precision == "fp16" || o.precision == "fp32", "--precision must be fp16 or fp32");
-  check(o.steps >= 1 && o.ensemble >= 1, "--steps and --ensemble must be at least 1");
-  check(o.limit >= 0 && o.cloud_points >= 16, "--limit must not be negative and --cloud-points at least 16");
-  check(o.f_threshold > 0, "--f-threshold must be positive");
   std::vector<std::unique_ptr<DatasetReader>> datasets;
   for (const auto& path : o.datasets) datasets.push_back(open_dataset(path));
   std::optional<Baseline> baseline;

@@ -103,7 +103,6 @@ void print_model(const InfoOptions& o) {
   const fs::path dir(o.dir);
   check(fs::is_directory(dir), o.dir, ": not a directory");
   check(o.precision == "fp16" || o.precision == "fp32", "--precision must be fp16 or fp32");
-  check(o.batch >= 1, "--batch must be at least 1");
   check(o.kernels.empty() || o.kernels == "gpu" || o.kernels == "cpu", "--kernels must be gpu or cpu, not '", o.kernels,
         "'");
   // With --device, the plan is that device's: its kernels and its per-binding limit,
