@@ -123,6 +123,10 @@ LoadedImage load_image(const std::string& path, uint64_t max_pixels, bool accept
   const bool swap = out.orientation >= 5;
   out.width = swap ? H : W, out.height = swap ? W : H;
   const int64_t dw = swap ? h : w, dh = swap ? w : h;
+  if (out.orientation == 1) {  // most photos: the stored pixels are the displayed ones
+    out.rgb = HostTensor({3, h, w}, std::move(stored));
+    return out;
+  }
   out.rgb = HostTensor({3, dh, dw});
   for (int64_t c = 0; c < 3; ++c)
     for (int64_t yd = 0; yd < dh; ++yd)
