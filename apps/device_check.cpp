@@ -10,6 +10,7 @@
 #include <functional>
 #include <map>
 #include <random>
+#include <string_view>
 
 #include "engine/graph/executor.h"
 #include "engine/graph/graph.h"
@@ -146,6 +147,15 @@ std::vector<Check> checks() {
   };
 }
 
+// The checks of products, which the cooperative-matrix family computes from fp16
+// operands whatever the storage: held to the fp16 tolerances there.
+bool on_matrix_units(const Check& c) {
+  const std::string_view name(c.name);
+  for (const char* op : {"linear", "matmul", "conv", "attention"})
+    if (name.starts_with(op)) return true;
+  return false;
+}
+
 }  // namespace
 
 int check_device(Runtime& rt) {
@@ -157,7 +167,8 @@ int check_device(Runtime& rt) {
       try {  // a kernel the driver cannot build or run fails its check, and the others still run
         Case c(dt, rt.context().kernels());
         auto [value, want] = check.build(c);
-        const auto [err, tol] = c.run(rt, value, want, dt == DType::f16 ? check.fp16 : check.fp32);
+        const bool fp16_operands = dt == DType::f16 || (rt.context().kernels().coopmat && on_matrix_units(check));
+        const auto [err, tol] = c.run(rt, value, want, fp16_operands ? check.fp16 : check.fp32);
         const bool ok = err <= tol;
         failed += ok ? 0 : 1;
         std::printf("  %-50s %s  max error %.2e (tolerance %.2e)  %s\n", check.name, precision, err, tol,

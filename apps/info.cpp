@@ -74,13 +74,17 @@ void print_devices(const InfoOptions& o) {
               l.max_shared_memory >> 10, l.subgroup_size, l.float16_arithmetic ? "yes" : "no",
               l.r16f_texel_read ? "yes" : "no", l.r16f_texel_write ? "yes" : "no", l.timestamps ? "yes" : "no");
   const KernelOptions& k = ctx.kernels();
-  std::printf("  kernels: %s%s%s%s%s\n", k.cpu ? "CPU-device variants (register blocks, no shared memory)"
-                                             : "GPU variants (shared-memory tiles)",
+  const vk::MatrixShape* unit = ctx.matrix_shape();
+  const std::string coopmat_line =
+      unit ? "cooperative-matrix variants (matrix units, " + vk::describe(*unit) + ")" : std::string();
+  std::printf("  kernels: %s%s%s%s%s\n", k.cpu       ? "CPU-device variants (register blocks, no shared memory)"
+                                       : k.coopmat ? coopmat_line.c_str()
+                                                   : "GPU variants (shared-memory tiles)",
               k.row_loops ? ", output rows in loops" : "",
               k.cpu && !k.winograd ? ", no Winograd (DIFFCALIB_WINOGRAD=0)" : "",
               k.cpu && k.winograd && !k.winograd2 ? ", no F(2x2) Winograd (DIFFCALIB_WINOGRAD2=0)" : "",
               k.cpu && !k.attention_rows ? ", attention through GEMMs (DIFFCALIB_ATTENTION_ROWS=0)" : "");
-  // the matrix units a cooperative-matrix kernel family would use (none uses them yet)
+  // every shape the device offers; the cooperative-matrix kernels take one (kernel_matrix_shape)
   const auto& shapes = ctx.info().matrix_shapes;
   std::printf("  matrix units (%s): %s\n", vk::kCooperativeMatrixExtension, shapes.empty() ? "none" : "");
   for (const auto& s : shapes) std::printf("    %s\n", vk::describe(s).c_str());
@@ -103,8 +107,8 @@ void print_model(const InfoOptions& o) {
   const fs::path dir(o.dir);
   check(fs::is_directory(dir), o.dir, ": not a directory");
   check(o.precision == "fp16" || o.precision == "fp32", "--precision must be fp16 or fp32");
-  check(o.kernels.empty() || o.kernels == "gpu" || o.kernels == "cpu", "--kernels must be gpu or cpu, not '", o.kernels,
-        "'");
+  check(o.kernels.empty() || o.kernels == "gpu" || o.kernels == "cpu" || o.kernels == "coopmat",
+        "--kernels must be gpu, cpu or coopmat, not '", o.kernels, "'");
   // With --device, the plan is that device's: its kernels and its per-binding limit,
   // which decides where the decode must be tiled. Without, no device is opened.
   std::optional<vk::Context> device;
@@ -227,8 +231,8 @@ void add_info_command(CLI::App& app) {
   cmd->add_option("--batch", o->batch, "ensemble members per U-Net batch (default 10)")->check(integer_in(1, 1000));
   cmd->add_option("--precision", o->precision, "fp16 | fp32 (default fp16)");
   cmd->add_option("--kernels", o->kernels,
-                  "gpu | cpu: memory of the GPU kernels (default) or of CPU devices' (Winograd weights in fp32: "
-                  "4x, 8x in fp16); not with --device");
+                  "gpu | cpu | coopmat: memory of the GPU kernels (default), of CPU devices' (Winograd weights in fp32: "
+                  "4x, 8x in fp16) or of matrix units' (as gpu); not with --device");
   cmd->add_option("--max-device-memory", o->max_device_memory_gib,
                   "GiB: show how a run fits this budget (members per U-Net call, VAE decode tiles)")
       ->check(finite_in(0, 1e6));

@@ -16,12 +16,18 @@ bool switched_off(const char* name) {
 
 }  // namespace
 
+const char* kernel_family(const KernelOptions& o) { return o.cpu ? "cpu" : o.coopmat ? "coopmat" : "gpu"; }
+
 KernelOptions kernel_options(KernelOptions o, const std::string& kind) {
   std::string k = kind;
   if (k.empty())
     if (const char* env = std::getenv("DIFFCALIB_KERNELS")) k = env;
-  check(k.empty() || k == "cpu" || k == "gpu", "kernel variants must be 'cpu' or 'gpu', not '", k, "'");
-  if (!k.empty()) o.cpu = k == "cpu";
+  check(k.empty() || k == "cpu" || k == "gpu" || k == "coopmat",
+        "kernel variants must be 'cpu', 'gpu' or 'coopmat', not '", k, "'");
+  if (!k.empty()) {
+    o.cpu = k == "cpu";
+    o.coopmat = k == "coopmat";
+  }
   if (switched_off("DIFFCALIB_WINOGRAD")) o.winograd = false;
   if (switched_off("DIFFCALIB_WINOGRAD2")) o.winograd2 = false;
   if (switched_off("DIFFCALIB_ATTENTION_ROWS")) o.attention_rows = false;

@@ -11,3 +11,6 @@ diffcalib_shader_variant(conv3x3_h8        conv2d/conv3x3_vec4.comp     H8=1)
 diffcalib_shader_variant(conv3x3_h8_o4     conv2d/conv3x3_vec4.comp     VEC4_OUT=1 H8=1)
 diffcalib_shader_variant(conv3x3_small_h8  conv2d/conv3x3_small.comp    H8=1)
 diffcalib_shader_variant(attention_rows_h8 attention/attention_rows.comp H8=1)
+# Cooperative-matrix kernels (*_coopmat.comp) need a glslang that knows
+# GL_KHR_cooperative_matrix; cmake/shaders.cmake builds them only with one.
+diffcalib_shader_variant(conv_coopmat      gemm/gemm_coopmat.comp       CONV=1)

@@ -58,7 +58,7 @@ diffcalib_test(test_graph LABELS vk)
 diffcalib_test(test_prewarm LABELS vk)
 
 diffcalib_command_test(cli_errors LABELS cli quick COMMAND ${CMAKE_CURRENT_SOURCE_DIR}/cli_errors.sh $<TARGET_FILE:diffcalib>)
-diffcalib_test(test_models LABELS models golden SLOW "*/f16")
+diffcalib_test(test_models LABELS models golden SLOW "*/f16*")
 diffcalib_test(test_io LABELS io)
 diffcalib_command_test(cli_info LABELS cli quick COMMAND ${CMAKE_CURRENT_SOURCE_DIR}/cli_info.sh $<TARGET_FILE:diffcalib> ${CMAKE_SOURCE_DIR})
 diffcalib_command_test(cli_signal LABELS cli quick

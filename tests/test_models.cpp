@@ -30,34 +30,52 @@ struct Tol {
   double fp32 = 1e-4, fp16 = 0;
 };
 
-class ModelTest : public VulkanTest, public ::testing::WithParamInterface<DType> {
- protected:
-  DType dt() const { return GetParam(); }
+// A storage dtype, and whether the graphs run on matrix units (the cooperative-matrix
+// family: fp16 storage only, held to the fp16 tolerances; skipped where the device
+// has none).
+struct ModelCase {
+  DType dt;
+  bool coopmat = false;
 };
 
-HostTensor run_unet(DType dt, const std::string& name) {
+class ModelTest : public VulkanTest, public ::testing::WithParamInterface<ModelCase> {
+ protected:
+  void SetUp() override {
+    if (GetParam().coopmat) SKIP_WITHOUT_COOPMAT();
+  }
+  DType dt() const { return GetParam().dt; }
+  std::string label() const { return std::string(dtype_name(dt())) + (GetParam().coopmat ? " on matrix units" : ""); }
+  Runtime& rt() const { return GetParam().coopmat ? *coopmat_runtime() : runtime(); }
+  // a graph takes its runtime's forms where those are for matrix units
+  void prepare(Graph& g) const {
+    if (GetParam().coopmat) g.set_kernels(rt().context().kernels());
+  }
+};
+
+HostTensor run_unet(Runtime& rt, DType dt, const std::string& name) {
   HostTensor sample = golden("unet_" + name + "_sample"), t = golden("unet_" + name + "_t"), ctx = golden("unet_context");
   auto cfg = models::UNetConfig::parse(io::Config::load(kGolden + "unet/config.json"));
   models::Weights w(models::open_checkpoint(kGolden + "unet"), dt, "unet");
   Graph g(dt);
+  if (rt.context().kernels().coopmat) g.set_kernels(rt.context().kernels());
   Value y = models::build_unet(g, w, cfg, g.input("sample", sample.shape, dt), g.input("t", t.shape),
                                g.input("ctx", ctx.shape, dt));
   w.check_all_used();
   g.mark_output(y, "out");
-  return run(runtime(), g, {{"sample", sample}, {"t", t}, {"ctx", ctx}}, {"out"}).at("out");
+  return run(rt, g, {{"sample", sample}, {"t", t}, {"ctx", ctx}}, {"out"}).at("out");
 }
 
 }  // namespace
 
 TEST_P(ModelTest, UNetMatchesDiffusers) {
   for (const char* name : {"8x8", "8x8_t1", "odd5x7"}) {
-    HostTensor got = run_unet(dt(), name), want = golden(std::string("unet_") + name + "_out");
+    HostTensor got = run_unet(rt(), dt(), name), want = golden(std::string("unet_") + name + "_out");
     Diff d = compare(got, want);
     // fp16 storage of every activation: stated tolerance 2e-2 of the output's range
     double tol = dt() == DType::f32 ? 1e-4 : 2e-2 * d.max_ref;
-    EXPECT_LE(d.max_abs, tol) << "unet " << name << " " << dtype_name(dt()) << ": max abs error " << d.max_abs
+    EXPECT_LE(d.max_abs, tol) << "unet " << name << " " << label() << ": max abs error " << d.max_abs
                               << " (max |ref| " << d.max_ref << ")";
-    std::printf("unet %-7s %s: max abs error %.3g (max |ref| %.3g)\n", name, dtype_name(dt()), d.max_abs, d.max_ref);
+    std::printf("unet %-7s %s: max abs error %.3g (max |ref| %.3g)\n", name, label().c_str(), d.max_abs, d.max_ref);
   }
 }
 
@@ -74,10 +92,11 @@ TEST_P(ModelTest, UNetSharedContextMatchesRepeatedContext) {
   auto run_with = [&](const HostTensor& c) {
     models::Weights w(models::open_checkpoint(kGolden + "unet"), dt(), "unet");
     Graph g(dt());
+    prepare(g);
     g.mark_output(models::build_unet(g, w, cfg, g.input("sample", sample.shape, dt()), g.input("t", t.shape),
                                      g.input("ctx", c.shape, dt())),
                   "out");
-    return run(runtime(), g, {{"sample", sample}, {"t", t}, {"ctx", c}}, {"out"}).at("out");
+    return run(rt(), g, {{"sample", sample}, {"t", t}, {"ctx", c}}, {"out"}).at("out");
   };
   HostTensor shared = run_with(one), repeated = run_with(each);
   EXPECT_TRUE(shared.data == repeated.data) << dtype_name(dt());
@@ -92,25 +111,30 @@ TEST_P(ModelTest, VaeEncodeMeanAndDecodeMatchDiffusers) {
     HostTensor image = golden(p + "image"), latent = golden(p + "latent");
     models::Weights w(models::open_checkpoint(kGolden + "vae"), dt(), "vae");
     Graph ge(dt()), gd(dt());
+    prepare(ge);
+    prepare(gd);
     ge.mark_output(models::build_vae_encoder(ge, w, cfg, ge.input("image", image.shape, dt())), "mean");
     gd.mark_output(models::build_vae_decoder(gd, w, cfg, gd.input("latent", latent.shape, dt())), "decoded");
     w.check_all_used();
-    HostTensor mean = run(runtime(), ge, {{"image", image}}, {"mean"}).at("mean");
-    HostTensor decoded = run(runtime(), gd, {{"latent", latent}}, {"decoded"}).at("decoded");
+    HostTensor mean = run(rt(), ge, {{"image", image}}, {"mean"}).at("mean");
+    HostTensor decoded = run(rt(), gd, {{"latent", latent}}, {"decoded"}).at("decoded");
     for (auto [got, want, what] : {std::tuple{&mean, golden(p + "mean"), "encode mean"},
                                    std::tuple{&decoded, golden(p + "decoded"), "decode"}}) {
       Diff d = compare(*got, want);
       double tol = dt() == DType::f32 ? 1e-4 : 2e-2 * d.max_ref;
-      EXPECT_LE(d.max_abs, tol) << "vae " << name << " " << what << " " << dtype_name(dt()) << ": max abs error "
+      EXPECT_LE(d.max_abs, tol) << "vae " << name << " " << what << " " << label() << ": max abs error "
                                 << d.max_abs << " (max |ref| " << d.max_ref << ")";
-      std::printf("vae %-8s %-11s %s: max abs error %.3g (max |ref| %.3g)\n", name, what, dtype_name(dt()), d.max_abs,
+      std::printf("vae %-8s %-11s %s: max abs error %.3g (max |ref| %.3g)\n", name, what, label().c_str(), d.max_abs,
                   d.max_ref);
     }
   }
 }
 
-INSTANTIATE_TEST_SUITE_P(Precision, ModelTest, ::testing::Values(DType::f32, DType::f16),
-                         [](const auto& param_info) { return std::string(dtype_name(param_info.param)); });
+INSTANTIATE_TEST_SUITE_P(Precision, ModelTest,
+                         ::testing::Values(ModelCase{DType::f32}, ModelCase{DType::f16}, ModelCase{DType::f16, true}),
+                         [](const auto& info) {
+                           return std::string(dtype_name(info.param.dt)) + (info.param.coopmat ? "_coopmat" : "");
+                         });
 
 TEST(Checkpoints, BinAndSafetensorsHoldTheSameTensors) {
   auto st = io::open_safetensors(kGolden + "vae/diffusion_pytorch_model.safetensors");

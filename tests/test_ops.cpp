@@ -5,6 +5,7 @@
 
 #include <cmath>
 #include <fstream>
+#include <functional>
 #include <nlohmann/json.hpp>
 #include <cstdlib>
 #include <random>
@@ -23,17 +24,37 @@ struct Tol {
   double rtol, atol;
 };
 
-// Parameters: storage dtype, and whether the GPU kernel variants run (on any device).
-class OpTest : public VulkanTest, public ::testing::WithParamInterface<std::tuple<DType, bool>> {
+// The kernel family a case runs: the device's own (lavapipe: the CPU variants), the
+// GPU variants (on any device), or the cooperative-matrix ones (where the device has
+// matrix units, else skipped: coopmat_runtime).
+enum class Family { device, gpu, coopmat };
+
+// Parameters: storage dtype, and the kernel family.
+class OpTest : public VulkanTest, public ::testing::WithParamInterface<std::tuple<DType, Family>> {
  protected:
+  void SetUp() override {
+    if (coopmat()) SKIP_WITHOUT_COOPMAT();
+  }
   DType dt() const { return std::get<0>(GetParam()); }
   bool f16() const { return dt() == DType::f16; }
-  Runtime& rt() const { return std::get<1>(GetParam()) ? gpu_kernel_runtime() : runtime(); }
+  bool coopmat() const { return std::get<1>(GetParam()) == Family::coopmat; }
+  Runtime& rt() const {
+    switch (std::get<1>(GetParam())) {
+      case Family::gpu: return gpu_kernel_runtime();
+      case Family::coopmat: return *coopmat_runtime();
+      default: return runtime();
+    }
+  }
   Tol tol(Tol fp32, Tol fp16) const { return f16() ? fp16 : fp32; }
+  // The same for ops on matrix units, whose operands the coopmat family rounds to fp16.
+  Tol mtol(Tol fp32, Tol fp16) const { return f16() || coopmat() ? fp16 : fp32; }
 
-  // A fresh graph per case; inputs are stored in the test dtype and the reference sees them rounded alike.
+  // A fresh graph per case; inputs are stored in the test dtype and the reference sees
+  // them rounded alike. The graph takes the forms of its family's device (GPU forms
+  // for the device and GPU families, as before; a case may pick CPU forms).
   void reset() {
     g_ = std::make_unique<Graph>(dt());
+    if (coopmat()) g_->set_kernels(rt().context().kernels());
     inputs_.clear();
   }
   Value in(const std::string& name, const HostTensor& t) {
@@ -61,8 +82,10 @@ class OpTest : public VulkanTest, public ::testing::WithParamInterface<std::tupl
   std::mt19937 rng{1234};
 };
 
-std::string case_name(const ::testing::TestParamInfo<std::tuple<DType, bool>>& info) {
-  return std::string(dtype_name(std::get<0>(info.param))) + (std::get<1>(info.param) ? "_gpu_kernels" : "_device_kernels");
+std::string case_name(const ::testing::TestParamInfo<std::tuple<DType, Family>>& info) {
+  const Family f = std::get<1>(info.param);
+  return std::string(dtype_name(std::get<0>(info.param))) +
+         (f == Family::gpu ? "_gpu_kernels" : f == Family::coopmat ? "_coopmat_kernels" : "_device_kernels");
 }
 
 }  // namespace
@@ -124,7 +147,7 @@ TEST_P(OpTest, LinearWithBiasAndResidual) {
     Value y = ops::linear(in("x", random_tensor(c.x, rng)), param("w", w), param("b", b), in("r", random_tensor(ys, rng)));
     HostTensor got = run_one(y);
     HostTensor want = ops::ref::linear(host("x"), host("w"), &host("b"), &host("r"));
-    Tol t = tol({2e-6, 1e-6}, {2e-3, 1e-5});
+    Tol t = mtol({2e-6, 1e-6}, {2e-3, 1e-5});
     expect_close(got, want, t.rtol, t.atol, "linear " + to_string(c.x) + " -> " + std::to_string(c.n));
   }
 }
@@ -152,7 +175,7 @@ TEST_P(OpTest, LinearGegluMatchesGegluOfLinear) {
     Shape ys = c.x;
     ys.back() = c.n;
     ASSERT_EQ(got.shape, ys);
-    Tol t = tol({2e-6, 1e-6}, {2e-3, 1e-5});
+    Tol t = mtol({2e-6, 1e-6}, {2e-3, 1e-5});
     expect_close(got, want, t.rtol, t.atol, "linear_geglu " + to_string(c.x) + " -> " + std::to_string(c.n));
   }
 }
@@ -165,7 +188,7 @@ TEST_P(OpTest, LinearOverChannelsBothWays) {
     Value tokens = ops::linear_from_channels(in("x", random_tensor(s, rng)), param("w", w), param("b", b));
     HostTensor got = run_one(tokens);
     HostTensor want = ops::ref::linear(ops::ref::channels_to_tokens(host("x")), host("w"), &host("b"), nullptr);
-    Tol t = tol({2e-6, 1e-6}, {2e-3, 1e-5});
+    Tol t = mtol({2e-6, 1e-6}, {2e-3, 1e-5});
     expect_close(got, want, t.rtol, t.atol, "linear_from_channels " + to_string(s));
 
     reset();
@@ -186,7 +209,7 @@ TEST_P(OpTest, BatchedMatmul) {
            {1, 1, 1, 1}, {3, 17, 9, 33}, {2, 64, 64, 64}, {1, 65, 127, 3}, {2, 20, 1700, 12}, {2, 40, 324, 332}}) {
     reset();
     HostTensor got = run_one(ops::matmul(in("a", random_tensor({B, M, K}, rng)), in("b", random_tensor({B, K, N}, rng)), 0.5f));
-    Tol t = tol({2e-6, 1e-6}, {2e-3, 1e-5});
+    Tol t = mtol({2e-6, 1e-6}, {2e-3, 1e-5});
     expect_close(got, ops::ref::matmul(host("a"), host("b"), 0.5f), t.rtol, t.atol, "matmul");
   }
 }
@@ -275,7 +298,7 @@ TEST_P(OpTest, Conv2dAnyKernelStridePadding) {
     // fp32 rounding grows as the square root of the sums' length past 1,024 terms (the
     // kernels and the reference add in different orders)
     const double terms = static_cast<double>(c.x[1] * c.k * c.k);
-    Tol t = tol({2e-6 * std::sqrt(std::max(1.0, terms / 1024)), 1e-6}, {2e-3, 1e-5});
+    Tol t = mtol({2e-6 * std::sqrt(std::max(1.0, terms / 1024)), 1e-6}, {2e-3, 1e-5});
     expect_close(got, want, t.rtol, t.atol, "conv2d " + to_string(c.x) + " k" + std::to_string(c.k));
   }
 }
@@ -337,7 +360,7 @@ TEST_P(OpTest, Conv2dWinograd) {
     // 1e-5 of the output's range here, 5-10x the direct kernel's. F(2x2)'s (0.5 and 1)
     // cost little. fp16 graphs keep U, V and M in fp32: their error is the fp16
     // activations' and output's rounding, as for the direct kernel.
-    const Tol t = tol({c.kernel == f4 ? 3e-5 : 6e-6, 1e-6}, {2e-3, 1e-5});
+    const Tol t = mtol({c.kernel == f4 ? 3e-5 : 6e-6, 1e-6}, {2e-3, 1e-5});
     expect_close(got, want, t.rtol, t.atol, c.kernel + " " + to_string(c.x));
   }
   // a sample's bits do not depend on the samples beside it (chunks smaller than a
@@ -377,7 +400,9 @@ TEST_P(OpTest, Conv2dWinograd) {
     reset();
     g_->set_cpu_kernels(c.cpu);
     ops::conv2d(in("x", random_tensor(c.x, rng)), param("w", random_tensor({c.co, c.x[1], 3, 3}, rng)), Value{}, same);
-    EXPECT_EQ(g_->nodes().back().op->name(), c.kernel) << c.cpu << " " << to_string(c.x) << " -> " << c.co;
+    // (graphs for matrix units take every convolution as one implicit GEMM)
+    const std::string want = !c.cpu && coopmat() ? "conv2d" : c.kernel;
+    EXPECT_EQ(g_->nodes().back().op->name(), want) << c.cpu << " " << to_string(c.x) << " -> " << c.co;
   }
 }
 
@@ -461,7 +486,7 @@ TEST_P(OpTest, AttentionSelfAndCross) {
       EXPECT_EQ(g_->nodes().back().op->name() == "attention_rows", cpu && c.D <= 64) << what;
       HostTensor got = run_one(a);
       HostTensor want = ops::ref::attention(host("q"), host("k"), host("v"), static_cast<int>(c.heads));
-      Tol t = tol({1e-5, 1e-6}, {2e-3, 1e-5});
+      Tol t = mtol({1e-5, 1e-6}, {2e-3, 1e-5});
       expect_close(got, want, t.rtol, t.atol, what);
     }
 }
@@ -522,7 +547,7 @@ TEST_P(AttentionRowsTest, QueryCountChangesNoBits) {
       Value a = ops::attention(in("q", q), in("k", k), in("v", v), static_cast<int>(c.heads));
       ASSERT_EQ(g_->nodes().back().op->name(), "attention_rows") << what;
       HostTensor got = run_one(a);
-      Tol t = tol({1e-5, 1e-6}, {2e-3, 1e-5});
+      Tol t = mtol({1e-5, 1e-6}, {2e-3, 1e-5});
       expect_close(got, ops::ref::attention(host("q"), host("k"), host("v"), static_cast<int>(c.heads)), t.rtol,
                    t.atol, what + ", " + std::to_string(count) + " queries");
       if (first.empty()) first = got.data;
@@ -556,7 +581,7 @@ TEST_P(OpTest, AttentionSharedKeysAndValues) {
       g_->set_cpu_kernels(cpu);
       HostTensor shared = run_one(ops::attention(in("q", q), in("k", k), in("v", v), static_cast<int>(c.heads),
                                                  std::nullopt, c.max_scores));
-      Tol t = tol({1e-5, 1e-6}, {2e-3, 1e-5});
+      Tol t = mtol({1e-5, 1e-6}, {2e-3, 1e-5});
       expect_close(shared, ops::ref::attention(host("q"), host("k"), host("v"), static_cast<int>(c.heads)), t.rtol,
                    t.atol, what);
       reset();
@@ -627,10 +652,95 @@ TEST_P(OpTest, TimestepEmbeddingMatchesDiffusers) {
 }
 
 INSTANTIATE_TEST_SUITE_P(Precision, OpTest,
-                         ::testing::Combine(::testing::Values(DType::f32, DType::f16), ::testing::Bool()), case_name);
-INSTANTIATE_TEST_SUITE_P(Precision, AttentionRowsTest,
-                         ::testing::Combine(::testing::Values(DType::f32, DType::f16), ::testing::Values(false)),
+                         ::testing::Combine(::testing::Values(DType::f32, DType::f16),
+                                            ::testing::Values(Family::device, Family::gpu, Family::coopmat)),
                          case_name);
+INSTANTIATE_TEST_SUITE_P(Precision, AttentionRowsTest,
+                         ::testing::Combine(::testing::Values(DType::f32, DType::f16), ::testing::Values(Family::device)),
+                         case_name);
+
+// The cooperative-matrix kernels size a workgroup for subgroups of one size
+// (KernelOptions::coopmat_subgroup_size); drivers may make them another (AMD's
+// wave32 and wave64; lavapipe's follow LP_NATIVE_VECTOR_WIDTH). Planned for half the
+// device's size, the subgroups take the tile's slots in two passes; planned for
+// twice, half of them only stage. Each slot sums in the same order whichever
+// subgroup takes it, so all three give the same bits, and the reference's values.
+class CoopmatSubgroups : public VulkanTest {
+ protected:
+  void SetUp() override { SKIP_WITHOUT_COOPMAT(); }
+};
+
+// Graphs for matrix units run their products there: GEMMs, convolutions (any kernel)
+// and attention, self and cross, up to head dimension 128; nothing else (a runtime
+// of its own, so other tests' kernels do not count).
+TEST_F(CoopmatSubgroups, ProductsRunOnMatrixUnits) {
+  std::mt19937 rng(12);
+  std::unique_ptr<Runtime> rt = budget_runtime(0, "coopmat");
+  Graph g(DType::f16);
+  g.set_kernels(rt->context().kernels());
+  const HostTensor x = random_tensor({1, 16, 8, 8}, rng), w = random_tensor({16, 16, 3, 3}, rng);
+  const HostTensor t = random_tensor({1, 64, 128}, rng), c = random_tensor({1, 77, 128}, rng);
+  g.mark_output(ops::conv2d(g.input("x", x.shape), g.param("w", w, DType::f16), Value{}, ops::Conv2dParams::same(3)), "y");
+  Value tokens = g.input("t", t.shape), context = g.input("c", c.shape);
+  Value self = ops::attention(tokens, tokens, tokens, 2), cross = ops::attention(tokens, context, context, 1);
+  g.mark_output(ops::matmul(self, g.reshape(cross, {1, 128, 64})), "z");
+  const auto out = run(*rt, g, {{"x", x}, {"t", t}, {"c", c}}, {"y", "z"});
+  const ops::Conv2dParams same = ops::Conv2dParams::same(3);
+  expect_close(out.at("y"), ops::ref::conv2d(rounded_to_half(x), rounded_to_half(w), nullptr, same), 2e-3, 1e-5,
+               "conv2d on matrix units");
+  for (const char* kernel : {"conv_coopmat", "attention_coopmat", "gemm_coopmat"})
+    EXPECT_TRUE(rt->pipelines().made(kernel)) << kernel << " never ran";
+  for (const char* kernel : {"conv2d", "conv3x3_vec4", "attention", "gemm_tiled", "softmax_rows"})
+    EXPECT_FALSE(rt->pipelines().made(kernel)) << kernel << " ran where matrix units should have";
+  for (const std::string& m : rt->context().take_validation_messages()) ADD_FAILURE() << "validation: " << m;
+}
+
+TEST_F(CoopmatSubgroups, AnyPlannedSizeGivesTheSameBits) {
+  std::mt19937 rng(11);
+  const int device = static_cast<int>(coopmat_runtime()->context().limits().max_subgroup_size);
+  const HostTensor x = random_tensor({70, 100}, rng), w = random_tensor({90, 100}, rng), b = random_tensor({90}, rng);
+  const HostTensor r = random_tensor({70, 90}, rng), wg = random_tensor({80, 100}, rng);
+  const HostTensor cx = random_tensor({2, 20, 9, 11}, rng), cw = random_tensor({24, 20, 3, 3}, rng);
+  const HostTensor cb = random_tensor({24}, rng);
+  const ops::Conv2dParams same{1, 1, 1, 1}, vae{2, 2, 0, 0, 1, 1};
+  struct Case {
+    std::string what;
+    std::function<Value(Graph&)> build;
+    HostTensor want;
+    std::map<std::string, HostTensor> feed;
+  };
+  const auto f32 = DType::f32;
+  const std::vector<Case> cases{
+      {"linear",
+       [&](Graph& g) {
+         return ops::linear(g.input("x", x.shape), g.param("w", w, f32), g.param("b", b, f32), g.input("r", r.shape));
+       },
+       ops::ref::linear(x, w, &b, &r), {{"x", x}, {"r", r}}},
+      {"linear_geglu", [&](Graph& g) { return ops::linear_geglu(g.input("x", x.shape), g.param("w", wg, f32)); },
+       ops::ref::geglu(ops::ref::linear(x, wg, nullptr, nullptr)), {{"x", x}}},
+      {"conv2d 3x3",
+       [&](Graph& g) { return ops::conv2d(g.input("cx", cx.shape), g.param("cw", cw, f32), g.param("cb", cb, f32), same); },
+       ops::ref::conv2d(cx, cw, &cb, same), {{"cx", cx}}},
+      {"conv2d 3x3 stride 2",
+       [&](Graph& g) { return ops::conv2d(g.input("cx", cx.shape), g.param("cw", cw, f32), Value{}, vae); },
+       ops::ref::conv2d(cx, cw, nullptr, vae), {{"cx", cx}}},
+      {"attention",
+       [&](Graph& g) { Value t = g.input("x", x.shape); Value t3 = g.reshape(t, {1, 70, 100}); return ops::attention(t3, t3, t3, 2); },
+       ops::ref::attention(HostTensor({1, 70, 100}, x.data), HostTensor({1, 70, 100}, x.data), HostTensor({1, 70, 100}, x.data), 2), {{"x", x}}}};
+  for (const Case& c : cases) {
+    std::vector<HostTensor> got;
+    for (const int planned : {device, std::max(1, device / 2), 2 * device}) {
+      Runtime& rt = *coopmat_runtime(planned);
+      Graph g(DType::f32);
+      g.set_kernels(rt.context().kernels());
+      g.mark_output(c.build(g), "out");
+      got.push_back(run(rt, g, c.feed, {"out"}).at("out"));
+      expect_close(got.back(), c.want, 2e-3, 1e-5, c.what + ", planned for subgroups of " + std::to_string(planned));
+    }
+    EXPECT_EQ(got[0].data, got[1].data) << c.what << ": planned for " << device / 2 << " lanes (two passes)";
+    EXPECT_EQ(got[0].data, got[2].data) << c.what << ": planned for " << 2 * device << " lanes (spare subgroups)";
+  }
+}
 
 // fp16 outputs through storage buffers (float16_t stores) round to nearest even,
 // as PyTorch's .half(); lavapipe's R16F texel stores (the fallback) may round

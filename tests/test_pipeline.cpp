@@ -113,6 +113,36 @@ TEST_F(PipelineTest, BothManifestVariantsMatchTheReferenceAtANonSquareSize) {
   }
 }
 
+// The whole pipeline on matrix units (the cooperative-matrix family, fp16) against
+// diffusers' goldens: within 2e-2 of each map's range, the models' fp16 rule, and
+// about as close as fp16 storage on the device's own kernels comes (printed beside).
+class PipelineOnMatrixUnits : public VulkanTest {
+ protected:
+  void SetUp() override { SKIP_WITHOUT_COOPMAT(); }
+};
+
+TEST_F(PipelineOnMatrixUnits, MatchesTheReference) {
+  HostTensor image = pipeline_image();
+  for (const char* variant : {"best", "pcd"}) {
+    const std::string manifest = std::string(variant) == "best" ? "" : kGolden + "diffcalib_pcd.json";
+    diffusion::RunOptions o;
+    o.ensemble = 3;
+    o.steps = 4;
+    o.noise = golden(std::string("pipeline_") + variant + "_noise");
+    diffusion::Pipeline units(*coopmat_runtime(), kGolden, DType::f16, manifest);
+    diffusion::Pipeline own(runtime(), kGolden, DType::f16, manifest);
+    const diffusion::RunResult r = units.run(image, o), base = own.run(image, o);
+    for (const auto& [got, own_got, map] : {std::tuple{&r.incident, &base.incident, "incident"},
+                                            std::tuple{&r.depth, &base.depth, "depth"}}) {
+      const HostTensor want = golden(std::string("pipeline_") + variant + "_" + map);
+      const Diff d = compare(*got, want), d_own = compare(*own_got, want);
+      EXPECT_LE(d.max_abs, 2e-2 * d.max_ref) << variant << " " << map << " on matrix units";
+      std::printf("pipeline %s %-8s fp16: max abs error %.3g on matrix units, %.3g on the device's kernels (max |ref| %.3g)\n",
+                  variant, map, d.max_abs, d_own.max_abs, d.max_ref);
+    }
+  }
+}
+
 TEST(DepthEnsemble, AffineCopiesAlignToOneMapAndOutliersLoseTheMedian) {
   const int64_t H = 4, W = 5;
   std::vector<float> base(H * W);

@@ -1,5 +1,7 @@
 #include "tests/testing.h"
 
+#include "engine/error.h"
+
 #include <array>
 #include <cmath>
 #include <cstdio>
@@ -71,6 +73,47 @@ Runtime& gpu_kernel_runtime() {
 }
 
 namespace {
+struct CoopmatRuntimes {
+  std::map<int, std::unique_ptr<Runtime>> by_subgroup_size;
+  std::string unavailable;  // the context's error where there are none
+};
+CoopmatRuntimes& coopmat_runtimes() {
+  static CoopmatRuntimes r;
+  return r;
+}
+}  // namespace
+
+Runtime* coopmat_runtime(int subgroup_size) {
+  CoopmatRuntimes& all = coopmat_runtimes();
+  if (!all.unavailable.empty()) return nullptr;
+  auto& rt = all.by_subgroup_size[subgroup_size];
+  if (!rt) {
+    RuntimeOptions o;
+    o.context = test_context();
+    o.context.kernels = "coopmat";
+    o.context.coopmat_subgroup_size = subgroup_size;
+    try {
+      rt = lasting_runtime(o);
+    } catch (const Error& e) {
+      all.unavailable = e.what();
+      all.by_subgroup_size.erase(subgroup_size);
+      return nullptr;
+    }
+  }
+  return rt.get();
+}
+
+bool coopmat_required() {
+  const char* v = std::getenv("DIFFCALIB_REQUIRE_COOPMAT");
+  return v != nullptr && std::string(v) == "1";
+}
+
+const std::string& coopmat_unavailable() {
+  coopmat_runtime();
+  return coopmat_runtimes().unavailable;
+}
+
+namespace {
 std::map<uint64_t, std::unique_ptr<Runtime>>& small_runtimes() {
   static std::map<uint64_t, std::unique_ptr<Runtime>> rts;
   return rts;
@@ -84,6 +127,10 @@ std::vector<std::string> take_all_validation_messages() {
     all.insert(all.end(), more.begin(), more.end());
   }
   for (auto& [n, rt] : small_runtimes()) {
+    auto m = rt->context().take_validation_messages();
+    all.insert(all.end(), m.begin(), m.end());
+  }
+  for (auto& [n, rt] : coopmat_runtimes().by_subgroup_size) {
     auto m = rt->context().take_validation_messages();
     all.insert(all.end(), m.begin(), m.end());
   }

@@ -24,6 +24,22 @@ Runtime& runtime();
 std::unique_ptr<Runtime> budget_runtime(uint64_t max_device_memory, const std::string& kernels = "");
 // A runtime that uses the GPU kernel variants even on a CPU device, so both are tested.
 Runtime& gpu_kernel_runtime();
+// A runtime of the cooperative-matrix family (KernelOptions::coopmat) whose kernels
+// plan for subgroups of `subgroup_size` (0: the device's), or null where the device
+// or the build has no such kernels.
+Runtime* coopmat_runtime(int subgroup_size = 0);
+// Why coopmat_runtime() is null, for a test to skip with; a failure instead where
+// DIFFCALIB_REQUIRE_COOPMAT=1 (scripts/test-newest-mesa, on a driver that has them).
+#define SKIP_WITHOUT_COOPMAT()                                                                       \
+  do {                                                                                               \
+    if (::diffcalib::testing::coopmat_runtime() == nullptr) {                                        \
+      if (::diffcalib::testing::coopmat_required())                                                  \
+        FAIL() << "DIFFCALIB_REQUIRE_COOPMAT=1: " << ::diffcalib::testing::coopmat_unavailable();   \
+      GTEST_SKIP() << ::diffcalib::testing::coopmat_unavailable();                                  \
+    }                                                                                                \
+  } while (0)
+bool coopmat_required();
+const std::string& coopmat_unavailable();
 // A runtime whose per-binding limit is `elements`, so ops must split their dispatches.
 Runtime& small_binding_runtime(uint64_t elements);
 // A runtime that writes every output through a storage texel buffer, never a

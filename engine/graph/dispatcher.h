@@ -43,6 +43,16 @@ class Dispatcher {
   const vk::DeviceLimits& limits() const { return ctx_.limits(); }
   // True when ops should use their CPU-device kernel variants.
   bool cpu_device() const { return ctx_.cpu_kernels(); }
+  // True when ops should use their cooperative-matrix variants (KernelOptions::coopmat).
+  bool coopmat() const { return ctx_.kernels().coopmat; }
+  // Their matrix units' shape (vk::Context::matrix_shape), and the subgroup size they
+  // plan workgroups for (KernelOptions::coopmat_subgroup_size, else the device's
+  // largest, so that every subgroup the driver makes is full).
+  const vk::MatrixShape& matrix_shape() const { return *ctx_.matrix_shape(); }
+  uint32_t coopmat_subgroup_size() const {
+    const int forced = ctx_.kernels().coopmat_subgroup_size;
+    return forced > 0 ? static_cast<uint32_t>(forced) : ctx_.limits().max_subgroup_size;
+  }
   // 1 where kernels write their output rows in a loop (vk::Context::row_loops), as the
   // ROW_LOOP specialization constant of the kernels that take it.
   uint32_t row_loop() const { return ctx_.row_loops() ? 1u : 0u; }

@@ -117,7 +117,10 @@ class Graph {
   // device; this only steers speed and memory.
   void set_kernels(const KernelOptions& k) { kernels_ = k; }
   const KernelOptions& kernels() const { return kernels_; }
-  void set_cpu_kernels(bool on) { kernels_.cpu = on; }
+  void set_cpu_kernels(bool on) {  // (forms for CPU devices are never for matrix units)
+    kernels_.cpu = on;
+    if (on) kernels_.coopmat = false;
+  }
   bool cpu_kernels() const { return kernels_.cpu; }
   // Winograd convolutions where the CPU kernels take them. A memory plan turns them
   // off where their larger weights would not fit its budget.

@@ -8,10 +8,16 @@
 //   then P V. Chunks of (samples, queries) keep each score block under
 //   kScoreElementsPerChunk, so 96x96-latent attention in a batch of 10 fits.
 // - fused (shaders/attention/attention.comp) for the rest (cross attention on a few tokens,
-//   odd sizes): QK^T, online softmax and the product with V in one kernel.
+//   odd sizes): QK^T, online softmax and the product with V in one kernel. On matrix
+//   units (graphs for the cooperative-matrix family, head dimensions up to
+//   kCoopmatMaxHeadDim) every attention takes this path, as
+//   shaders/attention/attention_coopmat.comp: both products on the units.
 #include <algorithm>
 #include <cmath>
+#include <optional>
 #include <string>
+#include <utility>
+#include <vector>
 
 #include "engine/ops/op_util.h"
 #include "engine/ops/ops.h"
@@ -24,6 +30,33 @@ namespace {
 
 // The most score elements one (samples, queries) chunk of GEMM attention holds (64 MiB).
 constexpr int64_t kScoreElementsPerChunk = int64_t{1} << 24;
+
+// Head dimensions the cooperative-matrix attention takes: its tiles of Q, K, V and
+// the output stay in 32 KiB of shared memory (the least Vulkan allows) with the
+// 16x16 units; larger ones (the VAE's one head of 512) run through the GEMMs.
+constexpr int64_t kCoopmatMaxHeadDim = 128;
+// Keys a link of it takes where the driver limits loop iterations (lavapipe,
+// KernelOptions::loop_limit): a 16-key step costs an invocation at most about 300
+// iterations at D = 128, so 64 steps stay well under 65535.
+constexpr int64_t kCoopmatLimitedKeys = 1024;
+
+// attention_coopmat.comp's specialization constants for head dimension D, or nullopt
+// where its tiles exceed the device's shared memory.
+std::optional<std::vector<uint32_t>> coopmat_attention_constants(const Dispatcher& d, int64_t D, uint32_t* queries) {
+  const vk::MatrixShape& u = d.matrix_shape();
+  const uint32_t side = std::max(u.n, u.k);
+  const uint32_t dp = static_cast<uint32_t>((D + side - 1) / side * side);
+  auto shared = [&](uint32_t bq, uint32_t bk) {
+    return 2ull * (bq * (dp + 8) + 2ull * bk * (dp + 8) + bq * (bk + 8)) + 4ull * (bq * std::max(bk, dp) + bq * dp + 3 * bq);
+  };
+  for (const auto [bq, bk] : {std::pair{2 * u.m, 2 * side}, std::pair{u.m, 2 * side}, std::pair{u.m, side}}) {
+    if (shared(bq, bk) > d.limits().max_shared_memory) continue;
+    *queries = bq;
+    const uint32_t invocations = std::max(4 * d.coopmat_subgroup_size(), d.limits().max_subgroup_size);
+    return std::vector<uint32_t>{invocations, u.m, u.n, u.k, bq, bk, dp, static_cast<uint32_t>(D)};
+  }
+  return std::nullopt;
+}
 
 // One dispatch chain link: keys [k_begin, k_end) of every (query, head) row. The
 // inputs are q, k, v and the running state (ignored by the first link); the output
@@ -61,6 +94,12 @@ class AttentionNode : public Op {
       } push{i32(Nq), i32(Nk), heads_, i32(wq.shift), i32(q_per), i32(HD), i32(wk.shift), i32(shared_kv ? 0 : k_per),
              i32(HD), i32(wv.shift), i32(shared_kv ? 0 : k_per), i32(HD), i32(wo.shift), i32(q_per), i32(HD), scale_,
              i32(k_begin_), i32(k_end_), first_ ? 1 : 0, last_ ? 1 : 0, i32(ws.shift)};
+      uint32_t queries = 0;
+      if (const auto c = d.coopmat() ? coopmat_attention_constants(d, D, &queries) : std::nullopt) {
+        d.dispatch("attention_coopmat", *c, {wq, wk, wv, ws}, wo, push,
+                   {ceil_div(Nq, queries), static_cast<uint32_t>(heads_), static_cast<uint32_t>(n)}, name());
+        return;
+      }
       // keys per online-softmax block: 16, or all of them when fewer (cross attention on 2 tokens)
       const uint32_t kb = static_cast<uint32_t>(std::min<int64_t>(16, k_end_ - k_begin_));
       d.dispatch("attention", {static_cast<uint32_t>(D), kb}, {wq, wk, wv, ws}, wo, push,
@@ -285,9 +324,10 @@ Value attention(Value q, Value k, Value v, int heads, std::optional<float> scale
   float s = scale ? *scale : static_cast<float>(1.0 / std::sqrt(static_cast<double>(D)));
   if (attention_by_rows(g, D, Nk)) return add_node<AttentionRowsNode>(g, {q, k, v}, q.shape(), heads, s,
                                                                     g.kernels().attention_queries);
-  if (attention_via_gemm(D, Nk))
+  const bool units = g.kernels().coopmat && D <= kCoopmatMaxHeadDim;
+  if (!units && attention_via_gemm(D, Nk))
     return attention_gemm(g, q, k, v, heads, s, max_score_elements > 0 ? max_score_elements : kScoreElementsPerChunk);
-  const int64_t per = attention_keys_per_dispatch(D);
+  const int64_t per = !units ? attention_keys_per_dispatch(D) : g.kernels().loop_limit ? kCoopmatLimitedKeys : Nk;
   Value state = q;  // placeholder input of the first link
   for (int64_t k0 = 0;; k0 += per) {
     const int64_t k1 = std::min(Nk, k0 + per);

@@ -38,6 +38,7 @@ class Conv2dNode : public Op {
     const int64_t Co = w.shape[0], KH = w.shape[2], KW = w.shape[3];
     const int64_t OH = out.shape[2], OW = out.shape[3], npix = OH * OW;
     const int64_t ksize = Ci * KH * KW;
+    if (d.coopmat()) return record_coopmat(d, in, out);
     const uint32_t tm = d.cpu_device() ? 8 : 4, tn = d.cpu_device() ? 8 : 4;
     // 64 invocations per workgroup; small images (the 4x4 level) put them on channels, not idle pixels
     uint32_t wg_x = 8;
@@ -83,6 +84,50 @@ class Conv2dNode : public Op {
       }
     }
   }
+
+ private:
+  // On matrix units: the GEMM of weights [Co, Ci KH KW] by the implicit im2col matrix
+  // of each sample (conv_coopmat), in chunks of samples as the bindings allow.
+  void record_coopmat(Dispatcher& d, std::span<const TensorRef> in, const TensorRef& out) const {
+    const TensorRef &x = in[0], &w = in[1];
+    const TensorRef& bias = bias_ ? in[2] : in[0];
+    const TensorRef& res = residual_ ? in[bias_ ? 3 : 2] : in[0];
+    const int64_t B = x.shape[0], Ci = x.shape[1], H = x.shape[2], W = x.shape[3];
+    const int64_t Co = w.shape[0], KH = w.shape[2], KW = w.shape[3], OW = out.shape[3], npix = out.shape[2] * OW;
+    const uint64_t x_per = static_cast<uint64_t>(Ci * H * W), y_per = static_cast<uint64_t>(Co * npix);
+    const uint64_t limit = d.max_binding_elements() - 64;
+    check(x_per <= limit && y_per <= limit && static_cast<uint64_t>(w.numel()) <= limit,
+          "conv2d: one sample of ", x.shape, " to ", out.shape, " exceeds the device's binding limit");
+    const int64_t chunk = std::min<int64_t>(B, static_cast<int64_t>(limit / std::max(x_per, y_per)));
+    CoopmatConstants c = coopmat_constants(d, Co, npix, false);
+    c.bias = bias_ ? 2 : 0, c.residual = residual_ ? 1 : 0;
+    c.kh = static_cast<uint32_t>(KH), c.kw = static_cast<uint32_t>(KW);
+    for (int64_t b0 = 0; b0 < B; b0 += chunk) {
+      const int64_t nb = std::min(chunk, B - b0);
+      Window wx = d.window(x, static_cast<uint64_t>(b0) * x_per, static_cast<uint64_t>(nb) * x_per);
+      Window ww = d.whole(w);
+      Window wbias = bias_ ? d.whole(bias) : d.window(bias, 0, 1);
+      Window wy = d.window(out, static_cast<uint64_t>(b0) * y_per, static_cast<uint64_t>(nb) * y_per);
+      Window wr = residual_ ? d.window(res, static_cast<uint64_t>(b0) * y_per, static_cast<uint64_t>(nb) * y_per)
+                            : d.window(res, 0, 1);
+      struct {
+        int32_t M, N, K;
+        int32_t a_off, a_sb, a_sm, a_sk;
+        int32_t b_off, b_sb, b_sk, b_sn;
+        int32_t c_off, c_sb, c_sm, c_sn;
+        int32_t bias_off, r_off;
+        float alpha, div;
+        int32_t Ci, H, W, OW, sy, sx, py, px;
+      } push{i32(Co), i32(npix), i32(Ci * KH * KW), i32(ww.shift), 0, i32(Ci * KH * KW), 1,
+             i32(wx.shift), i32(x_per), 0, 0, i32(wy.shift), i32(y_per), i32(npix), 1,
+             i32(wbias.shift), i32(wr.shift), 1.0f, output_scale_,
+             i32(Ci), i32(H), i32(W), i32(OW), p_.stride_h, p_.stride_w, p_.pad_h, p_.pad_w};
+      std::array<uint32_t, 3> groups{ceil_div(npix, c.tile_n()), ceil_div(Co, c.tile_m()), static_cast<uint32_t>(nb)};
+      d.dispatch("conv_coopmat", c.words(), {ww, wx, wbias, wr}, wy, push, groups, "conv2d");
+    }
+  }
+
+ public:
 
  private:
   Conv2dParams p_;
@@ -369,7 +414,8 @@ Value conv2d(Value x, Value weight, Value bias, const Conv2dParams& p, Value res
   // (0, 1, 0, 1); input and output rows of whole texels; output channels in eights,
   // padded where they are not
   const int s = p.stride_h, pad = p.pad_h;
-  const bool fast = weight.dim(2) == 3 && weight.dim(3) == 3 && p.stride_w == s && p.pad_w == pad &&
+  // on matrix units every other convolution is one implicit GEMM (Conv2dNode)
+  const bool fast = !g.kernels().coopmat && weight.dim(2) == 3 && weight.dim(3) == 3 && p.stride_w == s && p.pad_w == pad &&
                     p.bottom() == 1 && p.right() == 1 && (s == 1 ? pad == 1 : s == 2 && (pad == 0 || pad == 1)) &&
                     x.dim(3) % 4 == 0 && OW % 4 == 0;
   if (fast && s == 1)

@@ -70,6 +70,27 @@ Vec4Layout vec4_layout(const GemmSpec& s, int64_t per_texel) {
 
 namespace detail {
 
+CoopmatConstants coopmat_constants(const Dispatcher& d, int64_t M, int64_t N, bool geglu) {
+  const vk::MatrixShape& shape = d.matrix_shape();
+  CoopmatConstants c;
+  c.mm = shape.m, c.mn = shape.n, c.mk = shape.k;
+  // a slot of about 32 x 32 (2 x 2 fragments of 16 x 16), K staged 32 deep
+  c.tm = std::max<uint32_t>(1, 32 / c.mm);
+  c.tn = std::max<uint32_t>(geglu ? 2 : 1, 32 / c.mn);
+  c.ksteps = std::max<uint32_t>(1, 32 / c.mk);
+  // 2 x 2 slots, fewer where C has fewer rows or columns than one slot covers
+  c.sg_m = M > int64_t{c.tm} * c.mm ? 2 : 1;
+  c.sg_n = N > int64_t{c.tn} * c.mn / (geglu ? 2 : 1) ? 2 : 1;
+  c.geglu = geglu ? 1 : 0;
+  // (never less than one of the device's subgroups: a partial one cannot hold a fragment)
+  c.invocations = std::max(c.sg_m * c.sg_n * d.coopmat_subgroup_size(), d.limits().max_subgroup_size);
+  const uint64_t shared = 2ull * c.tile_m() * (c.ksteps * c.mk + 8) + 2ull * c.ksteps * c.mk * (c.sg_n * c.tn * c.mn + 8) +
+                          4ull * c.sg_m * c.sg_n * c.tm * c.mm * c.tn * c.mn;
+  check(shared <= d.limits().max_shared_memory, "cooperative-matrix GEMM: its tile needs ", shared,
+        " bytes of shared memory and the device has ", d.limits().max_shared_memory);
+  return c;
+}
+
 void record_gemm(Dispatcher& d, const std::string& label, const GemmSpec& s, const TensorRef& A, const TensorRef& B,
                  const TensorRef* bias_ref, const TensorRef* res_ref, const TensorRef& out) {
   const TensorRef& bias = bias_ref ? *bias_ref : A;
@@ -144,6 +165,13 @@ void record_gemm(Dispatcher& d, const std::string& label, const GemmSpec& s, con
              i32(s.c.c), i32(wbias.shift), i32(wr.shift), s.alpha, s.div};
       const uint32_t bias_kind = static_cast<uint32_t>(s.bias), residual = s.residual ? 1u : 0u;
       const uint32_t geglu = s.geglu ? 1u : 0u;
+      if (d.coopmat()) {  // matrix units
+        CoopmatConstants c = coopmat_constants(d, rows, s.N, s.geglu);
+        c.bias = bias_kind, c.residual = residual;
+        std::array<uint32_t, 3> groups{ceil_div(s.N, c.tile_n()), ceil_div(rows, c.tile_m()), static_cast<uint32_t>(nb)};
+        d.dispatch("gemm_coopmat", c.words(), {wa, wb, wbias, wr}, wc, push, groups, label);
+        continue;
+      }
       if (!d.cpu_device()) {  // GPUs: shared-memory tiles
         std::array<uint32_t, 3> groups{ceil_div(s.N, s.geglu ? 32 : 64), ceil_div(rows, 64), static_cast<uint32_t>(nb)};
         d.dispatch("gemm_tiled", {bias_kind, residual, geglu}, {wa, wb, wbias, wr}, wc, push, groups, label);

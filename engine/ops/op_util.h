@@ -30,6 +30,25 @@ Value add_node(Graph& g, std::vector<Value> inputs, const Shape& out, Args&&... 
 }
 
 inline int32_t i32(int64_t v) { return static_cast<int32_t>(v); }
+
+// The specialization constants of shaders/gemm/gemm_coopmat.comp (and conv_coopmat),
+// by constant_id, for the device's matrix units.
+struct CoopmatConstants {
+  uint32_t invocations = 128;              // 0: the workgroup, slots x the planned subgroup size
+  uint32_t mm = 16, mn = 16, mk = 16;      // 1-3: the matrix units' shape
+  uint32_t sg_m = 2, sg_n = 2;             // 4, 5: slots of a workgroup's tile
+  uint32_t tm = 2, tn = 2;                 // 6, 7: fragments of a slot
+  uint32_t ksteps = 2;                     // 8: MK-deep steps of one staged slice
+  uint32_t bias = 0, residual = 0, geglu = 0;  // 9-11: the epilogue
+  uint32_t kh = 3, kw = 3;                 // 12, 13: conv_coopmat's kernel
+  int64_t tile_m() const { return int64_t{sg_m} * tm * mm; }  // rows of C a workgroup
+  int64_t tile_n() const { return int64_t{sg_n} * tn * mn / (geglu ? 2 : 1); }  // columns of C
+  std::vector<uint32_t> words() const {
+    return {invocations, mm, mn, mk, sg_m, sg_n, tm, tn, ksteps, bias, residual, geglu, kh, kw};
+  }
+};
+// The tiling for an M x N product (GEGLU: N columns of C from 2N of B) on d's matrix units.
+CoopmatConstants coopmat_constants(const Dispatcher& d, int64_t M, int64_t N, bool geglu);
 inline uint32_t u32(int64_t v) { return static_cast<uint32_t>(v); }
 
 // Scratch memory for one op: an intermediate of `shape` and `dtype` that the op

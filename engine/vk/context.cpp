@@ -8,6 +8,7 @@
 #include <cstring>
 
 #include "engine/error.h"
+#include "engine/vk/shader_registry.h"
 
 namespace diffcalib::vk {
 
@@ -50,10 +51,18 @@ constexpr const char* kNoDeviceHelp =
     "no Vulkan device found; on Debian/Ubuntu install Mesa's CPU driver lavapipe with "
     "'apt-get install mesa-vulkan-drivers libvulkan1' (or install your GPU's Vulkan driver)";
 
+// The Vulkan version the engine asks of the instance: 1.3 where the loader has it
+// (the cooperative-matrix kernels are SPIR-V 1.6), else 1.2.
+uint32_t instance_api_version() {
+  uint32_t loader = VK_API_VERSION_1_0;
+  if (vkEnumerateInstanceVersion(&loader) != VK_SUCCESS) loader = VK_API_VERSION_1_0;
+  return loader >= VK_API_VERSION_1_3 ? VK_API_VERSION_1_3 : VK_API_VERSION_1_2;
+}
+
 VkInstance make_instance(bool validation, bool* validation_on) {
   VkApplicationInfo app{VK_STRUCTURE_TYPE_APPLICATION_INFO};
   app.pApplicationName = "diffcalib";
-  app.apiVersion = VK_API_VERSION_1_2;
+  app.apiVersion = instance_api_version();
 
   std::vector<const char*> layers;
   std::vector<const char*> extensions;
@@ -204,10 +213,22 @@ Context::Context(const ContextOptions& options) {
   }
   KernelOptions defaults;
   defaults.cpu = is_cpu();
+  // matrix units on GPUs that offer a shape the kernels take; lavapipe's are emulated
+  // and slower than its own kernels, so there only on request
+  const bool built = find_embedded_shader("gemm_coopmat", "f32") != nullptr;
+  defaults.coopmat = !is_cpu() && coopmat_ready_ && built;
   defaults.storage_outputs = options.storage_outputs;
+  defaults.coopmat_subgroup_size = options.coopmat_subgroup_size;
   // lavapipe from Mesa 25 spends most of a compile on unrolled output rows (docs/lavapipe-kernels.md)
   defaults.row_loops = info_.driver_id == VK_DRIVER_ID_MESA_LLVMPIPE && info_.mesa_major >= 25;
+  defaults.loop_limit = info_.driver_id == VK_DRIVER_ID_MESA_LLVMPIPE;
   kernels_ = kernel_options(defaults, options.kernels);
+  if (kernels_.coopmat) {
+    check(built, "the cooperative-matrix kernels are not in this build: its glslang could not compile them "
+                 "(docs/cooperative-matrix.md)");
+    check(coopmat_ready_, "device '", info_.name, "' has no matrix units the cooperative-matrix kernels can use (",
+          kCooperativeMatrixExtension, " with fp16 inputs and fp32 sums, and 16-bit float arithmetic)");
+  }
   cache_dir_ = options.cache_dir.empty() ? default_cache_dir() : (options.cache_dir == "-" ? "" : options.cache_dir);
 }
 
@@ -285,8 +306,10 @@ void Context::create_device() {
   vkGetPhysicalDeviceMemoryProperties(physical_, &memory_props_);
 
   VkPhysicalDeviceSubgroupProperties subgroup{VK_STRUCTURE_TYPE_PHYSICAL_DEVICE_SUBGROUP_PROPERTIES};
+  VkPhysicalDeviceSubgroupSizeControlProperties sizes{VK_STRUCTURE_TYPE_PHYSICAL_DEVICE_SUBGROUP_SIZE_CONTROL_PROPERTIES};
   VkPhysicalDeviceProperties2 props2{VK_STRUCTURE_TYPE_PHYSICAL_DEVICE_PROPERTIES_2};
   props2.pNext = &subgroup;
+  if (info_.api_version >= VK_API_VERSION_1_3) subgroup.pNext = &sizes;
   vkGetPhysicalDeviceProperties2(physical_, &props2);
   const VkPhysicalDeviceLimits& l = props2.properties.limits;
   std::memcpy(cache_uuid_, props2.properties.pipelineCacheUUID, VK_UUID_SIZE);
@@ -298,6 +321,7 @@ void Context::create_device() {
   limits_.max_shared_memory = l.maxComputeSharedMemorySize;
   limits_.max_push_constants = l.maxPushConstantsSize;
   limits_.subgroup_size = subgroup.subgroupSize;
+  limits_.max_subgroup_size = std::max(subgroup.subgroupSize, sizes.maxSubgroupSize);
   limits_.timestamp_period_ns = l.timestampPeriod;
 
   VkPhysicalDeviceMaintenance3Properties m3{VK_STRUCTURE_TYPE_PHYSICAL_DEVICE_MAINTENANCE_3_PROPERTIES};
@@ -315,7 +339,18 @@ void Context::create_device() {
 
   VkPhysicalDeviceShaderFloat16Int8Features f16{VK_STRUCTURE_TYPE_PHYSICAL_DEVICE_SHADER_FLOAT16_INT8_FEATURES};
   VkPhysicalDevice16BitStorageFeatures s16{VK_STRUCTURE_TYPE_PHYSICAL_DEVICE_16BIT_STORAGE_FEATURES};
+  VkPhysicalDeviceVulkanMemoryModelFeatures memory_model{VK_STRUCTURE_TYPE_PHYSICAL_DEVICE_VULKAN_MEMORY_MODEL_FEATURES};
+  CooperativeMatrixFeatures coopmat;
   f16.pNext = &s16;
+  // (structures of Vulkan 1.2 and of the extension only where the device has them)
+  const bool coopmat_offered =
+      info_.api_version >= VK_API_VERSION_1_2 && kernel_matrix_shape(info_.matrix_shapes) != nullptr;
+  VkPhysicalDeviceMaintenance4Features maintenance4{VK_STRUCTURE_TYPE_PHYSICAL_DEVICE_MAINTENANCE_4_FEATURES};
+  if (coopmat_offered) {
+    s16.pNext = &memory_model;
+    memory_model.pNext = &coopmat;
+    if (info_.api_version >= VK_API_VERSION_1_3) coopmat.next = &maintenance4;
+  }
   VkPhysicalDeviceFeatures2 features2{VK_STRUCTURE_TYPE_PHYSICAL_DEVICE_FEATURES_2};
   features2.pNext = &f16;
   vkGetPhysicalDeviceFeatures2(physical_, &features2);
@@ -343,8 +378,32 @@ void Context::create_device() {
   VkPhysicalDevice16BitStorageFeatures enabled16{VK_STRUCTURE_TYPE_PHYSICAL_DEVICE_16BIT_STORAGE_FEATURES};
   enabled16.storageBuffer16BitAccess = s16.storageBuffer16BitAccess;
   enabled.pNext = &enabled16;
+  // the cooperative-matrix kernels: the extension, fp16 arithmetic (their operands)
+  // and the Vulkan memory model (which the extension's SPIR-V declares)
+  // and maintenance4 (Vulkan 1.3), for workgroup sizes from specialization constants
+  coopmat_ready_ = coopmat_offered && coopmat.cooperative_matrix && f16.shaderFloat16 && maintenance4.maintenance4 &&
+                   memory_model.vulkanMemoryModel && info_.api_version >= VK_API_VERSION_1_3 &&
+                   instance_api_version() >= VK_API_VERSION_1_3;
+  VkPhysicalDeviceShaderFloat16Int8Features enabled_f16{VK_STRUCTURE_TYPE_PHYSICAL_DEVICE_SHADER_FLOAT16_INT8_FEATURES};
+  VkPhysicalDeviceVulkanMemoryModelFeatures enabled_model{VK_STRUCTURE_TYPE_PHYSICAL_DEVICE_VULKAN_MEMORY_MODEL_FEATURES};
+  CooperativeMatrixFeatures enabled_coopmat;
+  VkPhysicalDeviceMaintenance4Features enabled_maintenance4{VK_STRUCTURE_TYPE_PHYSICAL_DEVICE_MAINTENANCE_4_FEATURES};
+  std::vector<const char*> device_extensions;
+  if (coopmat_ready_) {
+    enabled_f16.shaderFloat16 = VK_TRUE;
+    enabled_model.vulkanMemoryModel = VK_TRUE;
+    enabled_coopmat.cooperative_matrix = VK_TRUE;
+    enabled16.pNext = &enabled_f16;
+    enabled_f16.pNext = &enabled_model;
+    enabled_model.pNext = &enabled_coopmat;
+    enabled_maintenance4.maintenance4 = VK_TRUE;
+    enabled_coopmat.next = &enabled_maintenance4;
+    device_extensions.push_back(kCooperativeMatrixExtension);
+  }
   VkDeviceCreateInfo ci{VK_STRUCTURE_TYPE_DEVICE_CREATE_INFO};
   ci.pNext = &enabled;
+  ci.enabledExtensionCount = static_cast<uint32_t>(device_extensions.size());
+  ci.ppEnabledExtensionNames = device_extensions.data();
   ci.queueCreateInfoCount = 1;
   ci.pQueueCreateInfos = &qi;
   check_vk(vkCreateDevice(physical_, &ci, nullptr, &device_), "vkCreateDevice");

@@ -43,6 +43,8 @@ struct ContextOptions {
   // Kernel variants: "cpu" (register-blocked, no shared memory), "gpu" (shared-memory
   // reductions, smaller blocks) or empty for the device's own kind (or DIFFCALIB_KERNELS).
   std::string kernels;
+  // KernelOptions::coopmat_subgroup_size (tests).
+  int coopmat_subgroup_size = 0;
   // Overrides the per-binding element limit (tests use it to exercise split dispatches).
   uint64_t max_binding_elements = 0;
   // Raises minTexelBufferOffsetAlignment and minStorageBufferOffsetAlignment to at
@@ -66,6 +68,7 @@ struct DeviceLimits {
   uint32_t max_workgroup_count[3] = {};
   uint32_t max_shared_memory = 0;
   uint32_t subgroup_size = 1;
+  uint32_t max_subgroup_size = 1;  // where SPIR-V 1.6 lets subgroup sizes vary (Vulkan 1.3), their largest
   uint32_t max_push_constants = 128;
   float timestamp_period_ns = 1.0f;
   uint32_t timestamp_valid_bits = 64;  // of the compute queue: ticks wrap at 2^bits (36 on some GPUs)
@@ -100,6 +103,11 @@ class Context {
   bool cpu_kernels() const { return kernels_.cpu; }
   bool storage_outputs() const { return kernels_.storage_outputs; }
   bool row_loops() const { return kernels_.row_loops; }
+  // The matrix units' shape the cooperative-matrix kernels use (kernel_matrix_shape),
+  // or null where the device has none they can use.
+  const MatrixShape* matrix_shape() const {
+    return coopmat_ready_ ? kernel_matrix_shape(info_.matrix_shapes) : nullptr;
+  }
   const std::string& cache_dir() const { return cache_dir_; }
   const uint8_t* pipeline_cache_uuid() const { return cache_uuid_; }
   // The same in hex, for names of files in cache_dir() that only this driver build may read.
@@ -131,6 +139,7 @@ class Context {
   uint8_t cache_uuid_[VK_UUID_SIZE] = {};
   std::string cache_dir_;
   KernelOptions kernels_;
+  bool coopmat_ready_ = false;  // the extension and the features it needs are enabled
   std::mutex queue_mutex_;
   std::mutex messages_mutex_;
   std::vector<std::string> messages_;

@@ -77,4 +77,20 @@ std::vector<MatrixShape> matrix_shapes(VkInstance instance, VkPhysicalDevice pd)
   return out;
 }
 
+const MatrixShape* kernel_matrix_shape(const std::vector<MatrixShape>& shapes) {
+  auto side = [](uint32_t v) { return v == 8 || v == 16 || v == 32; };
+  const MatrixShape* best = nullptr;
+  for (const MatrixShape& s : shapes) {
+    if (s.a != MatrixComponent::f16 || s.b != MatrixComponent::f16 || s.c != MatrixComponent::f32 ||
+        s.result != MatrixComponent::f32 || s.scope != MatrixScope::subgroup || s.saturating)
+      continue;
+    if (!side(s.m) || !side(s.n) || !side(s.k)) continue;
+    const auto volume = [](const MatrixShape& x) { return uint64_t{x.m} * x.n * x.k; };
+    // the largest, and among equals the squarest (16x16x16 before 32x8x16)
+    if (!best || volume(s) > volume(*best) || (volume(s) == volume(*best) && s.m == s.n && best->m != best->n))
+      best = &s;
+  }
+  return best;
+}
+
 }  // namespace diffcalib::vk

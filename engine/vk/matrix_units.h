@@ -38,4 +38,17 @@ std::string describe(const MatrixShape& s);
 // lacks the query).
 std::vector<MatrixShape> matrix_shapes(VkInstance instance, VkPhysicalDevice pd);
 
+// The shape the cooperative-matrix kernels use among `shapes`: fp16 A and B with
+// fp32 C and result, subgroup scope, each side 8, 16 or 32; the largest product
+// (16x16x16 where offered). Null where none qualifies.
+const MatrixShape* kernel_matrix_shape(const std::vector<MatrixShape>& shapes);
+
+// VkPhysicalDeviceCooperativeMatrixFeaturesKHR, to chain into vkCreateDevice.
+struct CooperativeMatrixFeatures {
+  VkStructureType type = static_cast<VkStructureType>(1000506000);
+  void* next = nullptr;
+  VkBool32 cooperative_matrix = VK_FALSE;
+  VkBool32 robust_buffer_access = VK_FALSE;
+};
+
 }  // namespace diffcalib::vk

@@ -245,4 +245,11 @@ const Pipeline& PipelineCache::get(const std::string& shader, Output output, int
   return ref;
 }
 
+bool PipelineCache::made(const std::string& shader) {
+  std::lock_guard lock(mutex_);
+  for (const auto& [key, pipeline] : pipelines_)
+    if (std::get<0>(key) == shader) return true;
+  return false;
+}
+
 }  // namespace diffcalib::vk

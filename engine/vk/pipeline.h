@@ -58,6 +58,8 @@ class PipelineCache {
   // (temporary file + rename); also done by the destructor.
   void save();
   size_t size() const { return pipelines_.size(); }
+  // Whether a pipeline of `shader` (any variant) was made: tests check which kernels ran.
+  bool made(const std::string& shader);
   static constexpr uint32_t kPushConstantBytes = 128;
 
  private:
