@@ -10,7 +10,9 @@
 #include <functional>
 #include <map>
 #include <random>
+#include <string>
 #include <string_view>
+#include <vector>
 
 #include "engine/graph/executor.h"
 #include "engine/graph/graph.h"
@@ -169,10 +171,13 @@ int check_device(Runtime& rt) {
         auto [value, want] = check.build(c);
         const bool fp16_operands = dt == DType::f16 || (rt.context().kernels().coopmat && on_matrix_units(check));
         const auto [err, tol] = c.run(rt, value, want, fp16_operands ? check.fp16 : check.fp32);
-        const bool ok = err <= tol;
+        // with the validation layer on (DIFFCALIB_VALIDATION=1), a message fails the check
+        const std::vector<std::string> messages = rt.context().take_validation_messages();
+        const bool ok = err <= tol && messages.empty();
         failed += ok ? 0 : 1;
         std::printf("  %-50s %s  max error %.2e (tolerance %.2e)  %s\n", check.name, precision, err, tol,
-                    ok ? "ok" : "DIFFERS");
+                    !messages.empty() ? "VALIDATION" : ok ? "ok" : "DIFFERS");
+        for (const std::string& m : messages) std::printf("    validation: %s\n", m.c_str());
       } catch (const std::exception& e) {
         ++failed;
         std::printf("  %-50s %s  FAILED: %s\n", check.name, precision, e.what());

@@ -95,7 +95,8 @@ void print_devices(const InfoOptions& o) {
   RuntimeOptions ro;
   ro.context = co;
   Runtime rt(ro);
-  std::printf("check: each kernel family on %s, against the CPU reference\n", rt.context().info().name.c_str());
+  std::printf("check: each kernel family on %s (%s kernels), against the CPU reference\n", rt.context().info().name.c_str(),
+              kernel_family(rt.context().kernels()));
   std::fflush(stdout);
   if (const int failed = check_device(rt))
     fail(failed, " kernel check(s) differ from the CPU reference on ", rt.context().info().name, " (",

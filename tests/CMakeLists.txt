@@ -21,16 +21,18 @@ function(diffcalib_test name)
   endif()
   add_executable(${name} ${name}.cpp)
   target_link_libraries(${name} PRIVATE diffcalib_testing GTest::gtest_main)
+  # started through tests/launch, which another driver's runner may step into
+  set_target_properties(${name} PROPERTIES CROSSCOMPILING_EMULATOR ${CMAKE_CURRENT_SOURCE_DIR}/launch)
   target_compile_definitions(${name} PRIVATE DIFFCALIB_SOURCE_DIR="${CMAKE_SOURCE_DIR}")
   set(quick_filter "*")
   set(script "")
   if(T_SLOW)
     set(quick_filter "-${T_SLOW}")
-    gtest_discover_tests(${name} TEST_FILTER "${T_SLOW}" TEST_LIST ${name}_slow DISCOVERY_TIMEOUT 60
+    gtest_discover_tests(${name} TEST_FILTER "${T_SLOW}" TEST_LIST ${name}_slow DISCOVERY_TIMEOUT 60 NO_PRETTY_VALUES
                          PROPERTIES ENVIRONMENT "${DIFFCALIB_TEST_ENV}" TIMEOUT ${T_TIMEOUT})
     string(APPEND script "set_tests_properties(\${${name}_slow} PROPERTIES LABELS \"${T_LABELS}\")\n")
   endif()
-  gtest_discover_tests(${name} TEST_FILTER "${quick_filter}" TEST_LIST ${name}_quick DISCOVERY_TIMEOUT 60
+  gtest_discover_tests(${name} TEST_FILTER "${quick_filter}" TEST_LIST ${name}_quick DISCOVERY_TIMEOUT 60 NO_PRETTY_VALUES
                        PROPERTIES ENVIRONMENT "${DIFFCALIB_TEST_ENV}" TIMEOUT ${T_TIMEOUT})
   string(APPEND script "set_tests_properties(\${${name}_quick} PROPERTIES LABELS \"${T_LABELS};quick\")\n")
   # labels are lists, which gtest_discover_tests' PROPERTIES cannot carry: they are
@@ -67,6 +69,7 @@ diffcalib_command_test(install_package LABELS cli COMMAND ${CMAKE_CURRENT_SOURCE
 add_executable(c_api_smoke c_api_smoke.c)
 set_target_properties(c_api_smoke PROPERTIES C_STANDARD 11 C_STANDARD_REQUIRED ON)
 target_link_libraries(c_api_smoke PRIVATE diffcalib_c)  # through libdiffcalib.so, as C and FFI users load it
+set_target_properties(c_api_smoke PROPERTIES CROSSCOMPILING_EMULATOR ${CMAKE_CURRENT_SOURCE_DIR}/launch)
 diffcalib_command_test(c_api_smoke LABELS pipeline quick
                        COMMAND c_api_smoke ${CMAKE_SOURCE_DIR}/tests/golden ${CMAKE_SOURCE_DIR}/tests/golden/pipeline_image.ppm
                        ${PROJECT_VERSION})

@@ -12,7 +12,10 @@ expect_error() {
   case "$err" in *"$want"*) echo "ok: $* -> $err" ;; *) echo "FAIL: '$*' said '$err', expected '$want'"; status=1 ;; esac
 }
 expect_error "no Vulkan device matches 'no-such-gpu'" info --device no-such-gpu
-expect_error "--kernels must be gpu or cpu, not 'npu'" info "$(dirname "$0")/data/sd21-config" --kernels npu
+expect_error "--kernels must be gpu, cpu or coopmat, not 'npu'" info "$(dirname "$0")/data/sd21-config" --kernels npu
+DIFFCALIB_KERNELS=tpu expect_error "kernel variants must be 'cpu', 'gpu' or 'coopmat', not 'tpu'" info
+# the system's lavapipe has no matrix units (Debian sid's does: docs/cooperative-matrix.md)
+DIFFCALIB_KERNELS=coopmat expect_error "has no matrix units the cooperative-matrix kernels can use" info
 expect_error "--check checks the device, not a model folder" info "$(dirname "$0")/data/sd21-config" --check
 expect_error "--op must be gemm, geglu, matmul, conv, attention or groupnorm" bench --op nope --shape 1,2,3
 expect_error "matmul --shape is B,M,N,K" bench --op matmul --shape 1,2,3

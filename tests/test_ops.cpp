@@ -308,6 +308,9 @@ TEST_P(OpTest, Conv2dAnyKernelStridePadding) {
 // tiles of 2x2 (on any device: the GPU kernel variants run its GEMM too). Tiles at
 // every border, batches, no bias, residuals, chunks that end inside a sample.
 TEST_P(OpTest, Conv2dWinograd) {
+  // a form of graphs for CPU devices, which keep its transformed operands in fp32;
+  // graphs for matrix units never take it, and fp16 operands would lose it ~1e-2
+  if (coopmat()) GTEST_SKIP() << "Winograd convolutions are not a form for matrix units";
   const ops::Conv2dParams same{1, 1, 1, 1};
   const std::string f4 = "conv2d_3x3_winograd", f2 = "conv2d_3x3_winograd2";
   struct C {

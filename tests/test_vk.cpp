@@ -90,7 +90,9 @@ TEST(Vk, PipelineCacheIsWrittenAtomically) {
   for (auto& e : std::filesystem::directory_iterator(dir)) {
     ++files;
     temporaries += e.path().string().find(".tmp.") != std::string::npos;
-    EXPECT_GE(std::filesystem::file_size(e.path()), 32u);  // at least the header (lavapipe stores no more)
+    // what the driver returned, its header's length and version at least (lavapipe
+    // stores no entries: Mesa 22 returns a 32-byte header, Mesa 26 20 bytes)
+    EXPECT_GE(std::filesystem::file_size(e.path()), 16u);
   }
   EXPECT_EQ(files, 1u);
   EXPECT_EQ(temporaries, 0u);

@@ -227,7 +227,7 @@ Context::Context(const ContextOptions& options) {
     check(built, "the cooperative-matrix kernels are not in this build: its glslang could not compile them "
                  "(docs/cooperative-matrix.md)");
     check(coopmat_ready_, "device '", info_.name, "' has no matrix units the cooperative-matrix kernels can use (",
-          kCooperativeMatrixExtension, " with fp16 inputs and fp32 sums, and 16-bit float arithmetic)");
+          kCooperativeMatrixExtension, " with fp16 inputs and fp32 sums, on Vulkan 1.3 with fp16 arithmetic)");
   }
   cache_dir_ = options.cache_dir.empty() ? default_cache_dir() : (options.cache_dir == "-" ? "" : options.cache_dir);
 }
