@@ -32,21 +32,35 @@ vk::ContextOptions test_context() {
 }  // namespace
 
 namespace {
-// The runtimes below live until the exit handlers (their compile processes, Prewarmer,
-// are killed then).
+// The runtimes below live until every test has run, then a test environment
+// destroys them, before the static destructors: the validation layers of Vulkan
+// 1.4 abort at exit when a device outlives their own statics (and their compile
+// processes, Prewarmer, are killed with them).
+std::vector<std::unique_ptr<Runtime>>& owned_runtimes() {
+  static std::vector<std::unique_ptr<Runtime>> all;
+  return all;
+}
 std::vector<Runtime*>& lasting_runtimes() {
   static std::vector<Runtime*> all;
   return all;
 }
-std::unique_ptr<Runtime> lasting_runtime(const RuntimeOptions& o) {
-  auto rt = std::make_unique<Runtime>(o);
-  lasting_runtimes().push_back(rt.get());
-  return rt;
+Runtime* lasting_runtime(const RuntimeOptions& o) {
+  owned_runtimes().push_back(std::make_unique<Runtime>(o));
+  lasting_runtimes().push_back(owned_runtimes().back().get());
+  return lasting_runtimes().back();
 }
+class RuntimesEnd : public ::testing::Environment {
+ public:
+  void TearDown() override {
+    lasting_runtimes().clear();
+    while (!owned_runtimes().empty()) owned_runtimes().pop_back();  // the newest first
+  }
+};
+[[maybe_unused]] ::testing::Environment* const runtimes_end = ::testing::AddGlobalTestEnvironment(new RuntimesEnd);
 }  // namespace
 
 Runtime& runtime() {
-  static std::unique_ptr<Runtime> rt = [] {
+  static Runtime* rt = [] {
     RuntimeOptions o;
     o.context = test_context();
     return lasting_runtime(o);
@@ -63,7 +77,7 @@ std::unique_ptr<Runtime> budget_runtime(uint64_t max_device_memory, const std::s
 }
 
 Runtime& gpu_kernel_runtime() {
-  static std::unique_ptr<Runtime> rt = [] {
+  static Runtime* rt = [] {
     RuntimeOptions o;
     o.context = test_context();
     o.context.kernels = "gpu";
@@ -74,7 +88,7 @@ Runtime& gpu_kernel_runtime() {
 
 namespace {
 struct CoopmatRuntimes {
-  std::map<int, std::unique_ptr<Runtime>> by_subgroup_size;
+  std::map<int, Runtime*> by_subgroup_size;
   std::string unavailable;  // the context's error where there are none
 };
 CoopmatRuntimes& coopmat_runtimes() {
@@ -100,7 +114,7 @@ Runtime* coopmat_runtime(int subgroup_size) {
       return nullptr;
     }
   }
-  return rt.get();
+  return rt;
 }
 
 bool coopmat_required() {
@@ -114,8 +128,8 @@ const std::string& coopmat_unavailable() {
 }
 
 namespace {
-std::map<uint64_t, std::unique_ptr<Runtime>>& small_runtimes() {
-  static std::map<uint64_t, std::unique_ptr<Runtime>> rts;
+std::map<uint64_t, Runtime*>& small_runtimes() {
+  static std::map<uint64_t, Runtime*> rts;
   return rts;
 }
 }  // namespace
@@ -142,7 +156,7 @@ std::vector<std::string> take_all_validation_messages() {
 }
 
 Runtime& texel_output_runtime() {
-  static std::unique_ptr<Runtime> rt = [] {
+  static Runtime* rt = [] {
     RuntimeOptions o;
     o.context = test_context();
     o.context.storage_outputs = false;
