@@ -80,7 +80,7 @@ void print_devices(const InfoOptions& o) {
   std::printf("  kernels: %s%s%s%s%s\n", k.cpu       ? "CPU-device variants (register blocks, no shared memory)"
                                        : k.coopmat ? coopmat_line.c_str()
                                                    : "GPU variants (shared-memory tiles)",
-              k.row_loops ? ", output rows in loops" : "",
+              k.cpu && k.row_loops ? ", output rows in loops" : "",
               k.cpu && !k.winograd ? ", no Winograd (DIFFCALIB_WINOGRAD=0)" : "",
               k.cpu && k.winograd && !k.winograd2 ? ", no F(2x2) Winograd (DIFFCALIB_WINOGRAD2=0)" : "",
               k.cpu && !k.attention_rows ? ", attention through GEMMs (DIFFCALIB_ATTENTION_ROWS=0)" : "");
