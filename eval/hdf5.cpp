@@ -87,6 +87,18 @@ Dataset open_dataset(hid_t file, const std::string& path, const std::string& nam
   return d;
 }
 
+// A dataset stored whole (compact or contiguous) must hold the bytes its shape
+// needs: libhdf5 1.10 copies from a null buffer when a malformed file's compact
+// data is missing (found by fuzz_hdf5). Chunked data may be compressed and smaller.
+void check_stored(const Dataset& d, const std::string& path, const std::string& name, hsize_t bytes) {
+  Handle plist(H5Dget_create_plist(d.set.get()), H5Pclose);
+  check(plist.ok(), path, ": cannot read how ", name, " is stored");
+  const H5D_layout_t layout = H5Pget_layout(plist.get());
+  check(layout >= 0, path, ": cannot read how ", name, " is stored");
+  if (layout == H5D_COMPACT || layout == H5D_CONTIGUOUS)
+    check(H5Dget_storage_size(d.set.get()) >= bytes, path, ": ", name, " holds fewer bytes than its shape needs");
+}
+
 hsize_t element_count(const std::vector<hsize_t>& dims, const std::string& what, hsize_t limit) {
   hsize_t n = 1;
   for (hsize_t d : dims) {
@@ -104,6 +116,7 @@ std::vector<uint8_t> read_color(hid_t file, const std::string& path, const std::
     const hsize_t n = element_count(d.dims, path + ": " + name, kMaxColorBytes);
     check(n > 0, path, ": ", name, " is empty");
     bytes.resize(n);
+    check_stored(d, path, name, n);
     check(H5Dread(d.set.get(), H5T_NATIVE_UCHAR, H5S_ALL, H5S_ALL, H5P_DEFAULT, bytes.data()) >= 0, path,
           ": cannot read ", name);
   } else if (cls == H5T_OPAQUE || (cls == H5T_STRING && H5Tis_variable_str(d.type.get()) <= 0)) {
@@ -113,6 +126,7 @@ std::vector<uint8_t> read_color(hid_t file, const std::string& path, const std::
     const size_t size = H5Tget_size(d.type.get());
     check(size > 0 && size <= kMaxColorBytes, path, ": ", name, " has an unsupported size");
     bytes.resize(size);
+    check_stored(d, path, name, size);
     check(H5Dread(d.set.get(), d.type.get(), H5S_ALL, H5S_ALL, H5P_DEFAULT, bytes.data()) >= 0, path, ": cannot read ",
           name);
   } else {
@@ -127,6 +141,7 @@ std::array<double, 9> read_intrinsic(hid_t file, const std::string& path, const 
   check(cls == H5T_FLOAT || cls == H5T_INTEGER, path, ": ", name, " must be numeric");
   check(element_count(d.dims, path + ": " + name, 1024) == 9, path, ": ", name, " must be a 3x3 matrix");
   std::array<double, 9> k{};
+  check_stored(d, path, name, 9 * H5Tget_size(d.type.get()));
   check(H5Dread(d.set.get(), H5T_NATIVE_DOUBLE, H5S_ALL, H5S_ALL, H5P_DEFAULT, k.data()) >= 0, path, ": cannot read ",
         name);
   for (double v : k) check(std::isfinite(v), path, ": ", name, " holds a non-finite value");
@@ -143,6 +158,7 @@ HostTensor read_depth(hid_t file, const std::string& path, const std::string& na
   check(dims.size() == 2 && dims[0] > 0 && dims[1] > 0, path, ": ", name, " must be [H, W]");
   element_count(dims, path + ": " + name, kMaxDepthPixels);
   HostTensor depth({static_cast<int64_t>(dims[0]), static_cast<int64_t>(dims[1])});
+  check_stored(d, path, name, dims[0] * dims[1] * H5Tget_size(d.type.get()));
   check(H5Dread(d.set.get(), H5T_NATIVE_FLOAT, H5S_ALL, H5S_ALL, H5P_DEFAULT, depth.data.data()) >= 0, path,
         ": cannot read ", name);
   return depth;

@@ -394,3 +394,27 @@ TEST_F(EvalCli, BadDatasetsEndWithOneLine) {
 }
 
 }  // namespace
+
+// The fuzzer's findings and seeds (tests/fuzz/corpus/hdf5): every file is listed and
+// read, and each problem ends as an Error, never a crash (a compact dataset without
+// its data once crashed libhdf5's read; a malformed object header leaks inside it).
+TEST(MonoCalibHdf5, TheFuzzCorpusEndsInErrorsOrSamples) {
+  const std::filesystem::path corpus = std::filesystem::path(DIFFCALIB_SOURCE_DIR) / "tests/fuzz/corpus/hdf5";
+  int files = 0, refused = 0;
+  for (const auto& entry : std::filesystem::directory_iterator(corpus)) {
+    ++files;
+    try {
+      for (const std::string& group : eval::list_monocalib_samples(entry.path().string())) {
+        try {
+          (void)eval::read_monocalib_sample(entry.path().string(), group);
+        } catch (const Error&) {
+          ++refused;
+        }
+      }
+    } catch (const Error&) {
+      ++refused;
+    }
+  }
+  EXPECT_GE(files, 4);
+  EXPECT_GE(refused, 2) << "the two malformed files";
+}
