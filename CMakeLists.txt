@@ -22,6 +22,7 @@ endif()
 
 find_package(Vulkan REQUIRED)
 find_package(Threads REQUIRED)
+find_package(ZLIB REQUIRED)  # deflated zip entries (engine/io/zip.cpp)
 find_program(GLSLANG_VALIDATOR glslangValidator REQUIRED)
 # Debian 12's OpenImageIO CMake package references files it does not ship; pkg-config works.
 find_package(PkgConfig REQUIRED)
@@ -50,7 +51,7 @@ target_include_directories(diffcalib_engine PUBLIC $<BUILD_INTERFACE:${CMAKE_CUR
 set_source_files_properties(calib/calibrator.cpp PROPERTIES COMPILE_DEFINITIONS
   DIFFCALIB_INSTALLED_MODEL="${CMAKE_INSTALL_FULL_DATADIR}/diffcalib/models/diffcalib-default")
 set_source_files_properties(calib/c_api.cpp PROPERTIES COMPILE_DEFINITIONS DIFFCALIB_VERSION="${PROJECT_VERSION}")
-target_link_libraries(diffcalib_engine PUBLIC Vulkan::Vulkan Threads::Threads PRIVATE diffcalib_shaders PkgConfig::OIIO Eigen3::Eigen)
+target_link_libraries(diffcalib_engine PUBLIC Vulkan::Vulkan Threads::Threads PRIVATE diffcalib_shaders PkgConfig::OIIO Eigen3::Eigen ZLIB::ZLIB)
 
 # `diffcalib eval`'s datasets (HDF5 among them), metrics and report: only the
 # command line links it, so the engine and its CMake package need no HDF5.
@@ -68,7 +69,7 @@ set_source_files_properties(engine/prewarm/prewarmer.cpp PROPERTIES COMPILE_DEFI
   "DIFFCALIB_PREWARM_INSTALLED=\"${CMAKE_INSTALL_FULL_LIBEXECDIR}/diffcalib/diffcalib-prewarm\";DIFFCALIB_PREWARM_BUILT=\"${CMAKE_BINARY_DIR}/diffcalib-prewarm\"")
 
 find_package(BLAS)
-add_executable(diffcalib apps/diffcalib.cpp apps/run_app.cpp apps/bench.cpp apps/info.cpp apps/device_check.cpp apps/calibrate.cpp apps/eval.cpp)
+add_executable(diffcalib apps/diffcalib.cpp apps/run_app.cpp apps/bench.cpp apps/info.cpp apps/device_check.cpp apps/calibrate.cpp apps/eval.cpp apps/model.cpp)
 target_link_libraries(diffcalib PRIVATE diffcalib_engine diffcalib_eval Eigen3::Eigen)
 target_compile_definitions(diffcalib PRIVATE DIFFCALIB_VERSION="${PROJECT_VERSION}")
 add_dependencies(diffcalib diffcalib-prewarm)

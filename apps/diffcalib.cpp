@@ -11,5 +11,6 @@ int main(int argc, char** argv) {
   diffcalib::app::add_eval_command(app);
   diffcalib::app::add_info_command(app);
   diffcalib::app::add_bench_command(app);
+  diffcalib::app::add_model_command(app);
   return diffcalib::app::run_app(app, argc, argv, "diffcalib");
 }

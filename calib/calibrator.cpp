@@ -1,5 +1,6 @@
 #include "calib/calibrator.h"
 
+
 #include <algorithm>
 #include <cmath>
 #include <cstdlib>
@@ -7,6 +8,7 @@
 
 #include "calib/outputs.h"
 #include "calib/pointcloud.h"
+#include "engine/diffusion/model_import.h"
 #include "engine/error.h"
 
 namespace diffcalib::calib {
@@ -78,11 +80,13 @@ RuntimeOptions runtime_options(const CalibratorOptions& o) {
 Calibrator::Calibrator(const CalibratorOptions& o) : own_rt_(std::make_unique<Runtime>(runtime_options(o))) {
   model_ = o.model.empty() ? default_model_folder() : o.model;
   pipe_ = std::make_unique<diffusion::Pipeline>(*own_rt_, model_, o.precision);
+  identity_ = diffusion::identify_model(model_).line();
 }
 
 Calibrator::Calibrator(Runtime& rt, const CalibratorOptions& o) {
   model_ = o.model.empty() ? default_model_folder() : o.model;
   pipe_ = std::make_unique<diffusion::Pipeline>(rt, model_, o.precision);
+  identity_ = diffusion::identify_model(model_).line();
 }
 
 Calibrator::~Calibrator() = default;
@@ -136,6 +140,8 @@ Inference Calibrator::infer(const io::LoadedImage& image, const CalibrateOptions
   r.options.noise.reset();
   r.from_noise_file = o.noise.has_value();
   r.pcd_model = pipe_->manifest().depth_from_noise();
+  r.model_folder = model_;
+  r.model_identity = identity_;
   return r;
 }
 
@@ -238,6 +244,7 @@ nlohmann::json Calibration::intrinsics_json() const {
   j["image"] = {{"path", source}, {"width", image.width}, {"height", image.height},
                 {"exif_orientation", image.orientation}};
   if (image.exif_focal_px > 0) j["exif_focal_px"] = image.exif_focal_px;
+  j["model"] = {{"folder", model_folder}, {"identity", model_identity}};
   return j;
 }
 

@@ -69,6 +69,8 @@ struct Inference {
   CalibrateOptions options;         // what it was run with (noise dropped)
   bool from_noise_file = false;
   bool pcd_model = false;           // the model's depth latent starts from noise (its points use aligned depth)
+  std::string model_folder;         // the model, and what it is (diffusion::ModelIdentity::line)
+  std::string model_identity;
 };
 
 struct Calibration : Inference {
@@ -132,6 +134,7 @@ class Calibrator {
 
   std::unique_ptr<Runtime> own_rt_;  // when the calibrator made its runtime
   std::string model_;
+  std::string identity_;  // diffusion::identify_model(model_).line()
   std::unique_ptr<diffusion::Pipeline> pipe_;
 };
 

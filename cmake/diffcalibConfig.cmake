@@ -4,6 +4,7 @@
 include(CMakeFindDependencyMacro)
 find_dependency(Vulkan)
 find_dependency(Threads)
+find_dependency(ZLIB)
 find_dependency(Eigen3 NO_MODULE)
 find_dependency(PkgConfig)
 if(NOT TARGET PkgConfig::OIIO)

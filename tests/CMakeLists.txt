@@ -2,7 +2,7 @@ find_package(GTest REQUIRED)
 include(GoogleTest)
 
 add_library(diffcalib_testing STATIC testing.cpp)
-target_link_libraries(diffcalib_testing PUBLIC diffcalib_engine GTest::gtest)
+target_link_libraries(diffcalib_testing PUBLIC diffcalib_engine GTest::gtest PRIVATE ZLIB::ZLIB)
 add_dependencies(diffcalib_testing diffcalib-prewarm)  # the Prewarmer's compile process
 
 # Labels (docs/testing.md): each test carries its area (ops, models, pipeline, vk,
@@ -81,6 +81,7 @@ target_compile_definitions(test_calibrate PRIVATE DIFFCALIB_BINARY="$<TARGET_FIL
 target_link_libraries(test_calibrate PRIVATE PkgConfig::OIIO)
 add_dependencies(test_calibrate diffcalib)
 diffcalib_test(test_eval LABELS eval)
+diffcalib_test(test_import LABELS pipeline io)
 target_compile_definitions(test_eval PRIVATE DIFFCALIB_BINARY="$<TARGET_FILE:diffcalib>")
 target_link_libraries(test_eval PRIVATE diffcalib_eval diffcalib_synth PkgConfig::HDF5 Eigen3::Eigen)
 add_dependencies(test_eval diffcalib)

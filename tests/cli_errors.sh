@@ -41,6 +41,14 @@ expect_error "--steps: '0' must be between 1 and 1000" calibrate "$img" --steps 
 expect_error "--ensemble: '99999999999' must be between 1 and 1000" calibrate "$img" --ensemble 99999999999
 expect_error "--max-device-memory: 'inf' must be between 0 and" calibrate "$img" --max-device-memory inf
 expect_error "--limit: '-3' must be between 0 and" eval "$src/examples" --limit -3
+# model import and model check (tests/test_import.cpp has the release-shaped cases)
+expect_error "/nonexistent-sd21: the SD-2.1 base folder is not found" model import --base /nonexistent-sd21 \
+  --unet "$src/tests/golden" --text-embed "$src/tests/golden/empty_text_embed.pt" --variant best --out /tmp/never-made
+expect_error "--variant must be best or pcd, not 'both'" model import --base "$src/tests/golden" \
+  --unet "$src/tests/golden" --text-embed "$src/tests/golden/empty_text_embed.pt" --variant both --out /tmp/never-made
+expect_error "--precision must be fp16 or fp32, not 'int8'" model import --base "$src/tests/golden" \
+  --unet "$src/tests/golden" --text-embed "$src/tests/golden/empty_text_embed.pt" --variant best --out /tmp/x --precision int8
+expect_error "/nonexistent-model: model folder not found" model check /nonexistent-model
 expect_error "--f-threshold: 'nan' must be between" eval "$src/examples" --f-threshold nan
 expect_error "--reps: '0' must be between 1 and" bench --op gemm --reps 0
 expect_error "--batch: '0' must be between 1 and 1000" info "$src/tests/data/sd21-config" --batch 0

@@ -9,6 +9,7 @@
 #include "engine/io/config.h"
 #include "engine/io/npy.h"
 #include "engine/io/tensor_file.h"
+#include "engine/util/sha256.h"
 #include "tests/testing.h"
 
 using namespace diffcalib;
@@ -169,4 +170,26 @@ TEST_F(IoTest, ConfigErrorsNameTheFileAndKey) {
   EXPECT_EQ(c.integers("b", 2), (std::vector<int64_t>{1, 2}));
   expect_error([&] { c.integers("b", 3); }, "a list of 3");
   EXPECT_EQ(c.integer("zzz", 7), 7);
+}
+
+// FIPS 180-4's examples, a message across many blocks given in uneven pieces, and a file.
+TEST_F(IoTest, Sha256MatchesTheStandardsExamples) {
+  auto of = [](const std::string& m) {
+    util::Sha256 s;
+    s.update(m.data(), m.size());
+    return s.hex();
+  };
+  EXPECT_EQ(of(""), "e3b0c44298fc1c149afbf4c8996fb92427ae41e4649b934ca495991b7852b855");
+  EXPECT_EQ(of("abc"), "ba7816bf8f01cfea414140de5dae2223b00361a396177a9cb410ff61f20015ad");
+  EXPECT_EQ(of("abcdbcdecdefdefgefghfghighijhijkijkljklmklmnlmnomnopnopq"),
+            "248d6a61d20638b8e5c026930c3e6039a33ce45964ff2167f6ecedd419db06c1");
+  const std::string million(1000000, 'a');
+  util::Sha256 pieces;
+  for (size_t at = 0, step = 1; at < million.size(); at += step, step = step % 97 + 13)
+    pieces.update(million.data() + at, std::min(step, million.size() - at));
+  EXPECT_EQ(pieces.hex(), "cdc76e5c9914fb9281a1c7e284d73e67f1809a48a497200e046d39ccc7112cd0");
+  const std::string p = (dir_ / "m.txt").string();
+  std::ofstream(p, std::ios::binary) << million;
+  EXPECT_EQ(util::sha256_of_file(p), "cdc76e5c9914fb9281a1c7e284d73e67f1809a48a497200e046d39ccc7112cd0");
+  EXPECT_THROW(util::sha256_of_file((dir_ / "missing").string()), Error);
 }

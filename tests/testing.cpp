@@ -11,6 +11,7 @@
 #include <cstdlib>
 #include <unistd.h>
 #include <memory>
+#include <zlib.h>
 
 namespace diffcalib::testing {
 
@@ -240,6 +241,79 @@ CliRun run_command(const std::string& command_line) {
   std::string e((std::istreambuf_iterator<char>(f)), {});
   fs::remove(err);
   return {WEXITSTATUS(status), out, e};
+}
+
+namespace {
+void put_le(std::string& out, uint64_t v, int bytes) {
+  for (int i = 0; i < bytes; ++i) out.push_back(static_cast<char>((v >> (8 * i)) & 0xff));
+}
+}  // namespace
+
+void write_zip(const std::string& path, const std::vector<std::pair<std::string, std::string>>& entries) {
+  std::string out, directory;
+  for (const auto& [name, bytes] : entries) {
+    const uint32_t crc = static_cast<uint32_t>(
+        crc32(0L, reinterpret_cast<const Bytef*>(bytes.data()), static_cast<uInt>(bytes.size())));
+    const uint64_t offset = out.size();
+    put_le(out, 0x04034b50, 4), put_le(out, 20, 2), put_le(out, 0, 2), put_le(out, 0, 2), put_le(out, 0, 4);
+    put_le(out, crc, 4), put_le(out, bytes.size(), 4), put_le(out, bytes.size(), 4);
+    put_le(out, name.size(), 2), put_le(out, 0, 2);
+    out += name;
+    out += bytes;
+    put_le(directory, 0x02014b50, 4), put_le(directory, 20, 2), put_le(directory, 20, 2), put_le(directory, 0, 2);
+    put_le(directory, 0, 2), put_le(directory, 0, 4), put_le(directory, crc, 4), put_le(directory, bytes.size(), 4);
+    put_le(directory, bytes.size(), 4), put_le(directory, name.size(), 2), put_le(directory, 0, 2);
+    put_le(directory, 0, 2), put_le(directory, 0, 2), put_le(directory, 0, 2), put_le(directory, 0, 4);
+    put_le(directory, offset, 4);
+    directory += name;
+  }
+  const uint64_t at = out.size();
+  out += directory;
+  put_le(out, 0x06054b50, 4), put_le(out, 0, 2), put_le(out, 0, 2), put_le(out, entries.size(), 2);
+  put_le(out, entries.size(), 2), put_le(out, directory.size(), 4), put_le(out, at, 4), put_le(out, 0, 2);
+  std::ofstream(path, std::ios::binary) << out;
+}
+
+void write_torch_checkpoint(const std::string& path, const std::map<std::string, HostTensor>& tensors) {
+  auto text = [](std::string& p, const std::string& s) {
+    p += 'X';
+    put_le(p, s.size(), 4);
+    p += s;
+  };
+  auto integer = [](std::string& p, int64_t v) {
+    p += 'J';
+    put_le(p, static_cast<uint64_t>(v), 4);
+  };
+  const std::string ordered_dict = "ccollections\nOrderedDict\n)R";
+  std::string pkl = "\x80\x02" + ordered_dict + "(";
+  std::vector<std::pair<std::string, std::string>> entries;
+  int index = 0;
+  for (const auto& [key, t] : tensors) {
+    const std::string storage = std::to_string(index++);
+    text(pkl, key);
+    pkl += "ctorch._utils\n_rebuild_tensor_v2\n((";
+    text(pkl, "storage");
+    pkl += "ctorch\nFloatStorage\n";
+    text(pkl, storage);
+    text(pkl, "cpu");
+    integer(pkl, t.numel());
+    pkl += "tQ";
+    integer(pkl, 0);
+    pkl += '(';
+    for (int64_t d : t.shape) integer(pkl, d);
+    pkl += "t(";
+    int64_t stride = 1;
+    std::vector<int64_t> strides(t.shape.size());
+    for (size_t i = t.shape.size(); i-- > 0;) strides[i] = stride, stride *= t.shape[i];
+    for (int64_t s : strides) integer(pkl, s);
+    pkl += "t\x89" + ordered_dict + "tR";
+    entries.emplace_back("archive/data/" + storage,
+                         std::string(reinterpret_cast<const char*>(t.data.data()), t.data.size() * sizeof(float)));
+  }
+  pkl += "u.";
+  entries.insert(entries.begin(), {"archive/data.pkl", pkl});
+  entries.emplace_back("archive/version", "3\n");
+  write_zip(path, entries);
 }
 
 }  // namespace diffcalib::testing

@@ -6,6 +6,8 @@
 
 #include <filesystem>
 #include <map>
+#include <utility>
+#include <vector>
 #include <memory>
 #include <random>
 #include <string>
@@ -70,6 +72,13 @@ class TempDirTest : public ::testing::Test {
 };
 
 HostTensor random_tensor(const Shape& s, std::mt19937& rng, float lo = -1.0f, float hi = 1.0f);
+
+// A zip archive of stored entries (name -> bytes), as release archives and
+// PyTorch checkpoints are.
+void write_zip(const std::string& path, const std::vector<std::pair<std::string, std::string>>& entries);
+// A PyTorch checkpoint as torch.save writes one (zip + pickle protocol 2): an
+// OrderedDict of float32 tensors, read back by io::open_torch.
+void write_torch_checkpoint(const std::string& path, const std::map<std::string, HostTensor>& tensors);
 HostTensor rounded_to_half(const HostTensor& t);
 
 using diffcalib::compare;  // engine/graph/tensor.h

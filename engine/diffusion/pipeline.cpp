@@ -87,9 +87,11 @@ Manifest Manifest::load(const std::string& path) {
   m.depth_latent_init = c.string("depth_latent_init", "image_latent");
   m.processing_res = static_cast<int>(c.integer_in("processing_res", 8, 8192, 768));
   m.resize = c.string("resize", "squash");
-  // trained_steps: written by tools/train, for the model card
+  // trained_steps: written by tools/train, for the model card; variant, precision,
+  // files and sources: by `diffcalib model import`, for `diffcalib model check`
+  m.variant = c.string("variant", "");
   m.unknown_keys = c.unknown_keys({"unet_input_order", "unet_output_order", "depth_latent_init", "processing_res",
-                                   "resize", "trained_steps"});
+                                   "resize", "trained_steps", "variant", "precision", "files", "sources"});
   auto sorted = [](std::vector<std::string> v) {
     std::sort(v.begin(), v.end());
     return v;
@@ -124,45 +126,74 @@ HostTensor load_empty_text_embedding(const std::string& folder) {
   return t;
 }
 
+namespace {
+
+// What a Pipeline opens of a model folder, checked.
+struct FolderParts {
+  Manifest manifest;
+  models::UNetConfig unet;
+  models::VaeConfig vae;
+  DdimScheduler scheduler;
+  HostTensor empty_embed;
+};
+
+FolderParts open_folder(const std::string& folder, DType precision, const std::string& manifest_path,
+                        bool random_weights, bool warn) {
+  const fs::path dir(folder);
+  check(fs::is_directory(dir), folder, ": model folder not found");
+  FolderParts f;
+  const std::string manifest_file = manifest_path.empty() ? (dir / "diffcalib.json").string() : manifest_path;
+  f.manifest = Manifest::load(manifest_file);
+  if (warn)
+    for (const std::string& key : f.manifest.unknown_keys)
+      std::fprintf(stderr, "diffcalib: warning: %s: unknown key '%s' (ignored)\n", manifest_file.c_str(), key.c_str());
+  f.unet = models::UNetConfig::parse(io::Config::load((dir / "unet" / "config.json").string()));
+  f.vae = models::VaeConfig::parse(io::Config::load((dir / "vae" / "config.json").string()));
+  f.scheduler = DdimScheduler::from_config(io::Config::load((dir / "scheduler" / "scheduler_config.json").string()));
+  const bool has_embed = fs::exists(dir / "empty_text_embed.npy") || fs::exists(dir / "empty_text_embed.pt") ||
+                         fs::exists(dir / "empty_text_embed.safetensors");
+  f.empty_embed = random_weights && !has_embed ? HostTensor({1, 2, f.unet.cross_attention_dim})
+                                               : load_empty_text_embedding(folder);
+  const int64_t L = f.vae.latent_channels;
+  check(f.unet.in_channels == 3 * L && f.unet.out_channels == 2 * L, folder, ": the U-Net takes ",
+        f.unet.in_channels, " and gives ", f.unet.out_channels, " channels; DiffCalib needs ", 3 * L, " and ", 2 * L);
+  check(f.empty_embed.shape[2] == f.unet.cross_attention_dim, folder, ": the empty text embedding is ",
+        f.empty_embed.shape, " but the U-Net's cross_attention_dim is ", f.unet.cross_attention_dim);
+  if (random_weights) return f;
+  // Check every tensor of both checkpoints against the configs now (shapes only).
+  {
+    models::Weights w(models::open_checkpoint((dir / "unet").string()), precision, "unet", true);
+    Graph g(precision);
+    models::build_unet(g, w, f.unet, g.input("s", {1, 3 * L, 8, 8}), g.input("t", {1}),
+                       g.input("c", {1, f.empty_embed.shape[1], f.unet.cross_attention_dim}));
+    w.check_all_used();
+  }
+  {
+    models::Weights w(models::open_checkpoint((dir / "vae").string()), precision, "vae", true);
+    Graph ge(precision), gd(precision);
+    const int64_t down = f.vae.downscale();
+    models::build_vae_encoder(ge, w, f.vae, ge.input("x", {1, f.vae.in_channels, down, down}));
+    models::build_vae_decoder(gd, w, f.vae, gd.input("z", {1, L, 1, 1}));
+    w.check_all_used();
+  }
+  return f;
+}
+
+}  // namespace
+
+void check_model_folder(const std::string& folder, const std::string& manifest_path) {
+  (void)open_folder(folder, DType::f32, manifest_path, false, false);
+}
+
 Pipeline::Pipeline(Runtime& rt, const std::string& folder, DType precision, const std::string& manifest_path,
                    bool random_weights)
     : rt_(rt), folder_(folder), precision_(precision), random_weights_(random_weights) {
-  const fs::path dir(folder);
-  check(fs::is_directory(dir), folder, ": model folder not found");
-  manifest_ = Manifest::load(manifest_path.empty() ? (dir / "diffcalib.json").string() : manifest_path);
-  for (const std::string& key : manifest_.unknown_keys)
-    std::fprintf(stderr, "diffcalib: warning: %s: unknown key '%s' (ignored)\n",
-                 (manifest_path.empty() ? (dir / "diffcalib.json").string() : manifest_path).c_str(), key.c_str());
-  unet_cfg_ = models::UNetConfig::parse(io::Config::load((dir / "unet" / "config.json").string()));
-  vae_cfg_ = models::VaeConfig::parse(io::Config::load((dir / "vae" / "config.json").string()));
-  scheduler_ = DdimScheduler::from_config(io::Config::load((dir / "scheduler" / "scheduler_config.json").string()));
-  const bool has_embed = fs::exists(dir / "empty_text_embed.npy") || fs::exists(dir / "empty_text_embed.pt") ||
-                         fs::exists(dir / "empty_text_embed.safetensors");
-  empty_embed_ = random_weights && !has_embed ? HostTensor({1, 2, unet_cfg_.cross_attention_dim})
-                                              : load_empty_text_embedding(folder);
-  const int64_t L = vae_cfg_.latent_channels;
-  check(unet_cfg_.in_channels == 3 * L && unet_cfg_.out_channels == 2 * L, folder, ": the U-Net takes ",
-        unet_cfg_.in_channels, " and gives ", unet_cfg_.out_channels, " channels; DiffCalib needs ", 3 * L, " and ",
-        2 * L);
-  check(empty_embed_.shape[2] == unet_cfg_.cross_attention_dim, folder, ": the empty text embedding is ",
-        empty_embed_.shape, " but the U-Net's cross_attention_dim is ", unet_cfg_.cross_attention_dim);
-  if (random_weights_) return;
-  // Check every tensor of both checkpoints against the configs now (shapes only).
-  {
-    models::Weights w(models::open_checkpoint((dir / "unet").string()), precision_, "unet", true);
-    Graph g(precision_);
-    models::build_unet(g, w, unet_cfg_, g.input("s", {1, 3 * L, 8, 8}), g.input("t", {1}),
-                       g.input("c", {1, empty_embed_.shape[1], unet_cfg_.cross_attention_dim}));
-    w.check_all_used();
-  }
-  {
-    models::Weights w(models::open_checkpoint((dir / "vae").string()), precision_, "vae", true);
-    Graph ge(precision_), gd(precision_);
-    const int64_t f = vae_cfg_.downscale();
-    models::build_vae_encoder(ge, w, vae_cfg_, ge.input("x", {1, vae_cfg_.in_channels, f, f}));
-    models::build_vae_decoder(gd, w, vae_cfg_, gd.input("z", {1, L, 1, 1}));
-    w.check_all_used();
-  }
+  FolderParts f = open_folder(folder, precision, manifest_path, random_weights, true);
+  manifest_ = std::move(f.manifest);
+  unet_cfg_ = std::move(f.unet);
+  vae_cfg_ = std::move(f.vae);
+  scheduler_ = std::move(f.scheduler);
+  empty_embed_ = std::move(f.empty_embed);
 }
 
 Pipeline::~Pipeline() = default;

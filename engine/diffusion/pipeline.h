@@ -27,6 +27,7 @@ struct Manifest {
   std::vector<std::string> unet_output_order{"incident", "depth"};
   int processing_res = 768;
   std::string resize = "squash";  // or "letterbox" (framing.h); the reference squashes
+  std::string variant;  // "best" or "pcd" where `diffcalib model import` wrote the folder
   // Keys the file holds that nothing reads (a typo such as processing_resolution):
   // the pipeline warns of them once on stderr.
   std::vector<std::string> unknown_keys;
@@ -36,6 +37,11 @@ struct Manifest {
   // Channels of --noise per member: 4 per latent that starts from noise.
   int noise_channels() const { return depth_from_noise() ? 8 : 4; }
 };
+
+// Checks a model folder as Pipeline opens it, without a device: the manifest, the
+// configs, the empty text embedding and the shape of every checkpoint tensor.
+// Throws diffcalib::Error naming the file and key of the first problem.
+void check_model_folder(const std::string& folder, const std::string& manifest_path = "");
 
 // Where a run is: after the encode (1 of 1), after every U-Net call (members x
 // steps done of ensemble x steps) and after each member's decode (members done).

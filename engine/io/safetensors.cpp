@@ -3,6 +3,7 @@
 
 #include <algorithm>
 #include <cstring>
+#include <fstream>
 #include <string>
 #include <tuple>
 #include <vector>
@@ -89,5 +90,39 @@ class SafetensorsFile : public TensorFile {
 }  // namespace
 
 std::unique_ptr<TensorFile> open_safetensors(const std::string& path) { return std::make_unique<SafetensorsFile>(path); }
+
+void write_safetensors(const std::string& path, const TensorFile& from, const std::vector<std::string>& keys,
+                       DType as, const std::map<std::string, std::string>& metadata) {
+  nlohmann::json header = nlohmann::json::object();
+  if (!metadata.empty()) header["__metadata__"] = metadata;
+  uint64_t at = 0;
+  for (const std::string& key : keys) {
+    const StoredTensor& t = from.at(key);
+    const uint64_t bytes = static_cast<uint64_t>(numel(t.shape)) * dtype_size(as);
+    header[key] = {{"dtype", as == DType::f16 ? "F16" : "F32"}, {"shape", t.shape}, {"data_offsets", {at, at + bytes}}};
+    at += bytes;
+  }
+  std::string text = header.dump();
+  text.append((8 - text.size() % 8) % 8, ' ');  // the data starts 8-byte aligned
+  std::ofstream out(path, std::ios::binary | std::ios::trunc);
+  check(static_cast<bool>(out), path, ": cannot write");
+  uint8_t length[8];
+  for (int i = 0; i < 8; ++i) length[i] = static_cast<uint8_t>(static_cast<uint64_t>(text.size()) >> (8 * i));
+  out.write(reinterpret_cast<const char*>(length), 8);
+  out.write(text.data(), static_cast<std::streamsize>(text.size()));
+  for (const std::string& key : keys) {
+    const std::vector<float> v = from.load(key);
+    if (as == DType::f32) {
+      out.write(reinterpret_cast<const char*>(v.data()), static_cast<std::streamsize>(v.size() * sizeof(float)));
+    } else {
+      std::vector<uint16_t> h(v.size());
+      for (size_t i = 0; i < v.size(); ++i) h[i] = float_to_half(v[i]);
+      out.write(reinterpret_cast<const char*>(h.data()), static_cast<std::streamsize>(h.size() * sizeof(uint16_t)));
+    }
+    check(static_cast<bool>(out), path, ": write error (disk full?)");
+  }
+  out.flush();
+  check(static_cast<bool>(out), path, ": write error (disk full?)");
+}
 
 }  // namespace diffcalib::io

@@ -61,6 +61,11 @@ class TensorFile {
 // safetensors: 8-byte little-endian header length, JSON header, data. Every
 // offset and size is checked against the file.
 std::unique_ptr<TensorFile> open_safetensors(const std::string& path);
+// Writes `keys` of `from` to a new safetensors file at `path`, in C order, as fp32
+// or fp16 (`as`), one tensor in memory at a time; the header's "__metadata__" holds
+// `metadata`. Throws naming the file where it cannot be written.
+void write_safetensors(const std::string& path, const TensorFile& from, const std::vector<std::string>& keys,
+                       DType as, const std::map<std::string, std::string>& metadata = {});
 // PyTorch's zip + pickle format (.bin, .pt, .ckpt), restricted: see torch_pickle.cpp.
 std::unique_ptr<TensorFile> open_torch(const std::string& path);
 // By extension (.safetensors, else torch).

@@ -15,91 +15,11 @@
 
 #include "engine/error.h"
 #include "engine/io/tensor_file.h"
+#include "engine/io/zip.h"
 
 namespace diffcalib::io {
 
 namespace {
-
-// ---- zip ----------------------------------------------------------------------------------------
-
-struct ZipEntry {
-  const uint8_t* data = nullptr;
-  uint64_t size = 0;
-};
-
-class Zip {
- public:
-  Zip(const MappedFile& f) : f_(f) {
-    const uint8_t* p = f.data();
-    const uint64_t n = f.size();
-    check(n >= 22, f.path(), ": too short for a zip archive");
-    int64_t eocd = -1;
-    for (int64_t i = static_cast<int64_t>(n) - 22; i >= 0 && i >= static_cast<int64_t>(n) - 22 - 65535; --i)
-      if (u32(i) == 0x06054b50) {
-        eocd = i;
-        break;
-      }
-    check(eocd >= 0, f.path(), ": not a zip archive (no end-of-central-directory record); a PyTorch file is expected");
-    uint64_t count = u16(eocd + 10), cd_size = u32(eocd + 12), cd_off = u32(eocd + 16);
-    if (count == 0xffff || cd_size == 0xffffffffu || cd_off == 0xffffffffu) {  // zip64
-      check(eocd >= 20 && u32(eocd - 20) == 0x07064b50, f.path(), ": zip64 locator missing");
-      uint64_t rec = u64(eocd - 20 + 8);
-      check(rec + 56 <= n && u32(rec) == 0x06064b50, f.path(), ": zip64 end record missing");
-      count = u64(rec + 32), cd_size = u64(rec + 40), cd_off = u64(rec + 48);
-    }
-    check(cd_off <= n && cd_size <= n - cd_off, f.path(), ": central directory outside the file");
-    uint64_t at = cd_off;
-    for (uint64_t e = 0; e < count; ++e) {
-      need(at, 46);
-      check(u32(at) == 0x02014b50, f.path(), ": corrupt central directory");
-      uint32_t method = u16(at + 10);
-      uint64_t csize = u32(at + 20), usize = u32(at + 24), local = u32(at + 42);
-      uint32_t name_len = u16(at + 28), extra_len = u16(at + 30), comment_len = u16(at + 32);
-      need(at + 46, uint64_t(name_len) + extra_len + comment_len);
-      std::string name(reinterpret_cast<const char*>(p + at + 46), name_len);
-      // zip64 extra field: the 0xffffffff fields, in order
-      uint64_t x = at + 46 + name_len, xend = x + extra_len;
-      while (x + 4 <= xend) {
-        uint32_t id = u16(x), len = u16(x + 2);
-        if (id == 1) {
-          uint64_t y = x + 4;
-          if (usize == 0xffffffffu && y + 8 <= x + 4 + len) usize = u64(y), y += 8;
-          if (csize == 0xffffffffu && y + 8 <= x + 4 + len) csize = u64(y), y += 8;
-          if (local == 0xffffffffu && y + 8 <= x + 4 + len) local = u64(y), y += 8;
-        }
-        x += 4 + len;
-      }
-      need(local, 30);
-      check(u32(local) == 0x04034b50, f.path(), ": corrupt local header for '", name, "'");
-      uint64_t data = local + 30 + u16(local + 26) + u16(local + 28);
-      check(method == 0, f.path(), ": entry '", name, "' is compressed (method ", method,
-            "); PyTorch writes stored entries");
-      check(csize == usize, f.path(), ": entry '", name, "' has inconsistent sizes");
-      need(data, usize);
-      entries_[name] = {p + data, usize};
-      at += 46 + name_len + extra_len + comment_len;
-    }
-  }
-  const std::map<std::string, ZipEntry>& entries() const { return entries_; }
-
- private:
-  void need(uint64_t at, uint64_t len) const {
-    check(at <= f_.size() && len <= f_.size() - at, f_.path(), ": zip structure points past the end of the file");
-  }
-  uint32_t u16(uint64_t at) const {
-    need(at, 2);
-    return f_.data()[at] | (f_.data()[at + 1] << 8);
-  }
-  uint32_t u32(uint64_t at) const {
-    need(at, 4);
-    const uint8_t* b = f_.data() + at;
-    return b[0] | (b[1] << 8) | (b[2] << 16) | (static_cast<uint32_t>(b[3]) << 24);
-  }
-  uint64_t u64(uint64_t at) const { return u32(at) | (static_cast<uint64_t>(u32(at + 4)) << 32); }
-
-  const MappedFile& f_;
-  std::map<std::string, ZipEntry> entries_;
-};
 
 // ---- pickle -------------------------------------------------------------------------------------
 
@@ -378,7 +298,10 @@ class TorchFile : public TensorFile {
  public:
   explicit TorchFile(const std::string& path) {
     file_ = std::make_unique<MappedFile>(path);
-    Zip zip(*file_);
+    ZipArchive zip(*file_);
+    for (const auto& [name, e] : zip.entries())
+      check(e.method == 0, path, ": entry '", name, "' is compressed (method ", e.method,
+            "); PyTorch writes stored entries");
     const ZipEntry* pkl = nullptr;
     std::string prefix;
     for (auto& [name, e] : zip.entries()) {
