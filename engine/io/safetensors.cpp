@@ -112,6 +112,7 @@ void write_safetensors(const std::string& path, const TensorFile& from, const st
   out.write(text.data(), static_cast<std::streamsize>(text.size()));
   for (const std::string& key : keys) {
     const std::vector<float> v = from.load(key);
+    from.release(key);
     if (as == DType::f32) {
       out.write(reinterpret_cast<const char*>(v.data()), static_cast<std::streamsize>(v.size() * sizeof(float)));
     } else {

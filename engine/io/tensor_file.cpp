@@ -5,6 +5,7 @@
 #include <sys/stat.h>
 #include <unistd.h>
 
+#include <algorithm>
 #include <bit>
 #include <cerrno>
 #include <cstring>
@@ -51,6 +52,19 @@ MappedFile::MappedFile(const std::string& path) : path_(path) {
     data_ = static_cast<const uint8_t*>(p);
   }
   ::close(fd);
+}
+
+void MappedFile::release(const uint8_t* p, uint64_t bytes) const {
+  if (bytes == 0 || p < data_ || p >= data_ + size_) return;
+  const uint64_t page = static_cast<uint64_t>(::sysconf(_SC_PAGESIZE));
+  const uint64_t begin = (static_cast<uint64_t>(p - data_) + page - 1) / page * page;  // whole pages inside
+  const uint64_t end = std::min<uint64_t>(size_, static_cast<uint64_t>(p - data_) + bytes) / page * page;
+  if (end > begin) ::madvise(const_cast<uint8_t*>(data_) + begin, end - begin, MADV_DONTNEED);
+}
+
+void TensorFile::release(const std::string& key) const {
+  const StoredTensor& t = at(key);
+  file_->release(t.data, t.span_elements * stored_type_size(t.type));
 }
 
 MappedFile::~MappedFile() {

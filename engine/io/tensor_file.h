@@ -25,6 +25,10 @@ class MappedFile {
   const uint8_t* data() const { return data_; }
   size_t size() const { return size_; }
   const std::string& path() const { return path_; }
+  // Drops the pages of [p, p + bytes) from this process's memory (they are read
+  // again from the file if touched): one pass over a file larger than memory then
+  // holds a piece at a time.
+  void release(const uint8_t* p, uint64_t bytes) const;
 
  private:
   std::string path_;
@@ -52,6 +56,8 @@ class TensorFile {
   bool contains(const std::string& key) const { return tensors_.count(key) > 0; }
   const StoredTensor& at(const std::string& key) const;
   std::vector<float> load(const std::string& key) const { return to_float(at(key), key); }
+  // MappedFile::release for one tensor's bytes, once it has been read.
+  void release(const std::string& key) const;
 
  protected:
   std::unique_ptr<MappedFile> file_;

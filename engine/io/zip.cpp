@@ -109,8 +109,13 @@ void ZipArchive::extract(const std::string& name, const std::string& path) const
     out.write(reinterpret_cast<const char*>(p), static_cast<std::streamsize>(len));
     written += len;
   };
+  constexpr uint64_t kPiece = 64ull << 20;  // read, written and released from memory in turn
   if (e.method == 0) {
-    emit(e.data, e.size);
+    for (uint64_t at = 0; at < e.size; at += kPiece) {
+      const uint64_t n = std::min(kPiece, e.size - at);
+      emit(e.data + at, n);
+      f_.release(e.data + at, n);
+    }
   } else {
     z_stream s{};
     check(inflateInit2(&s, -MAX_WBITS) == Z_OK, "zlib: cannot start inflating");
@@ -119,7 +124,8 @@ void ZipArchive::extract(const std::string& name, const std::string& path) const
     int rc = Z_OK;
     while (rc != Z_STREAM_END) {
       if (s.avail_in == 0 && consumed < e.compressed) {
-        const uint64_t take = std::min<uint64_t>(e.compressed - consumed, 1u << 30);
+        if (consumed > 0) f_.release(e.data + consumed - std::min(consumed, kPiece), std::min(consumed, kPiece));
+        const uint64_t take = std::min<uint64_t>(e.compressed - consumed, kPiece);
         s.next_in = const_cast<Bytef*>(e.data + consumed);
         s.avail_in = static_cast<uInt>(take);
         consumed += take;
