@@ -8,6 +8,7 @@
 #include <filesystem>
 #include <fstream>
 #include <map>
+#include <memory>
 #include <vector>
 
 #include "engine/diffusion/pipeline.h"
@@ -59,7 +60,7 @@ class Staging {
 
 // The U-Net's folder: the given one (with unet/ inside, or being it), or the one
 // extracted from the release's zip into `scratch`.
-fs::path unet_source(const std::string& given, const fs::path& scratch) {
+fs::path unet_source(const std::string& given, const fs::path& scratch, std::string* shown) {
   check(fs::exists(given), given, ": not found");
   if (fs::is_directory(given)) {
     const fs::path dir = fs::is_regular_file(fs::path(given) / "unet" / "config.json") ? fs::path(given) / "unet" : fs::path(given);
@@ -93,9 +94,24 @@ fs::path unet_source(const std::string& given, const fs::path& scratch) {
   for (const char* name : {"diffusion_pytorch_model.safetensors", "diffusion_pytorch_model.bin"})
     if (zip.entries().count(chosen + name)) {
       zip.extract(chosen + name, (scratch / name).string());
+      *shown = given + ": " + chosen + name;
       break;
     }
   return scratch;
+}
+
+// A checkpoint, with errors naming `shown` (the archive and its entry) where the
+// file is one unpacked from the release's zip into the staging folder.
+std::unique_ptr<io::TensorFile> open_named(const std::string& path, const std::string& shown) {
+  try {
+    return io::open_tensor_file(path);
+  } catch (const Error& e) {
+    std::string m = e.what();
+    if (shown.empty()) throw;
+    for (size_t at = m.find(path); at != std::string::npos; at = m.find(path, at + shown.size()))
+      m.replace(at, path.size(), shown);
+    throw Error(m);
+  }
 }
 
 // Every tensor of `from` to dir/diffusion_pytorch_model.safetensors, keys sorted.
@@ -201,7 +217,8 @@ ModelIdentity import_model(const ImportOptions& o) {
 
   Staging staging(out.parent_path() / ("." + out.filename().string() + ".partial-" + std::to_string(::getpid())));
   const fs::path& dir = staging.dir();
-  const fs::path unet_from = unet_source(o.unet, dir / ".unet-source");
+  std::string unet_shown;  // how errors name the U-Net's checkpoint when it came zipped
+  const fs::path unet_from = unet_source(o.unet, dir / ".unet-source", &unet_shown);
 
   // the architecture, before anything is converted
   const models::UNetConfig unet_cfg = models::UNetConfig::parse(io::Config::load((unet_from / "config.json").string()));
@@ -221,10 +238,10 @@ ModelIdentity import_model(const ImportOptions& o) {
   source("scheduler", (base / "scheduler" / "scheduler_config.json").string());
   source("text_embed", o.text_embed);
 
-  say(o, "converting the U-Net (" + checkpoint_in(unet_from) + ")");
+  say(o, "converting the U-Net (" + (unet_shown.empty() ? checkpoint_in(unet_from) : unet_shown) + ")");
   fs::create_directories(dir / "unet");
   copy_into(unet_from / "config.json", dir / "unet" / "config.json");
-  convert_checkpoint(*io::open_tensor_file(checkpoint_in(unet_from)), dir / "unet", o.precision);
+  convert_checkpoint(*open_named(checkpoint_in(unet_from), unet_shown), dir / "unet", o.precision);
   fs::remove_all(dir / ".unet-source");
   say(o, "converting the VAE (" + vae_weights + ")");
   fs::create_directories(dir / "vae");
