@@ -1,9 +1,14 @@
 #include "eval/hdf5.h"
 
 #include <hdf5.h>
+#include <sys/wait.h>
+#include <unistd.h>
 
 #include <algorithm>
+#include <cerrno>
+#include <cstdio>
 #include <cmath>
+#include <mutex>
 #include <set>
 
 #include "engine/error.h"
@@ -164,9 +169,54 @@ HostTensor read_depth(hid_t file, const std::string& path, const std::string& na
   return depth;
 }
 
+std::vector<std::string> list_samples(const std::string& path);
+MonoCalibSample read_sample(const std::string& path, const std::string& group);
+
+// libhdf5 1.10 can crash on a malformed file (it copies into the null buffer of a
+// failed allocation whose size the file states; found by fuzz_hdf5), which no
+// check of ours before the call can rule out. So each file is first listed and
+// read whole in a child process: one that dies by a signal makes the file an
+// Error here, and one that ends makes the reads in this process safe, since
+// libhdf5 reads a file the same way every time. Once per file per process.
+void probe(const std::string& path) {
+  static std::mutex mutex;
+  static std::set<std::string> safe;
+  std::lock_guard lock(mutex);
+  if (safe.count(path)) return;
+  std::fflush(nullptr);
+  const pid_t child = ::fork();
+  check(child >= 0, path, ": cannot start the process that checks the HDF5 file");
+  if (child == 0) {
+    int status = 0;
+    try {
+      for (const std::string& group : list_samples(path)) (void)read_sample(path, group);
+    } catch (...) {
+      status = 1;  // an Error: this process will meet and report it
+    }
+    ::_exit(status);
+  }
+  int status = 0;
+  while (::waitpid(child, &status, 0) < 0 && errno == EINTR) {
+  }
+  check(!WIFSIGNALED(status), path, ": malformed HDF5 file (libhdf5 crashed reading it, signal ", WTERMSIG(status), ")");
+  safe.insert(path);
+}
+
 }  // namespace
 
 std::vector<std::string> list_monocalib_samples(const std::string& path) {
+  probe(path);
+  return list_samples(path);
+}
+
+MonoCalibSample read_monocalib_sample(const std::string& path, const std::string& group) {
+  probe(path);
+  return read_sample(path, group);
+}
+
+namespace {
+
+std::vector<std::string> list_samples(const std::string& path) {
   Handle file = open_file(path);
   std::vector<std::string> links;
   check(H5Lvisit(file.get(), H5_INDEX_NAME, H5_ITER_INC, collect_link, &links) >= 0, path,
@@ -183,7 +233,7 @@ std::vector<std::string> list_monocalib_samples(const std::string& path) {
   return {groups.begin(), groups.end()};
 }
 
-MonoCalibSample read_monocalib_sample(const std::string& path, const std::string& group) {
+MonoCalibSample read_sample(const std::string& path, const std::string& group) {
   Handle file = open_file(path);
   MonoCalibSample s;
   s.name = group;
@@ -192,5 +242,7 @@ MonoCalibSample read_monocalib_sample(const std::string& path, const std::string
   if (link_exists(file.get(), child(group, "depth"))) s.depth = read_depth(file.get(), path, child(group, "depth"));
   return s;
 }
+
+}  // namespace
 
 }  // namespace diffcalib::eval
