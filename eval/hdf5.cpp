@@ -186,19 +186,24 @@ void probe(const std::string& path) {
   std::fflush(nullptr);
   const pid_t child = ::fork();
   check(child >= 0, path, ": cannot start the process that checks the HDF5 file");
+  constexpr int kRefused = 77;  // the child met an Error, which this process will meet and report
   if (child == 0) {
     int status = 0;
     try {
       for (const std::string& group : list_samples(path)) (void)read_sample(path, group);
     } catch (...) {
-      status = 1;  // an Error: this process will meet and report it
+      status = kRefused;
     }
     ::_exit(status);
   }
   int status = 0;
   while (::waitpid(child, &status, 0) < 0 && errno == EINTR) {
   }
-  check(!WIFSIGNALED(status), path, ": malformed HDF5 file (libhdf5 crashed reading it, signal ", WTERMSIG(status), ")");
+  // anything else is a crash: a signal, or a sanitizer's exit code
+  const bool ended = WIFEXITED(status) && (WEXITSTATUS(status) == 0 || WEXITSTATUS(status) == kRefused);
+  check(ended, path, ": malformed HDF5 file (libhdf5 crashed reading it, ",
+        WIFSIGNALED(status) ? "signal " + std::to_string(WTERMSIG(status)) : "exit status " + std::to_string(WEXITSTATUS(status)),
+        ")");
   safe.insert(path);
 }
 
