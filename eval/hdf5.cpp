@@ -1,6 +1,8 @@
 #include "eval/hdf5.h"
 
 #include <hdf5.h>
+#include <signal.h>
+#include <sys/stat.h>
 #include <sys/wait.h>
 #include <unistd.h>
 
@@ -8,10 +10,13 @@
 #include <cerrno>
 #include <cstdio>
 #include <cmath>
+#include <fstream>
 #include <mutex>
 #include <set>
+#include <vector>
 
 #include "engine/error.h"
+#include "engine/util/sha256.h"
 
 namespace diffcalib::eval {
 namespace {
@@ -178,16 +183,40 @@ MonoCalibSample read_sample(const std::string& path, const std::string& group);
 // read whole in a child process: one that dies by a signal makes the file an
 // Error here, and one that ends makes the reads in this process safe, since
 // libhdf5 reads a file the same way every time. Once per file per process.
+// What identifies a file's bytes for the probe's memory: its inode, size and
+// modification time, and the SHA-256 of its first and last 64 KiB (a fuzzer
+// rewrites one path faster than timestamps change).
+std::string fingerprint(const std::string& path) {
+  struct stat st {};
+  check(::stat(path.c_str(), &st) == 0, path, ": cannot read");
+  util::Sha256 h;
+  std::ifstream f(path, std::ios::binary);
+  std::vector<char> piece(64 << 10);
+  f.read(piece.data(), static_cast<std::streamsize>(piece.size()));
+  h.update(piece.data(), static_cast<size_t>(f.gcount()));
+  if (st.st_size > static_cast<off_t>(2 * piece.size())) {
+    f.clear();
+    f.seekg(st.st_size - static_cast<off_t>(piece.size()));
+    f.read(piece.data(), static_cast<std::streamsize>(piece.size()));
+    h.update(piece.data(), static_cast<size_t>(f.gcount()));
+  }
+  return path + "|" + std::to_string(st.st_ino) + "|" + std::to_string(st.st_size) + "|" +
+         std::to_string(st.st_mtim.tv_sec) + "." + std::to_string(st.st_mtim.tv_nsec) + "|" + h.hex();
+}
+
 void probe(const std::string& path) {
   static std::mutex mutex;
   static std::set<std::string> safe;
   std::lock_guard lock(mutex);
-  if (safe.count(path)) return;
+  const std::string key = fingerprint(path);
+  if (safe.count(key)) return;
   std::fflush(nullptr);
   const pid_t child = ::fork();
   check(child >= 0, path, ": cannot start the process that checks the HDF5 file");
   constexpr int kRefused = 77;  // the child met an Error, which this process will meet and report
   if (child == 0) {
+    // a crash ends the child by its signal, whatever handlers it inherited
+    for (const int sig : {SIGSEGV, SIGBUS, SIGFPE, SIGILL, SIGABRT}) ::signal(sig, SIG_DFL);
     int status = 0;
     try {
       for (const std::string& group : list_samples(path)) (void)read_sample(path, group);
@@ -204,7 +233,7 @@ void probe(const std::string& path) {
   check(ended, path, ": malformed HDF5 file (libhdf5 crashed reading it, ",
         WIFSIGNALED(status) ? "signal " + std::to_string(WTERMSIG(status)) : "exit status " + std::to_string(WEXITSTATUS(status)),
         ")");
-  safe.insert(path);
+  safe.insert(key);
 }
 
 }  // namespace
