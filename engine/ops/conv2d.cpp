@@ -111,16 +111,11 @@ class Conv2dNode : public Op {
       Window wr = residual_ ? d.window(res, static_cast<uint64_t>(b0) * y_per, static_cast<uint64_t>(nb) * y_per)
                             : d.window(res, 0, 1);
       struct {
-        int32_t M, N, K;
-        int32_t a_off, a_sb, a_sm, a_sk;
-        int32_t b_off, b_sb, b_sk, b_sn;
-        int32_t c_off, c_sb, c_sm, c_sn;
-        int32_t bias_off, r_off;
-        float alpha, div;
-        int32_t Ci, H, W, OW, sy, sx, py, px;
-      } push{i32(Co), i32(npix), i32(Ci * KH * KW), i32(ww.shift), 0, i32(Ci * KH * KW), 1,
-             i32(wx.shift), i32(x_per), 0, 0, i32(wy.shift), i32(y_per), i32(npix), 1,
-             i32(wbias.shift), i32(wr.shift), 1.0f, output_scale_,
+        GemmPush gemm;
+        int32_t Ci, H, W, OW, sy, sx, py, px;  // conv_coopmat's own, after the GEMM's
+      } push{{i32(Co), i32(npix), i32(Ci * KH * KW), i32(ww.shift), 0, i32(Ci * KH * KW), 1, i32(wx.shift),
+              i32(x_per), 0, 0, i32(wy.shift), i32(y_per), i32(npix), 1, i32(wbias.shift), i32(wr.shift), 1.0f,
+              output_scale_},
              i32(Ci), i32(H), i32(W), i32(OW), p_.stride_h, p_.stride_w, p_.pad_h, p_.pad_w};
       std::array<uint32_t, 3> groups{ceil_div(npix, c.tile_n()), ceil_div(Co, c.tile_m()), static_cast<uint32_t>(nb)};
       d.dispatch("conv_coopmat", c.words(), {ww, wx, wbias, wr}, wy, push, groups, "conv2d");

@@ -153,14 +153,7 @@ void record_gemm(Dispatcher& d, const std::string& label, const GemmSpec& s, con
       Window wc = d.window(out, c_first, c_count);
       Window wbias = s.bias == 2 ? d.window(bias, m0, rows) : s.bias == 1 ? d.whole(bias) : d.window(bias, 0, 1);
       Window wr = s.residual ? d.window(res, c_first, c_count) : d.window(res, 0, 1);
-      struct {
-        int32_t M, N, K;
-        int32_t a_off, a_sb, a_sm, a_sk;
-        int32_t b_off, b_sb, b_sk, b_sn;
-        int32_t c_off, c_sb, c_sm, c_sn;
-        int32_t bias_off, r_off;
-        float alpha, div;
-      } push{i32(rows), i32(s.N), i32(s.K), i32(wa.shift), i32(s.a.b), i32(s.a.r), i32(s.a.c),
+      GemmPush push{i32(rows), i32(s.N), i32(s.K), i32(wa.shift), i32(s.a.b), i32(s.a.r), i32(s.a.c),
              i32(wb.shift), i32(s.bm.b), i32(s.bm.r), i32(s.bm.c), i32(wc.shift), i32(s.c.b), i32(s.c.r),
              i32(s.c.c), i32(wbias.shift), i32(wr.shift), s.alpha, s.div};
       const uint32_t bias_kind = static_cast<uint32_t>(s.bias), residual = s.residual ? 1u : 0u;

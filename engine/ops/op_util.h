@@ -31,6 +31,17 @@ Value add_node(Graph& g, std::vector<Value> inputs, const Shape& out, Args&&... 
 
 inline int32_t i32(int64_t v) { return static_cast<int32_t>(v); }
 
+// The push constants of the GEMM kernels (gemm.comp, gemm_tiled.comp, gemm_vec4.comp,
+// gemm_coopmat.comp): sizes, then each operand's offset and strides.
+struct GemmPush {
+  int32_t M, N, K;
+  int32_t a_off, a_sb, a_sm, a_sk;
+  int32_t b_off, b_sb, b_sk, b_sn;
+  int32_t c_off, c_sb, c_sm, c_sn;
+  int32_t bias_off, r_off;
+  float alpha, div;
+};
+
 // The specialization constants of shaders/gemm/gemm_coopmat.comp (and conv_coopmat),
 // by constant_id, for the device's matrix units.
 struct CoopmatConstants {
