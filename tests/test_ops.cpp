@@ -308,9 +308,23 @@ TEST_P(OpTest, Conv2dAnyKernelStridePadding) {
 // tiles of 2x2 (on any device: the GPU kernel variants run its GEMM too). Tiles at
 // every border, batches, no bias, residuals, chunks that end inside a sample.
 TEST_P(OpTest, Conv2dWinograd) {
-  // a form of graphs for CPU devices, which keep its transformed operands in fp32;
-  // graphs for matrix units never take it, and fp16 operands would lose it ~1e-2
-  if (coopmat()) GTEST_SKIP() << "Winograd convolutions are not a form for matrix units";
+  // A form of graphs for CPU devices, which keep its transformed operands in fp32.
+  // Graphs for matrix units never take it (fp16 operands would lose ~1e-2 there):
+  // they run the Winograd cases' convolutions as implicit GEMMs, checked here.
+  if (coopmat()) {
+    for (const Shape& x : {Shape{1, 128, 32, 32}, Shape{2, 132, 32, 32}}) {
+      reset();
+      const int64_t co = x[1] == 128 ? 128 : 136;
+      Value y = ops::conv2d(in("x", random_tensor(x, rng)), param("w", random_tensor({co, x[1], 3, 3}, rng, -0.1f, 0.1f)),
+                            param("b", random_tensor({co}, rng)), ops::Conv2dParams{1, 1, 1, 1});
+      EXPECT_EQ(g_->nodes().back().op->name(), "conv2d") << to_string(x);
+      const HostTensor got = run_one(y);
+      const Tol t = mtol({0, 0}, {2e-3, 1e-5});
+      expect_close(got, ops::ref::conv2d(host("x"), host("w"), &host("b"), ops::Conv2dParams{1, 1, 1, 1}), t.rtol,
+                   t.atol, "conv2d 3x3 on matrix units " + to_string(x));
+    }
+    return;
+  }
   const ops::Conv2dParams same{1, 1, 1, 1};
   const std::string f4 = "conv2d_3x3_winograd", f2 = "conv2d_3x3_winograd2";
   struct C {
