@@ -69,7 +69,8 @@ set_source_files_properties(engine/prewarm/prewarmer.cpp PROPERTIES COMPILE_DEFI
   "DIFFCALIB_PREWARM_INSTALLED=\"${CMAKE_INSTALL_FULL_LIBEXECDIR}/diffcalib/diffcalib-prewarm\";DIFFCALIB_PREWARM_BUILT=\"${CMAKE_BINARY_DIR}/diffcalib-prewarm\"")
 
 find_package(BLAS)
-add_executable(diffcalib apps/diffcalib.cpp apps/run_app.cpp apps/bench.cpp apps/info.cpp apps/device_check.cpp apps/calibrate.cpp apps/eval.cpp apps/model.cpp)
+add_executable(diffcalib apps/diffcalib.cpp apps/run_app.cpp apps/bench.cpp apps/info.cpp apps/device_check.cpp apps/calibrate.cpp apps/eval.cpp apps/model.cpp
+  apps/summary.cpp)
 target_link_libraries(diffcalib PRIVATE diffcalib_engine diffcalib_eval Eigen3::Eigen)
 target_compile_definitions(diffcalib PRIVATE DIFFCALIB_VERSION="${PROJECT_VERSION}")
 add_dependencies(diffcalib diffcalib-prewarm)

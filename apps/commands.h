@@ -10,6 +10,7 @@ void add_bench_command(CLI::App& app);
 void add_calibrate_command(CLI::App& app);  // calibrate and solve
 void add_eval_command(CLI::App& app);
 void add_model_command(CLI::App& app);  // model import and model check
+void add_summary_command(CLI::App& app);
 // The model `calibrate` and `eval` use without --model (throws when there is none).
 std::string default_model();
 // Parses and runs `app`; every failure ends as one line on stderr ("PROGRAM: error: ...")

@@ -12,5 +12,6 @@ int main(int argc, char** argv) {
   diffcalib::app::add_info_command(app);
   diffcalib::app::add_bench_command(app);
   diffcalib::app::add_model_command(app);
+  diffcalib::app::add_summary_command(app);
   return diffcalib::app::run_app(app, argc, argv, "diffcalib");
 }

@@ -6,10 +6,12 @@
 #include <cstdlib>
 #include <filesystem>
 
+#include "calib/collection.h"
 #include "calib/outputs.h"
 #include "calib/pointcloud.h"
 #include "engine/diffusion/model_import.h"
 #include "engine/error.h"
+#include "engine/util/sha256.h"
 
 namespace diffcalib::calib {
 
@@ -80,12 +82,14 @@ RuntimeOptions runtime_options(const CalibratorOptions& o) {
 Calibrator::Calibrator(const CalibratorOptions& o) : own_rt_(std::make_unique<Runtime>(runtime_options(o))) {
   model_ = o.model.empty() ? default_model_folder() : o.model;
   pipe_ = std::make_unique<diffusion::Pipeline>(*own_rt_, model_, o.precision);
+  precision_ = o.precision;
   identity_ = diffusion::identify_model(model_).line();
 }
 
 Calibrator::Calibrator(Runtime& rt, const CalibratorOptions& o) {
   model_ = o.model.empty() ? default_model_folder() : o.model;
   pipe_ = std::make_unique<diffusion::Pipeline>(rt, model_, o.precision);
+  precision_ = o.precision;
   identity_ = diffusion::identify_model(model_).line();
 }
 
@@ -107,6 +111,25 @@ void Calibrator::check_options(const CalibrateOptions& o) const {
   const auto [W, H] = processing_size(o);
   // the memory plan too, before an image is framed at a size no device could run
   pipe_->plan(H, W, o.ensemble, o.max_batch);
+}
+
+std::string Calibrator::fingerprint(const CalibrateOptions& o, const std::string& input_sha256) const {
+  if (model_fingerprint_.empty()) model_fingerprint_ = model_fingerprint(model_);
+  const auto [W, H] = processing_size(o);
+  nlohmann::json options = {{"steps", o.steps},
+                            {"ensemble", o.ensemble},
+                            {"seed", o.seed},
+                            {"processing", {W, H}},
+                            {"precision", precision_ == DType::f16 ? "fp16" : "fp32"},
+                            {"solver", solver_name(o.solver)},
+                            {"reference_quirks", o.reference_quirks},
+                            {"accept_damaged", o.accept_damaged}};
+  if (o.noise) {  // the latents replace the seed
+    util::Sha256 h;
+    h.update(o.noise->data.data(), o.noise->data.size() * sizeof(float));
+    options["noise"] = h.hex();
+  }
+  return result_fingerprint(model_fingerprint_, options, input_sha256);
 }
 
 Inference Calibrator::infer(const io::LoadedImage& image, const CalibrateOptions& o,
@@ -245,12 +268,13 @@ nlohmann::json Calibration::intrinsics_json() const {
                 {"exif_orientation", image.orientation}};
   if (image.exif_focal_px > 0) j["exif_focal_px"] = image.exif_focal_px;
   j["model"] = {{"folder", model_folder}, {"identity", model_identity}};
+  if (!fingerprint.empty()) j["fingerprint"] = fingerprint;
   return j;
 }
 
 PointCloud Calibration::points() const { return make_point_cloud(points_depth(), colour, solution.k); }
 
-void Calibration::write(const std::string& dir) const {
+nlohmann::json Calibration::write(const std::string& dir) const {
   CalibrationResult r;
   r.k = k;
   r.incident = run.incident;
@@ -259,7 +283,7 @@ void Calibration::write(const std::string& dir) const {
   r.processing_k = solution.k;
   r.colour = colour;
   r.intrinsics = intrinsics_json();
-  write_outputs(dir, r);
+  return write_outputs(dir, r);
 }
 
 }  // namespace diffcalib::calib

@@ -81,6 +81,9 @@ struct Calibration : Inference {
   // What is suspect about the camera (camera_warnings): intrinsics.json "warnings",
   // and one stderr line each from the command line.
   std::vector<std::string> warnings;
+  // What made it (Calibrator::fingerprint): intrinsics.json "fingerprint", which
+  // --resume checks; empty: not recorded.
+  std::string fingerprint;
 
   // intrinsics.json (docs/cli-and-model.md).
   nlohmann::json intrinsics_json() const;
@@ -89,8 +92,9 @@ struct Calibration : Inference {
   // The depth that cloud is made from: the pcd convention's aligned, median-reduced
   // members (docs/reference.md step 7), else depth.npy's.
   const HostTensor& points_depth() const { return pcd_model ? run.depth_aligned : run.depth; }
-  // Every output file into dir (staged, intrinsics.json last; calib/outputs.h).
-  void write(const std::string& dir) const;
+  // Every output file into dir (staged, intrinsics.json last; calib/outputs.h);
+  // returns the intrinsics.json it wrote (with the files' sizes).
+  nlohmann::json write(const std::string& dir) const;
 };
 
 class Calibrator {
@@ -128,6 +132,10 @@ class Calibrator {
   std::pair<int64_t, int64_t> processing_size(const CalibrateOptions& o) const;
   // Refuses what this model cannot run (members, steps, processing size) before any work.
   void check_options(const CalibrateOptions& o) const;
+  // The fingerprint of a result of this model and precision, run with o on an input
+  // whose bytes have this SHA-256 (calib/collection.h): the model's files and the
+  // options that change a result, not the device or the batch size.
+  std::string fingerprint(const CalibrateOptions& o, const std::string& input_sha256) const;
 
  private:
   Calibration finish(Inference inference, const Solution& s, bool shared) const;
@@ -135,6 +143,8 @@ class Calibrator {
   std::unique_ptr<Runtime> own_rt_;  // when the calibrator made its runtime
   std::string model_;
   std::string identity_;  // diffusion::identify_model(model_).line()
+  DType precision_;
+  mutable std::string model_fingerprint_;  // computed when first asked for
   std::unique_ptr<diffusion::Pipeline> pipe_;
 };
 

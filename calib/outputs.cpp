@@ -1,6 +1,9 @@
 #include "calib/outputs.h"
 
+#include <signal.h>
 #include <unistd.h>
+
+#include <cerrno>
 
 #include <algorithm>
 #include <atomic>
@@ -46,14 +49,43 @@ void colour(float t, float* rgb) {
   for (int c = 0; c < 3; ++c) rgb[c] = stops[i][c] * (1 - f) + stops[i + 1][c] * f;
 }
 
+std::string host_name() {
+  char name[256] = {};
+  if (::gethostname(name, sizeof name - 1) != 0) return "host";
+  std::string s = name;
+  for (char& c : s)
+    if (c == '/' || c == '-') c = '_';
+  return s;
+}
+
+constexpr const char* kStagePrefix = ".diffcalib-partial-";
+
+// Staging folders of this host's processes that are gone (killed mid-write) are removed;
+// other hosts' (a shared filesystem) and live processes' are left alone.
+void remove_dead_stages(const fs::path& dir, const std::string& host) {
+  std::error_code ec;
+  const std::string mine = kStagePrefix + host + "-";
+  for (const fs::directory_entry& e : fs::directory_iterator(dir, ec)) {
+    const std::string name = e.path().filename().string();
+    if (name.rfind(mine, 0) != 0) continue;
+    const long pid = std::strtol(name.c_str() + mine.size(), nullptr, 10);
+    if (pid > 0 && ::kill(static_cast<pid_t>(pid), 0) != 0 && errno == ESRCH) fs::remove_all(e.path(), ec);
+  }
+}
+
 }  // namespace
 
-void write_outputs(const std::string& dir, const CalibrationResult& r) {
+void remove_abandoned_stages(const std::string& dir) { remove_dead_stages(dir, host_name()); }
+
+nlohmann::json write_outputs(const std::string& dir, const CalibrationResult& r) {
   fs::create_directories(dir);
-  // staged under a name of this process and call: threads may write into one folder
+  // staged under a name of this host, process and call: threads, and processes on
+  // other machines, may write into one folder
   static std::atomic<uint64_t> calls{0};
-  const fs::path stage =
-      fs::path(dir) / (".diffcalib-partial-" + std::to_string(::getpid()) + "-" + std::to_string(calls++));
+  static const std::string host = host_name();
+  remove_dead_stages(dir, host);
+  const fs::path stage = fs::path(dir) / (kStagePrefix + host + "-" + std::to_string(::getpid()) + "-" +
+                                          std::to_string(calls++));
   fs::remove_all(stage);
   fs::create_directories(stage);
   try {
@@ -73,12 +105,19 @@ void write_outputs(const std::string& dir, const CalibrationResult& r) {
     PointCloud pc = make_point_cloud(r.points_depth.data.empty() ? r.depth : r.points_depth, r.colour, r.processing_k);
     write_ply((stage / "points.ply").string(), pc);
     write_glb((stage / "scene.glb").string(), pc, r.processing_k);
-    write_text(stage / "intrinsics.json", r.intrinsics.dump(2) + "\n");
-    // move into place, intrinsics.json last
-    for (const char* name : {"incident.npy", "depth.npy", "incident.exr", "depth.exr", "incident.png", "depth.png",
-                             "cameras.txt", "points.ply", "scene.glb", "intrinsics.json"})
-      fs::rename(stage / name, fs::path(dir) / name);
+    static const char* const kFiles[] = {"incident.npy", "depth.npy",  "incident.exr", "depth.exr", "incident.png",
+                                         "depth.png",    "cameras.txt", "points.ply",   "scene.glb"};
+    // the files' sizes, which --resume checks a result against (collection.h)
+    nlohmann::json intrinsics = r.intrinsics;
+    for (const char* name : kFiles) intrinsics["files"][name] = fs::file_size(stage / name);
+    write_text(stage / "intrinsics.json", intrinsics.dump(2) + "\n");
+    // an earlier result's intrinsics.json goes first, so that the folder never pairs
+    // it with this result's files; then the files, intrinsics.json last
+    fs::remove(fs::path(dir) / "intrinsics.json");
+    for (const char* name : kFiles) fs::rename(stage / name, fs::path(dir) / name);
+    fs::rename(stage / "intrinsics.json", fs::path(dir) / "intrinsics.json");
     fs::remove_all(stage);
+    return intrinsics;
   } catch (...) {
     std::error_code ec;
     fs::remove_all(stage, ec);

@@ -21,7 +21,11 @@ struct CalibrationResult {
   Intrinsics processing_k;    // at processing size (the point cloud's camera)
 };
 
-void write_outputs(const std::string& dir, const CalibrationResult& r);
+// Returns the intrinsics.json it wrote: r.intrinsics with "files", each file's size.
+nlohmann::json write_outputs(const std::string& dir, const CalibrationResult& r);
+// Removes the staging folders in dir that processes of this host left when they died
+// mid-write (write_outputs does so before it writes).
+void remove_abandoned_stages(const std::string& dir);
 // COLMAP cameras.txt with one PINHOLE camera.
 std::string colmap_cameras(const Intrinsics& k);
 

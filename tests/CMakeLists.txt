@@ -65,6 +65,9 @@ diffcalib_test(test_io LABELS io)
 diffcalib_command_test(cli_info LABELS cli quick COMMAND ${CMAKE_CURRENT_SOURCE_DIR}/cli_info.sh $<TARGET_FILE:diffcalib> ${CMAKE_SOURCE_DIR})
 diffcalib_command_test(cli_signal LABELS cli quick
                        COMMAND ${CMAKE_CURRENT_SOURCE_DIR}/cli_signal.sh $<TARGET_FILE:diffcalib> ${CMAKE_SOURCE_DIR}/tests/golden)
+diffcalib_command_test(cli_collection LABELS cli
+                       COMMAND ${CMAKE_CURRENT_SOURCE_DIR}/cli_collection.sh $<TARGET_FILE:diffcalib> $<TARGET_FILE:diffcalib-synth>
+                       ${CMAKE_SOURCE_DIR}/models/diffcalib-default)
 diffcalib_command_test(install_package LABELS cli COMMAND ${CMAKE_CURRENT_SOURCE_DIR}/install_package.sh ${CMAKE_BINARY_DIR} ${CMAKE_SOURCE_DIR})
 add_executable(c_api_smoke c_api_smoke.c)
 set_target_properties(c_api_smoke PROPERTIES C_STANDARD 11 C_STANDARD_REQUIRED ON)

@@ -52,5 +52,5 @@ expect_error "/nonexistent-model: model folder not found" model check /nonexiste
 expect_error "--f-threshold: 'nan' must be between" eval "$src/examples" --f-threshold nan
 expect_error "--reps: '0' must be between 1 and" bench --op gemm --reps 0
 expect_error "--batch: '0' must be between 1 and 1000" info "$src/tests/data/sd21-config" --batch 0
-expect_error "IMAGE is required" calibrate
+expect_error "give the images to calibrate" calibrate
 exit $status

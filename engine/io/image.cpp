@@ -183,6 +183,8 @@ void write_image(const std::string& path, const HostTensor& hwc) {
   check(out != nullptr, path, ": no writer for this format");
   OIIO::ImageSpec spec(W, H, C, exr ? OIIO::TypeDesc::FLOAT : OIIO::TypeDesc::UINT8);
   if (exr) spec.attribute("compression", "zip");
+  // the same data gives the same bytes: an empty capture date (OpenEXR writes the time otherwise)
+  spec.attribute("DateTime", "");
   check(out->open(tmp, spec), path, ": cannot write (", out->geterror(), ")");
   check(out->write_image(OIIO::TypeDesc::FLOAT, hwc.data.data()), path, ": write failed (", out->geterror(), ")");
   check(out->close(), path, ": write failed");
