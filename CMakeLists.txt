@@ -8,6 +8,7 @@ endif()
 option(DIFFCALIB_BUILD_TESTS "Build the GoogleTest suites" ON)
 option(DIFFCALIB_SANITIZE "Build with AddressSanitizer and UndefinedBehaviorSanitizer" OFF)
 option(DIFFCALIB_FUZZ "Build the libFuzzer targets in tests/fuzz (clang)" OFF)
+option(DIFFCALIB_PYTHON "Build the Python package's module (python/; pip install . turns it on)" OFF)
 
 set(CMAKE_CXX_STANDARD 20)
 set(CMAKE_CXX_STANDARD_REQUIRED ON)
@@ -119,6 +120,9 @@ write_basic_package_version_file(${CMAKE_CURRENT_BINARY_DIR}/diffcalibConfigVers
 install(FILES cmake/diffcalibConfig.cmake ${CMAKE_CURRENT_BINARY_DIR}/diffcalibConfigVersion.cmake
         DESTINATION ${CMAKE_INSTALL_LIBDIR}/cmake/diffcalib)
 
+if(DIFFCALIB_PYTHON)
+  add_subdirectory(python)
+endif()
 if(DIFFCALIB_BUILD_TESTS)
   enable_testing()
   add_subdirectory(tests)

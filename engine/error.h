@@ -30,6 +30,13 @@ class ParameterError : public Error {
   std::string parameter_, detail_;
 };
 
+// The Vulkan device or driver failed (a call returned an error, no device exists):
+// not the caller's input.
+class DeviceError : public Error {
+ public:
+  explicit DeviceError(const std::string& what) : Error(what) {}
+};
+
 // A run stopped because its progress callback asked it to (diffusion::RunOptions::progress).
 class Cancelled : public Error {
  public:

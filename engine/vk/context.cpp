@@ -95,7 +95,7 @@ VkInstance make_instance(bool validation, bool* validation_on) {
   if (validation) ci.pNext = &features;
   VkInstance instance = VK_NULL_HANDLE;
   VkResult r = vkCreateInstance(&ci, nullptr, &instance);
-  if (r == VK_ERROR_INCOMPATIBLE_DRIVER || r == VK_ERROR_INITIALIZATION_FAILED) fail(kNoDeviceHelp);
+  if (r == VK_ERROR_INCOMPATIBLE_DRIVER || r == VK_ERROR_INITIALIZATION_FAILED) throw DeviceError(kNoDeviceHelp);
   check_vk(r, "vkCreateInstance");
   return instance;
 }
@@ -164,7 +164,7 @@ std::string default_cache_dir() {
 
 void check_vk(VkResult result, const char* what) {
   if (result >= 0) return;
-  fail(what, " failed: ", result_name(result), " (VkResult ", static_cast<int>(result), ")");
+  throw DeviceError(message(what, " failed: ", result_name(result), " (VkResult ", static_cast<int>(result), ")"));
 }
 
 VKAPI_ATTR VkBool32 VKAPI_CALL on_validation_message(VkDebugUtilsMessageSeverityFlagBitsEXT severity,
@@ -276,7 +276,7 @@ void Context::pick_device(const std::string& selector) {
     if (info.api_version < VK_API_VERSION_1_1 || !has_compute_queue(devices[i], &family)) continue;
     usable.emplace_back(devices[i], info);
   }
-  if (usable.empty()) fail(kNoDeviceHelp);
+  if (usable.empty()) throw DeviceError(kNoDeviceHelp);
 
   if (!selector.empty()) {
     bool numeric = std::all_of(selector.begin(), selector.end(), [](unsigned char c) { return std::isdigit(c); });
