@@ -120,6 +120,19 @@ write_basic_package_version_file(${CMAKE_CURRENT_BINARY_DIR}/diffcalibConfigVers
 install(FILES cmake/diffcalibConfig.cmake ${CMAKE_CURRENT_BINARY_DIR}/diffcalibConfigVersion.cmake
         DESTINATION ${CMAKE_INSTALL_LIBDIR}/cmake/diffcalib)
 
+# The Blender add-on as Blender installs add-ons: a zip holding one module folder
+# (the package's diffcalib.blender, which imports the package only when it runs)
+set(addon_dir ${CMAKE_BINARY_DIR}/blender-addon)
+file(MAKE_DIRECTORY ${addon_dir})
+add_custom_command(OUTPUT ${CMAKE_BINARY_DIR}/diffcalib-blender-addon.zip
+                   COMMAND ${CMAKE_COMMAND} -E make_directory ${addon_dir}/diffcalib_camera
+                   COMMAND ${CMAKE_COMMAND} -E copy ${CMAKE_SOURCE_DIR}/python/diffcalib/blender/__init__.py
+                           ${addon_dir}/diffcalib_camera/__init__.py
+                   COMMAND ${CMAKE_COMMAND} -E tar cf ${CMAKE_BINARY_DIR}/diffcalib-blender-addon.zip --format=zip
+                           diffcalib_camera
+                   WORKING_DIRECTORY ${addon_dir} DEPENDS ${CMAKE_SOURCE_DIR}/python/diffcalib/blender/__init__.py
+                   COMMENT "Blender add-on zip")
+add_custom_target(blender_addon ALL DEPENDS ${CMAKE_BINARY_DIR}/diffcalib-blender-addon.zip)
 if(DIFFCALIB_PYTHON)
   add_subdirectory(python)
 endif()

@@ -104,7 +104,7 @@ nlohmann::json write_outputs(const std::string& dir, const CalibrationResult& r)
     write_text(stage / "cameras.txt", colmap_cameras(r.k));
     PointCloud pc = make_point_cloud(r.points_depth.data.empty() ? r.depth : r.points_depth, r.colour, r.processing_k);
     write_ply((stage / "points.ply").string(), pc);
-    write_glb((stage / "scene.glb").string(), pc, r.processing_k);
+    write_glb((stage / "scene.glb").string(), pc, r.processing_k, r.k);
     static const char* const kFiles[] = {"incident.npy", "depth.npy",  "incident.exr", "depth.exr", "incident.png",
                                          "depth.png",    "cameras.txt", "points.ply",   "scene.glb"};
     // the files' sizes, which --resume checks a result against (collection.h)

@@ -51,7 +51,7 @@ void write_ply(const std::string& path, const PointCloud& pc) {
   check(static_cast<bool>(f), path, ": write failed");
 }
 
-void write_glb(const std::string& path, const PointCloud& pc, const Intrinsics& k) {
+void write_glb(const std::string& path, const PointCloud& pc, const Intrinsics& k, const Intrinsics& image_k) {
   tinygltf::Model m;
   m.asset.version = "2.0";
   m.asset.generator = "diffcalib";
@@ -98,6 +98,16 @@ void write_glb(const std::string& path, const PointCloud& pc, const Intrinsics& 
   // aspectRatio = tan(fov_x / 2) / tan(fov_y / 2): both fields of view are kept even when fx != fy
   cam.perspective.aspectRatio = (k.width * k.fy) / (k.height * k.fx);
   cam.perspective.znear = 0.01;
+  cam.perspective.zfar = 100;  // written either way by the writer: a far plane past every point (z <= 4)
+  using V = tinygltf::Value;
+  auto row = [](double a, double b, double c) { return V(V::Array{V(a), V(b), V(c)}); };
+  const Intrinsics& q = image_k;
+  cam.extras = V(V::Object{{"diffcalib", V(V::Object{
+      {"fx", V(q.fx)}, {"fy", V(q.fy)}, {"cx", V(q.cx)}, {"cy", V(q.cy)},
+      {"width", V(static_cast<int>(q.width))}, {"height", V(static_cast<int>(q.height))},
+      {"K", V(V::Array{row(q.fx, 0, q.cx), row(0, q.fy, q.cy), row(0, 0, 1)})},
+      {"model", V(std::string("pinhole, no distortion"))},
+      {"pixels", V(std::string("OpenCV: x right, y down, pixel (0, 0) spans [0, 1] x [0, 1]"))}})}});
   m.cameras.push_back(cam);
   tinygltf::Node points_node, camera_node;
   points_node.name = "points";

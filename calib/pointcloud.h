@@ -31,6 +31,10 @@ PointCloud make_point_cloud(const HostTensor& depth, const HostTensor& colour, c
                             const DepthToPoints& d = {});
 void write_ply(const std::string& path, const PointCloud& pc);
 // The camera sits at the origin looking down -Z (glTF's convention; points are converted).
-void write_glb(const std::string& path, const PointCloud& pc, const Intrinsics& k);
+// A glTF camera has a field of view and an aspect ratio only: the camera's extras hold
+// the whole pinhole camera at the photo's size (`image_k`: fx fy cx cy width height
+// and K, OpenCV's pixel convention, no distortion), which importers can restore
+// (docs/embedding.md, "glTF").
+void write_glb(const std::string& path, const PointCloud& pc, const Intrinsics& k, const Intrinsics& image_k);
 
 }  // namespace diffcalib::calib

@@ -34,6 +34,14 @@ struct Result {
 
 using MapArray = nb::ndarray<nb::numpy, const float>;
 
+// An array that owns a vector of its own (moved to the heap, freed with the array).
+template <typename T>
+nb::ndarray<nb::numpy, T> owned(std::vector<T>&& v, std::vector<size_t> shape) {
+  auto* heap = new std::vector<T>(std::move(v));
+  nb::capsule owner(heap, [](void* p) noexcept { delete static_cast<std::vector<T>*>(p); });
+  return nb::ndarray<nb::numpy, T>(heap->data(), shape.size(), shape.data(), owner);
+}
+
 MapArray view(const HostTensor& t, std::vector<size_t> shape) { return MapArray(t.data.data(), shape.size(), shape.data()); }
 
 struct RunArgs {
@@ -251,6 +259,12 @@ NB_MODULE(_diffcalib, m) {
             return view(t, {static_cast<size_t>(t.shape[0]), static_cast<size_t>(t.shape[1])});
           },
           nb::rv_policy::reference_internal)
+      .def("points",
+           [](const Result& r) {
+             calib::PointCloud pc = r.c->points();
+             const size_t n = pc.size();
+             return nb::make_tuple(owned(std::move(pc.xyz), {n, 3}), owned(std::move(pc.rgb), {n, 3}));
+           })
       .def("intrinsics_json", [](const Result& r) { return r.c->intrinsics_json().dump(); })
       .def_prop_ro("fingerprint", [](const Result& r) { return r.c->fingerprint; })
       .def("write", [](const Result& r, const std::string& dir) {

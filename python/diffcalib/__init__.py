@@ -93,6 +93,12 @@ class Result(Camera):
         """Relative depth, float32 [H, W] at processing size (a view, not a copy)."""
         return self._native.depth
 
+    def points(self) -> Tuple[np.ndarray, np.ndarray]:
+        """The coloured point cloud of points.ply and scene.glb: positions, float32 [N, 3] in the
+        camera's frame (OpenCV axes: x right, y down, z forward; relative units), and colours,
+        uint8 [N, 3]."""
+        return self._native.points()
+
     @property
     def intrinsics(self) -> dict:
         """intrinsics.json's object (without the file sizes write() adds)."""
@@ -159,8 +165,8 @@ def _pixels(image: np.ndarray) -> np.ndarray:
         raise ValueError(f"image must be an H x W x 3 array (RGB), not shape {image.shape}")
     if image.shape[0] < 1 or image.shape[1] < 1:
         raise ValueError(f"image is empty (shape {image.shape})")
-    if image.dtype == np.uint8:
-        return np.ascontiguousarray(image, dtype=np.float32) / np.float32(255.0)
+    if image.dtype == np.uint8:  # as the image decoder converts 8-bit files, so that an array equals its file
+        return np.ascontiguousarray(image, dtype=np.float32) * np.float32(1.0 / 255.0)
     if image.dtype in (np.float32, np.float64):
         rgb = np.ascontiguousarray(image, dtype=np.float32)
         if not np.all(np.isfinite(rgb)) or rgb.min() < 0.0 or rgb.max() > 1.0:
