@@ -288,5 +288,18 @@ NB_MODULE(_diffcalib, m) {
   m.def("solve", &solve, "incident"_a, "image_width"_a, "image_height"_a, "one_dof"_a, "reference_quirks"_a);
   m.def("devices", &devices);
   m.def("result_complete", [](const std::string& dir, const std::string& fp) { return calib::result_complete(dir, fp); });
+  m.def(
+      "gather_images",
+      [](const std::vector<std::string>& inputs, const std::vector<std::string>& lists, const std::string& out) {
+        nb::list images;
+        for (const calib::CollectionImage& img : calib::gather_images(inputs, lists, out))
+          images.append(nb::make_tuple(img.path, img.key));
+        return images;
+      },
+      "inputs"_a, "lists"_a, "out"_a);
+  m.def(
+      "shard_holds",
+      [](const std::string& shard, const std::string& key) { return calib::Shard::parse(shard).holds(key); }, "shard"_a,
+      "key"_a);
   m.def("default_model_folder", [] { return calib::default_model_folder(); });
 }

@@ -167,12 +167,17 @@ TEST_F(CalibratorTest, WritesTheCommandLinesFiles) {
   const calib::Calibration c = cal.calibrate_file(kGolden + "pipeline_image.ppm", golden_options());
   const fs::path out = fs::temp_directory_path() / "diffcalib-test-calibrator-write";
   fs::remove_all(out);
-  c.write(out.string());
+  const nlohmann::json written = c.write(out.string());
   for (const char* f : {"intrinsics.json", "incident.npy", "depth.npy", "incident.exr", "depth.exr", "incident.png",
                         "depth.png", "cameras.txt", "points.ply", "scene.glb"})
     EXPECT_TRUE(fs::exists(out / f)) << f;
   std::ifstream in(out / "intrinsics.json");
-  const nlohmann::json j = nlohmann::json::parse(in);
+  nlohmann::json j = nlohmann::json::parse(in);
+  EXPECT_EQ(j, written);
+  // it records every other file's size, which --resume checks
+  ASSERT_EQ(j["files"].size(), 9u);
+  for (const auto& [name, bytes] : j["files"].items()) EXPECT_EQ(bytes.get<uint64_t>(), fs::file_size(out / name)) << name;
+  j.erase("files");
   EXPECT_EQ(j, c.intrinsics_json());
   EXPECT_EQ(io::read_npy((out / "incident.npy").string()).data, c.run.incident.data);
   // points() is the cloud of points.ply: a binary PLY whose vertex records follow "end_header\n"
@@ -233,7 +238,9 @@ TEST_F(CalibratorTest, ThreadsWritingIntoOneFolderStageApart) {
   for (auto& th : threads) th.join();
   for (size_t t = 0; t < errors.size(); ++t) EXPECT_EQ(errors[t], "") << "thread " << t;
   std::ifstream in(dir / "intrinsics.json");
-  EXPECT_EQ(nlohmann::json::parse(in), c.intrinsics_json());
+  nlohmann::json j = nlohmann::json::parse(in);
+  j.erase("files");
+  EXPECT_EQ(j, c.intrinsics_json());
   for (const auto& e : fs::directory_iterator(dir))
     EXPECT_EQ(e.path().filename().string().rfind(".diffcalib-partial", 0), std::string::npos) << "left behind: " << e.path();
   fs::remove_all(dir);
