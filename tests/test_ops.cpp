@@ -9,6 +9,7 @@
 #include <nlohmann/json.hpp>
 #include <cstdlib>
 #include <random>
+#include <set>
 
 #include "engine/error.h"
 #include "engine/io/npy.h"
@@ -284,7 +285,13 @@ TEST_P(OpTest, Conv2dAnyKernelStridePadding) {
       {{1, 240, 6, 12}, 248, 3, {1, 1, 1, 1}, true, true},
       {{1, 240, 3, 12}, 248, 3, {1, 1, 1, 1}, true, false},
   };
-  for (const C& c : cases) {
+  // Matrix units take every convolution as one implicit GEMM, so most of the cases
+  // above (tilings of the CPU-device kernels) are one case there: they run the ones
+  // that differ in kernel, stride, padding, batch, and K or output channels past one tile.
+  const std::set<size_t> matrix_unit_cases = {0, 1, 2, 4, 5, 6, 7, 8, 17, 28, 41, 46, 47};
+  for (size_t ci = 0; ci < cases.size(); ++ci) {
+    if (coopmat() && !matrix_unit_cases.count(ci)) continue;
+    const C& c = cases[ci];
     reset();
     HostTensor w = random_tensor({c.co, c.x[1], c.k, c.k}, rng), b = random_tensor({c.co}, rng);
     Value x = in("x", random_tensor(c.x, rng));
