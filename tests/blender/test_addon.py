@@ -114,6 +114,15 @@ def main():
         check(False, "a missing photo is refused")
     except RuntimeError as e:
         check("no such file" in str(e), f"a missing photo is refused: {str(e).strip()}")
+    real_devices = diffcalib.devices
+    diffcalib.devices = lambda: []  # as on a machine with no Vulkan driver
+    try:
+        bpy.ops.diffcalib.camera_from_photo(filepath=IMAGE)
+        check(False, "a missing Vulkan device is reported")
+    except RuntimeError as e:
+        check("no Vulkan device" in str(e), f"a missing Vulkan device is reported: {str(e).strip()}")
+    finally:
+        diffcalib.devices = real_devices
     saved = sys.modules.pop("diffcalib"), sys.modules.pop("diffcalib.blender", None)
     sys.modules["diffcalib"] = None  # as where the package is not installed
     try:

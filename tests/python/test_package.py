@@ -6,6 +6,7 @@ import json
 import os
 import pathlib
 import subprocess
+import sys
 import threading
 
 import numpy as np
@@ -151,6 +152,19 @@ def test_bad_input_raises_the_documented_exception(cal, tmp_path, call, error, w
         call(cal, tmp_path)
     assert words in str(e.value)
     assert "\n" not in str(e.value)
+
+
+def test_no_vulkan_driver_is_a_runtime_error():
+    code = ("import diffcalib\n"
+            "assert diffcalib.devices() == []\n"
+            "try:\n"
+            "    diffcalib.Calibrator()\n"
+            "except RuntimeError as e:\n"
+            "    print('RuntimeError:', e)\n")
+    env = dict(os.environ, VK_ICD_FILENAMES="/nonexistent/icd.json", VK_DRIVER_FILES="/nonexistent/icd.json")
+    run = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
+    assert run.returncode == 0, run.stderr
+    assert run.stdout.startswith("RuntimeError: no Vulkan device found"), run.stdout
 
 
 def test_a_failed_write_leaves_nothing(cal, tmp_path):
