@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
 # A photo collection as bulk users run it (docs/collections.md): 40 generated images
 # in nested folders with repeated file names, calibrated once whole, once as 3 shards
-# run side by side, and once killed with SIGKILL part-way and resumed. All three give
-# the same bytes in every image's folder and the same summary table. Also: lists,
+# run side by side, and once killed with SIGKILL part-way, twice, and resumed. All
+# three give the same bytes in every image's folder and the same summary table. Also: lists,
 # --resume redoing what is incomplete or made otherwise, and inputs refused before
 # any work.
 set -u
@@ -38,22 +38,29 @@ for k in 0 1 2; do
 done
 [ "$(cat "$tmp"/shard-summaries/*.jsonl | wc -l)" -eq 40 ] || fail "the shards did not take each image once"
 
-# killed part-way with SIGKILL, then resumed
+# killed part-way with SIGKILL, resumed and killed again, then resumed to the end
 # (the program itself, not a subshell around it, takes the signal)
-"$bin" calibrate --model "$model" --steps 2 --ensemble 2 --quiet "$photos" --out "$tmp/killed" --summary "$tmp/killed.jsonl" \
-  --resume 2>/dev/null &
-pid=$!
-for _ in $(seq 1 600); do
-  [ "$(find "$tmp/killed" -name intrinsics.json 2>/dev/null | wc -l)" -ge 12 ] && break
-  sleep 0.05
-done
-kill -KILL $pid; wait $pid 2>/dev/null
-before=$(find "$tmp/killed" -name intrinsics.json | wc -l)
-[ "$before" -ge 12 ] && [ "$before" -lt 40 ] || fail "the kill did not land part-way ($before of 40 done)"
-run "$photos" --out "$tmp/killed" --summary "$tmp/killed.jsonl" --resume || fail "the resumed run failed"
-skipped=$(grep -c '"status":"skipped"' "$tmp/killed.jsonl")
-[ "$skipped" -eq "$before" ] ||
-  fail "the resumed run skipped $skipped images, not the $before complete ones"
+kill_when_done() {
+  local at="$1" pid
+  "$bin" calibrate --model "$model" --steps 2 --ensemble 2 --quiet "$photos" --out "$tmp/killed" \
+    --summary "$tmp/killed.jsonl" --resume 2>/dev/null &
+  pid=$!
+  for _ in $(seq 1 600); do
+    [ "$(find "$tmp/killed" -name intrinsics.json 2>/dev/null | wc -l)" -ge "$at" ] && break
+    sleep 0.05
+  done
+  kill -KILL $pid; wait $pid 2>/dev/null
+  find "$tmp/killed" -name intrinsics.json | wc -l
+}
+skipped_lines() { grep -c '"status":"skipped"' "$tmp/killed.jsonl" || true; }
+before=$(kill_when_done 12)
+[ "$before" -ge 12 ] && [ "$before" -lt 26 ] || fail "the first kill did not land part-way ($before of 40 done)"
+again=$(kill_when_done 26)
+[ "$again" -ge 26 ] && [ "$again" -lt 40 ] || fail "the second kill did not land part-way ($again of 40 done)"
+[ "$(skipped_lines)" -eq "$before" ] || fail "the first resumed run skipped $(skipped_lines) images, not the $before complete ones"
+run "$photos" --out "$tmp/killed" --summary "$tmp/killed.jsonl" --resume || fail "the last resumed run failed"
+[ "$(skipped_lines)" -eq "$((before + again))" ] ||
+  fail "the resumed runs skipped $(skipped_lines) images, not the $before and $again complete ones"
 [ -z "$(find "$tmp/killed" -name '.diffcalib-partial-*')" ] || fail "a staging folder was left behind"
 
 # every byte of every image's folder is the same
@@ -111,5 +118,5 @@ refused "no such file (listed in" --list <(echo "$tmp/none.png")
 refused "the list names no images" --list /dev/null
 refused "give the images to calibrate"
 refused "do not apply to --shared" "$photos" --shared --resume
-[ $status -eq 0 ] && echo "ok: whole, 3 shards and killed+resumed agree byte for byte ($before of 40 done at the kill)"
+[ $status -eq 0 ] && echo "ok: whole, 3 shards and killed twice+resumed agree byte for byte ($before, then $again of 40 done at the kills)"
 exit $status
