@@ -6,7 +6,6 @@
 #include <condition_variable>
 #include <csignal>
 #include <deque>
-#include <fstream>
 #include <future>
 #include <mutex>
 #include <optional>
@@ -258,6 +257,11 @@ class Writer {
     return j;
   }
 
+  // A summary line's camera: fx fy cx cy width height of an intrinsics.json object.
+  static void camera_fields(const nlohmann::json& camera, nlohmann::json& j) {
+    for (const char* k : {"fx", "fy", "cx", "cy", "width", "height"}) j[k] = camera.value(k, nlohmann::json());
+  }
+
   void failed(const Prepared& p, const std::string& why, double seconds) {
     ++failed_images;
     if (summary_) {
@@ -276,7 +280,7 @@ class Writer {
       ++skipped;
       if (summary_) {
         nlohmann::json j = line(p, "skipped");
-        for (const char* k : {"fx", "fy", "cx", "cy", "width", "height"}) j[k] = p.done.value(k, nlohmann::json());
+        camera_fields(p.done, j);
         summary_->append(j);
       }
       if (!o_.quiet) {
@@ -300,7 +304,7 @@ class Writer {
       ++done;
       if (summary_) {
         nlohmann::json j = line(p, "ok");
-        for (const char* k : {"fx", "fy", "cx", "cy", "width", "height"}) j[k] = calib::camera_json(c.k)[k];
+        camera_fields(calib::camera_json(c.k), j);
         j["seconds"] = {{"decode", p.decode_s}, {"infer", job.infer_s}, {"solve", solve_s}, {"write", write_s},
                         {"total", p.decode_s + job.infer_s + solve_s + write_s}};
         summary_->append(j);
@@ -333,16 +337,10 @@ void run_calibrate(const CalibrateOptions& o) {
         "--resume and --shard do not apply to --shared (one solve needs every image at once)");
   const calib::Shard shard = o.shard.empty() ? calib::Shard{} : calib::Shard::parse(o.shard);
   const std::vector<calib::CollectionImage> all = calib::gather_images(o.images, o.lists, o.out);
-  // one plain file writes into --out itself; anything more, one folder an image under it
-  std::error_code ec;
-  const bool one_file = o.images.size() == 1 && o.lists.empty() && !fs::is_directory(o.images[0], ec);
   std::vector<const calib::CollectionImage*> images;
   for (const calib::CollectionImage& img : all)
     if (shard.holds(img.key)) images.push_back(&img);
   check(o.noise.empty() || all.size() == 1, "--noise applies to one image");
-  auto folder_of = [&](const calib::CollectionImage& img) {
-    return one_file ? o.out : (fs::path(o.out) / img.key).string();
-  };
   calib::CalibratorOptions opts;
   opts.model = o.model;
   opts.precision = o.precision == "fp16" ? DType::f16 : DType::f32;
@@ -396,7 +394,7 @@ void run_calibrate(const CalibrateOptions& o) {
             " (one camera means one image size)");  // before the next runs
     }
     std::map<std::string, std::string> folder;
-    for (const calib::CollectionImage* img : images) folder[img->path] = folder_of(*img);
+    for (const calib::CollectionImage* img : images) folder[img->path] = img->folder(o.out);
     for (const calib::Calibration& c : cal.solve_shared(std::move(runs))) report(o, c, folder[c.source]);
     return;
   }
@@ -406,16 +404,14 @@ void run_calibrate(const CalibrateOptions& o) {
   auto prepare = [&](const calib::CollectionImage* img) {
     Prepared p;
     p.image = img;
-    p.folder = folder_of(*img);
+    p.folder = img->folder(o.out);
     const auto t0 = std::chrono::steady_clock::now();
     try {
       check(fs::is_regular_file(img->path), img->path, ": not a file");
       p.fingerprint = cal.fingerprint(co, util::sha256_of_file(img->path));
-      if (o.resume && calib::result_complete(p.folder, p.fingerprint)) {
+      if (o.resume && calib::result_complete(p.folder, p.fingerprint, &p.done)) {
         p.what = Prepared::What::skip;
         calib::remove_abandoned_stages(p.folder);  // a run killed after its last rename
-        std::ifstream in(fs::path(p.folder) / "intrinsics.json");
-        p.done = nlohmann::json::parse(in, nullptr, false);
         return p;
       }
       p.pixels = load_quietly(img->path, o.max_pixels, o.accept_damaged);

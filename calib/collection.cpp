@@ -112,6 +112,10 @@ uint64_t mix64(uint64_t x) {  // splitmix64's finaliser
 
 }  // namespace
 
+std::string CollectionImage::folder(const std::string& out) const {
+  return key.empty() ? out : (fs::path(out) / key).string();
+}
+
 bool is_image_name(const std::string& name) {
   static const char* const kExtensions[] = {".png", ".jpg", ".jpeg", ".jpe", ".exr", ".tif", ".tiff", ".bmp",
                                             ".webp", ".ppm", ".pgm", ".pnm", ".hdr", ".tga", ".jp2"};
@@ -149,6 +153,8 @@ std::vector<CollectionImage> gather_images(const std::vector<std::string>& input
     for (size_t i = 0; i < paths.size(); ++i) images.push_back({paths[i], key_of(abs[i].lexically_relative(root))});
   }
   check(!images.empty(), "no images to calibrate");
+  std::error_code ec;
+  if (inputs.size() == 1 && lists.empty() && !fs::is_directory(inputs[0], ec)) images[0].key.clear();
   std::map<std::string, std::string> path_of;
   for (const CollectionImage& img : images) {
     auto [it, fresh] = path_of.emplace(img.key, img.path);
@@ -228,13 +234,13 @@ std::string result_fingerprint(const std::string& model_fp, const nlohmann::json
   return h.hex();
 }
 
-bool result_complete(const std::string& dir, const std::string& fingerprint) {
+bool result_complete(const std::string& dir, const std::string& fingerprint, nlohmann::json* intrinsics) {
   try {
     const fs::path file = fs::path(dir) / "intrinsics.json";
     std::error_code ec;
     if (!fs::is_regular_file(file, ec) || fs::file_size(file, ec) > (16u << 20)) return false;
     std::ifstream in(file);
-    const nlohmann::json j = nlohmann::json::parse(in, nullptr, false);
+    nlohmann::json j = nlohmann::json::parse(in, nullptr, false);
     if (!j.is_object() || j.value("fingerprint", std::string()) != fingerprint) return false;
     const auto files = j.find("files");
     if (files == j.end() || !files->is_object() || files->empty()) return false;
@@ -243,6 +249,7 @@ bool result_complete(const std::string& dir, const std::string& fingerprint) {
       const fs::path p = fs::path(dir) / name;
       if (!fs::is_regular_file(p, ec) || fs::file_size(p, ec) != bytes.get<uint64_t>()) return false;
     }
+    if (intrinsics) *intrinsics = std::move(j);
     return true;
   } catch (const std::exception&) {
     return false;

@@ -11,10 +11,12 @@
 namespace diffcalib::calib {
 
 // One image of a run: its path as given, and its folder under --out ('/'-separated,
-// relative, without the file's extension).
+// relative, without the file's extension; empty for a run of one plain file, which
+// writes into --out itself).
 struct CollectionImage {
   std::string path;
   std::string key;
+  std::string folder(const std::string& out) const;  // where its files go
 };
 
 // The images of `inputs` (files, and folders searched recursively for image files)
@@ -22,7 +24,8 @@ struct CollectionImage {
 // the working directory), in a stable order: the plain files and lists as given, each
 // folder's images sorted by key. Keys: a plain file's stem; a folder's image's path
 // relative to that folder; a listed image's path relative to the deepest folder that
-// holds every image of its list. Anything under `out` is left out of folder searches.
+// holds every image of its list; a lone plain file's is empty. Anything under `out`
+// is left out of folder searches.
 // Throws, before any work, on a missing input, an empty collection, or two images
 // that would share one folder.
 std::vector<CollectionImage> gather_images(const std::vector<std::string>& inputs, const std::vector<std::string>& lists,
@@ -51,7 +54,8 @@ std::string result_fingerprint(const std::string& model_fingerprint, const nlohm
 
 // Whether `dir` holds a complete result with this fingerprint: intrinsics.json reads,
 // records the fingerprint, and every file it lists ("files") has the recorded size.
-bool result_complete(const std::string& dir, const std::string& fingerprint);
+// Where it does and `intrinsics` is given, that intrinsics.json goes there.
+bool result_complete(const std::string& dir, const std::string& fingerprint, nlohmann::json* intrinsics = nullptr);
 
 // --summary FILE.jsonl: one JSON object a line, appended with one write each and
 // flushed to disk, so that a line is whole or absent whatever stops the process

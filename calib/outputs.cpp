@@ -49,13 +49,17 @@ void colour(float t, float* rgb) {
   for (int c = 0; c < 3; ++c) rgb[c] = stops[i][c] * (1 - f) + stops[i + 1][c] * f;
 }
 
-std::string host_name() {
-  char name[256] = {};
-  if (::gethostname(name, sizeof name - 1) != 0) return "host";
-  std::string s = name;
-  for (char& c : s)
-    if (c == '/' || c == '-') c = '_';
-  return s;
+// This machine's name as staging folders carry it (no '/' or '-'), read once.
+const std::string& host_name() {
+  static const std::string host = [] {
+    char name[256] = {};
+    if (::gethostname(name, sizeof name - 1) != 0) return std::string("host");
+    std::string s = name;
+    for (char& c : s)
+      if (c == '/' || c == '-') c = '_';
+    return s;
+  }();
+  return host;
 }
 
 constexpr const char* kStagePrefix = ".diffcalib-partial-";
@@ -82,7 +86,7 @@ nlohmann::json write_outputs(const std::string& dir, const CalibrationResult& r)
   // staged under a name of this host, process and call: threads, and processes on
   // other machines, may write into one folder
   static std::atomic<uint64_t> calls{0};
-  static const std::string host = host_name();
+  const std::string& host = host_name();
   remove_dead_stages(dir, host);
   const fs::path stage = fs::path(dir) / (kStagePrefix + host + "-" + std::to_string(::getpid()) + "-" +
                                           std::to_string(calls++));

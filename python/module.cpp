@@ -66,14 +66,10 @@ class Calibrator {
  public:
   Calibrator(const std::string& model, const std::string& device, bool fp16, uint64_t max_device_memory) {
     nb::gil_scoped_release release;
-    RuntimeOptions ro;
-    ro.context.device = device;
-    ro.max_device_memory = max_device_memory;
-    rt_ = std::make_unique<Runtime>(ro);
     calib::CalibratorOptions o;
     o.model = model, o.device = device, o.precision = fp16 ? DType::f16 : DType::f32;
     o.max_device_memory = max_device_memory;
-    cal_ = std::make_unique<calib::Calibrator>(*rt_, o);
+    cal_ = std::make_unique<calib::Calibrator>(o);
   }
 
   Result calibrate_file(const std::string& path, const RunArgs& a, nb::object progress) {
@@ -115,7 +111,7 @@ class Calibrator {
   }
 
   std::string model() const { return cal_->model(); }
-  std::string device() const { return rt_->context().info().name; }
+  std::string device() const { return cal_->pipeline().runtime().context().info().name; }
 
  private:
   template <typename Fn>
@@ -146,7 +142,6 @@ class Calibrator {
     return Result{std::move(c)};
   }
 
-  std::unique_ptr<Runtime> rt_;
   std::unique_ptr<calib::Calibrator> cal_;
   std::mutex busy_;
 };
@@ -293,10 +288,15 @@ NB_MODULE(_diffcalib, m) {
       [](const std::vector<std::string>& inputs, const std::vector<std::string>& lists, const std::string& out) {
         nb::list images;
         for (const calib::CollectionImage& img : calib::gather_images(inputs, lists, out))
-          images.append(nb::make_tuple(img.path, img.key));
+          images.append(nb::make_tuple(img.path, img.folder(out)));
         return images;
       },
       "inputs"_a, "lists"_a, "out"_a);
+  // the command line's --summary lines, for the Ray driver
+  nb::class_<calib::SummaryLog>(m, "SummaryLog")
+      .def(nb::init<const std::string&>(), "path"_a)
+      .def("append", [](calib::SummaryLog& log, const std::string& line) { log.append(nlohmann::json::parse(line)); },
+           "line"_a);
   m.def(
       "shard_holds",
       [](const std::string& shard, const std::string& key) { return calib::Shard::parse(shard).holds(key); }, "shard"_a,

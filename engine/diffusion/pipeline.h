@@ -103,6 +103,7 @@ class Pipeline {
   };
   Framed frame(const HostTensor& rgb, int64_t W, int64_t H) const;
   const Manifest& manifest() const { return manifest_; }
+  Runtime& runtime() const { return rt_; }  // the device it runs on
   const models::UNetConfig& unet_config() const { return unet_cfg_; }
   const models::VaeConfig& vae_config() const { return vae_cfg_; }
   const DdimScheduler& scheduler() const { return scheduler_; }

@@ -28,31 +28,6 @@ import diffcalib
 from diffcalib import _diffcalib
 
 
-def _summary_line(row: dict) -> str:
-    return json.dumps(row, separators=(",", ":"), sort_keys=True) + "\n"
-
-
-class SummaryLog:
-    """Appends summary lines as the command line's --summary does: one write a line,
-    flushed to disk, after ending a line torn by a crash."""
-
-    def __init__(self, path):
-        path = os.fspath(path)
-        if os.path.dirname(path):
-            os.makedirs(os.path.dirname(path), exist_ok=True)
-        self._fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_APPEND | os.O_CLOEXEC, 0o644)
-        end = os.lseek(self._fd, 0, os.SEEK_END)
-        if end > 0 and os.pread(self._fd, 1, end - 1) != b"\n":
-            os.write(self._fd, b"\n")
-
-    def append(self, row: dict):
-        os.write(self._fd, _summary_line(row).encode())
-        os.fdatasync(self._fd)
-
-    def close(self):
-        os.close(self._fd)
-
-
 class _Calibrate:
     """One actor: a Calibrator opened once, then one image a call."""
 
@@ -103,7 +78,6 @@ def calibrate_collection(inputs: Sequence, out, *, lists: Iterable = (), model: 
 
     out = os.fspath(out)
     images = _diffcalib.gather_images([os.fspath(i) for i in inputs], [os.fspath(x) for x in lists], out)
-    one_file = len(inputs) == 1 and not lists and not os.path.isdir(os.fspath(inputs[0]))
     run = dict(steps=steps, ensemble=ensemble, seed=seed, solver=solver, processing_res=processing_res)
     diffcalib._run_args(**run)  # bad options fail here, before the cluster starts work
     model = os.fspath(model) if model else (os.environ.get("DIFFCALIB_MODEL") or diffcalib.model_folder())
@@ -115,22 +89,17 @@ def calibrate_collection(inputs: Sequence, out, *, lists: Iterable = (), model: 
     gpus = int(resources.get("GPU", 0))
     if actors is None:
         actors = gpus if gpus > 0 else max(1, int(resources.get("CPU", 1) // cpus_per_actor))
-    items = [{"path": p, "folder": out if one_file else os.path.join(out, key)} for p, key in images]
+    items = [{"path": p, "folder": folder} for p, folder in images]
     ds = ray.data.from_items(items, override_num_blocks=len(items))  # one image a block: retries are per image
     ds = ds.map_batches(_Calibrate, fn_constructor_kwargs=dict(model=model, precision=precision, run=run),
                         batch_size=1, concurrency=actors, num_gpus=1 if gpus > 0 else 0,
                         num_cpus=0 if gpus > 0 else cpus_per_actor)
-    log = SummaryLog(summary) if summary else None
+    log = _diffcalib.SummaryLog(os.fspath(summary)) if summary else None  # the command line's --summary
     rows = []
-    try:
-        for row in ds.iter_rows():
-            line = json.loads(row["line"])
-            rows.append(line)
-            if log:
-                log.append(line)
-    finally:
+    for row in ds.iter_rows():
+        rows.append(json.loads(row["line"]))
         if log:
-            log.close()
+            log.append(row["line"])
     return rows
 
 

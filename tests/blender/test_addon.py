@@ -54,6 +54,15 @@ def check_camera(camera, scene, k, what, rel=1e-6):
               f"{k['fx']:.6f} {k['fy']:.6f} {k['cx']:.6f} {k['cy']:.6f} ({k['width']}x{k['height']})")
 
 
+def refused(what, words, **props):
+    """The operator ends with an error report (RuntimeError in a script) saying `words`."""
+    try:
+        bpy.ops.diffcalib.camera_from_photo(**props)
+        check(False, what)
+    except RuntimeError as e:
+        check(words in str(e), f"{what}: {str(e).strip()}")
+
+
 def incident_map(fx, fy, cx, cy, w, h):
     i, j = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
     x, y = (i - cx) / fx, (j - cy) / fy
@@ -109,27 +118,17 @@ def main():
     bpy.ops.diffcalib.camera_from_photo(filepath=IMAGE, steps=2, ensemble=2)
     check(scene.camera == camera and len([o for o in bpy.data.objects if o.type == "CAMERA"]) == cameras,
           "a second run updates its camera")
-    try:
-        bpy.ops.diffcalib.camera_from_photo(filepath=IMAGE + ".missing")
-        check(False, "a missing photo is refused")
-    except RuntimeError as e:
-        check("no such file" in str(e), f"a missing photo is refused: {str(e).strip()}")
+    refused("a missing photo is refused", "no such file", filepath=IMAGE + ".missing")
     real_devices = diffcalib.devices
     diffcalib.devices = lambda: []  # as on a machine with no Vulkan driver
     try:
-        bpy.ops.diffcalib.camera_from_photo(filepath=IMAGE)
-        check(False, "a missing Vulkan device is reported")
-    except RuntimeError as e:
-        check("no Vulkan device" in str(e), f"a missing Vulkan device is reported: {str(e).strip()}")
+        refused("a missing Vulkan device is reported", "no Vulkan device", filepath=IMAGE)
     finally:
         diffcalib.devices = real_devices
     saved = sys.modules.pop("diffcalib"), sys.modules.pop("diffcalib.blender", None)
     sys.modules["diffcalib"] = None  # as where the package is not installed
     try:
-        bpy.ops.diffcalib.camera_from_photo(filepath=IMAGE)
-        check(False, "a missing package is reported")
-    except RuntimeError as e:
-        check("not importable from Blender's Python" in str(e), f"a missing package is reported: {str(e).strip()}")
+        refused("a missing package is reported", "not importable from Blender's Python", filepath=IMAGE)
     finally:
         sys.modules["diffcalib"] = saved[0]
 

@@ -55,8 +55,7 @@ def incident_map(fx, fy, cx, cy, w, h):
 
 
 def test_results_equal_the_command_lines(cal, tmp_path):
-    if not os.access(CLI, os.X_OK):
-        pytest.skip(f"no command line at {CLI} (set DIFFCALIB_CLI)")
+    assert os.access(CLI, os.X_OK), f"no command line at {CLI}: build it (scripts/setup), or set DIFFCALIB_CLI"
     out = tmp_path / "cli"
     subprocess.run([CLI, "calibrate", str(STREET), "--steps", "2", "--ensemble", "3", "--seed", "7", "--quiet",
                     "--model", diffcalib.model_folder(), "--out", str(out)], check=True)

@@ -11,14 +11,13 @@ import threading
 import time
 
 import numpy as np
-import pytest
 
 import diffcalib
 
-ray = pytest.importorskip("ray", reason="Ray is not installed (scripts/test-python installs it)")
-from ray.cluster_utils import Cluster  # noqa: E402
+import ray  # scripts/test-python installs it
+from ray.cluster_utils import Cluster
 
-from diffcalib.ray_data import calibrate_collection  # noqa: E402
+from diffcalib.ray_data import calibrate_collection
 
 ROOT = pathlib.Path(__file__).resolve().parents[2]
 CLI = os.environ.get("DIFFCALIB_CLI", str(ROOT / "build" / "diffcalib"))
@@ -39,8 +38,7 @@ def calibrate_workers():
 
 def test_a_killed_worker_still_leaves_one_complete_result_an_image(tmp_path):
     for tool in (CLI, SYNTH):
-        if not os.access(tool, os.X_OK):
-            pytest.skip(f"no {tool} (set DIFFCALIB_CLI and DIFFCALIB_SYNTH)")
+        assert os.access(tool, os.X_OK), f"no {tool}: build it (scripts/setup), or set DIFFCALIB_CLI and DIFFCALIB_SYNTH"
     photos = tmp_path / "photos"
     for folder, seed in (("a", 21), ("b", 22)):
         subprocess.run([SYNTH, "--out", str(photos / folder), "--count", "12", "--long-side", "64", "--seed", str(seed)],
